@@ -1,0 +1,253 @@
+"""Ego-frame model inputs from a `Scene`: the single feature code path of training and runtime.
+
+Everything the network sees is built here, in numpy: agents and lanes translated and rotated to
+the ego's current pose, the nearest agents kept up to ``max_agents`` (ego always at index 0), lane
+polylines cut into pieces of at most ``lane_segment_m`` and resampled to ``lane_points`` points,
+the nearest ``max_lanes`` pieces kept.
+
+Shapes: A agents kept, H history steps, F future steps, L lane pieces kept, P points per piece.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
+from cbp_prio.config import AgentType, FeatureConfig, TrafficLightState
+from cbp_prio.scene import Scene, SceneError
+
+AGENT_FEATURES: Final = 13
+"""Per history step: x, y, vx, vy (scaled), cos/sin heading, valid, type one-hot (4), length, width."""
+LANE_FEATURES: Final = 9
+"""Per lane point: x, y (scaled), unit direction (2), traffic-light one-hot (4), in-junction flag."""
+_NUM_TYPES: Final = len(AgentType)
+_LENGTH_SCALE_M: Final = 5.0
+_WIDTH_SCALE_M: Final = 2.0
+
+
+@dataclass(frozen=True)
+class EgoFrame:
+    """The ego's current pose: the origin and orientation of the feature frame.
+
+    Attributes:
+        origin_xy: (2,) ego position in the world frame [m].
+        yaw_rad: ego heading in the world frame [rad].
+    """
+
+    origin_xy: NDArrayFloat
+    yaw_rad: float
+
+    @property
+    def world_from_ego(self) -> NDArrayFloat:
+        """(2, 2) rotation taking ego-frame vectors to world-frame vectors."""
+        c, s = np.cos(self.yaw_rad), np.sin(self.yaw_rad)
+        return np.array([[c, -s], [s, c]])
+
+    def to_ego(self, xy: NDArrayFloat) -> NDArrayFloat:
+        """World positions (..., 2) to ego-frame positions (..., 2)."""
+        return (np.asarray(xy, dtype=np.float64) - self.origin_xy) @ self.world_from_ego
+
+    def to_world(self, xy: NDArrayFloat) -> NDArrayFloat:
+        """Ego-frame positions (..., 2) to world positions (..., 2)."""
+        return np.asarray(xy, dtype=np.float64) @ self.world_from_ego.T + self.origin_xy
+
+
+@dataclass(frozen=True, eq=False)
+class SceneFeatures:
+    """Fixed-layout network inputs of one scene (ego frame, float32).
+
+    Attributes:
+        agent_history: (A, H, AGENT_FEATURES) per-step agent states.
+        agent_history_valid: (A, H) bool.
+        agent_xy: (A, 2) current positions [m], unscaled.
+        agent_heading: (A,) current headings [rad].
+        agent_type: (A,) int64 `AgentType`.
+        agent_index: (A,) int64 index of each kept agent in the source scene (ego first).
+        lane_points: (L, P, LANE_FEATURES) lane point features.
+        lane_valid: (L, P) bool.
+        frame: the ego pose the features are expressed in.
+        dropped_ids: ids of agents valid now but beyond the ``max_agents`` cap.
+        invalid_ids: ids of agents not observed at the current step (never in the features).
+        future_xy: optional (A, F, 2) ground-truth future [m] in the ego frame.
+        future_valid: optional (A, F) bool.
+    """
+
+    agent_history: NDArrayFloat32
+    agent_history_valid: NDArrayBool
+    agent_xy: NDArrayFloat32
+    agent_heading: NDArrayFloat32
+    agent_type: NDArrayInt
+    agent_index: NDArrayInt
+    lane_points: NDArrayFloat32
+    lane_valid: NDArrayBool
+    frame: EgoFrame
+    dropped_ids: NDArrayInt
+    invalid_ids: NDArrayInt
+    future_xy: NDArrayFloat32 | None = None
+    future_valid: NDArrayBool | None = None
+
+    @property
+    def num_agents(self) -> int:
+        """A, agents kept (ego at index 0)."""
+        return int(self.agent_index.shape[0])
+
+
+def build_features(scene: Scene, config: FeatureConfig = FeatureConfig()) -> SceneFeatures:
+    """Translate, rotate, cap and crop a scene into network inputs.
+
+    Args:
+        scene: a validated scene with ``history_steps`` or more history states (the last
+            ``config.history_steps`` are used).
+        config: feature configuration.
+
+    Returns:
+        The scene's features; agent 0 is the ego.
+
+    Raises:
+        SceneError: the scene has fewer history steps than the config needs, or a different dt.
+    """
+    H = config.history_steps
+    if scene.history_steps < H:
+        raise SceneError(f"history_xy: scene has {scene.history_steps} history steps, model needs {H}")
+    if abs(scene.dt_s - config.dt_s) > 1e-6:
+        raise SceneError(f"dt_s: scene has {scene.dt_s} s, model needs {config.dt_s} s (resample the source)")
+    ego = scene.ego_index
+    frame = EgoFrame(
+        origin_xy=np.asarray(scene.current_xy[ego], dtype=np.float64),
+        yaw_rad=float(scene.history_heading[ego, -1]),
+    )
+
+    current_valid = scene.current_valid
+    dist = np.linalg.norm(np.where(current_valid[:, None], scene.current_xy - frame.origin_xy, np.inf), axis=1)
+    dist[ego] = -1.0
+    order = np.argsort(dist, kind="stable")
+    order = order[current_valid[order]]
+    kept, dropped = order[: config.max_agents], order[config.max_agents :]
+
+    hist_valid = scene.history_valid[kept, -H:]
+    xy = frame.to_ego(scene.history_xy[kept, -H:])
+    rot = frame.world_from_ego
+    vel = np.asarray(scene.history_velocity[kept, -H:], dtype=np.float64) @ rot
+    heading = np.asarray(scene.history_heading[kept, -H:], dtype=np.float64) - frame.yaw_rad
+    types = scene.types[kept].astype(np.int64)
+    size = np.asarray(scene.size_lw[kept], dtype=np.float64)
+
+    A = kept.shape[0]
+    feats = np.zeros((A, H, AGENT_FEATURES), dtype=np.float32)
+    feats[..., 0:2] = xy / config.position_scale_m
+    feats[..., 2:4] = vel / config.velocity_scale_mps
+    feats[..., 4] = np.cos(heading)
+    feats[..., 5] = np.sin(heading)
+    feats[..., 6] = 1.0
+    feats[np.arange(A), :, 7 + types - 1] = 1.0
+    feats[..., 11] = (size[:, 0] / _LENGTH_SCALE_M)[:, None]
+    feats[..., 12] = (size[:, 1] / _WIDTH_SCALE_M)[:, None]
+    feats[~hist_valid] = 0.0
+
+    lane_points, lane_valid = _lane_features(scene, frame, config)
+
+    future_xy = future_valid = None
+    if scene.future_xy is not None and scene.future_valid is not None:
+        F = config.future_steps
+        fut_valid = np.zeros((A, F), dtype=bool)
+        fut = np.zeros((A, F, 2), dtype=np.float32)
+        n = min(F, scene.future_xy.shape[1])
+        fut_valid[:, :n] = scene.future_valid[kept, :n]
+        fut[:, :n] = np.where(fut_valid[:, :n, None], frame.to_ego(scene.future_xy[kept, :n]), 0.0)
+        future_xy, future_valid = fut, fut_valid
+
+    return SceneFeatures(
+        agent_history=feats,
+        agent_history_valid=hist_valid.copy(),
+        agent_xy=xy[:, -1].astype(np.float32),
+        agent_heading=_wrap_angle(heading[:, -1]).astype(np.float32),
+        agent_type=types,
+        agent_index=kept.astype(np.int64),
+        lane_points=lane_points,
+        lane_valid=lane_valid,
+        frame=frame,
+        dropped_ids=scene.ids[dropped].astype(np.int64),
+        invalid_ids=scene.ids[~current_valid].astype(np.int64),
+        future_xy=future_xy,
+        future_valid=future_valid,
+    )
+
+
+def _wrap_angle(angle_rad: NDArrayFloat) -> NDArrayFloat:
+    return (angle_rad + np.pi) % (2 * np.pi) - np.pi
+
+
+def _lane_features(
+    scene: Scene, frame: EgoFrame, config: FeatureConfig
+) -> tuple[NDArrayFloat32, NDArrayBool]:
+    """Lane pieces near the ego as (L, P, LANE_FEATURES) features and (L, P) validity."""
+    P = config.lane_points
+    empty = (np.zeros((0, P, LANE_FEATURES), np.float32), np.zeros((0, P), bool))
+    if scene.num_lanes == 0:
+        return empty
+    lanes_ego = frame.to_ego(np.where(scene.lane_valid[..., None], scene.lane_xy, 0.0))
+    near = np.where(scene.lane_valid, np.linalg.norm(lanes_ego, axis=-1), np.inf).min(axis=1)
+    candidates = np.flatnonzero(near <= config.lane_radius_m)
+    pieces: list[NDArrayFloat] = []
+    owner: list[int] = []
+    for lane in candidates:
+        pts = lanes_ego[lane][scene.lane_valid[lane]]
+        for piece in resample_polyline(pts, config.lane_segment_m, P):
+            pieces.append(piece)
+            owner.append(int(lane))
+    if not pieces:
+        return empty
+    xy = np.stack(pieces)  # (L', P, 2)
+    piece_dist = np.linalg.norm(xy, axis=-1).min(axis=1)
+    keep = np.argsort(piece_dist, kind="stable")[: config.max_lanes]
+    keep = keep[piece_dist[keep] <= config.lane_radius_m]
+    xy = xy[keep]
+    lane_of = np.asarray(owner, dtype=np.int64)[keep]
+
+    L = xy.shape[0]
+    out = np.zeros((L, P, LANE_FEATURES), dtype=np.float32)
+    out[..., 0:2] = xy / config.position_scale_m
+    direction = np.diff(xy, axis=1)
+    direction = np.concatenate([direction, direction[:, -1:]], axis=1)
+    norm = np.linalg.norm(direction, axis=-1, keepdims=True)
+    out[..., 2:4] = np.where(norm > 1e-6, direction / np.maximum(norm, 1e-6), 0.0)
+    if scene.lane_tl_state is not None:
+        tl = scene.lane_tl_state[lane_of].astype(np.int64)
+        signalised = tl != TrafficLightState.NONE
+        out[signalised, :, 4 + tl[signalised] - 1] = 1.0
+    if scene.lane_is_intersection is not None:
+        out[..., 8] = scene.lane_is_intersection[lane_of].astype(np.float32)[:, None]
+    return out, np.ones((L, P), dtype=bool)
+
+
+def resample_polyline(points_xy: NDArrayFloat, segment_m: float, num_points: int) -> list[NDArrayFloat]:
+    """Cut a polyline into pieces of at most ``segment_m`` and resample each to equal spacing.
+
+    Args:
+        points_xy: (M, 2) ordered points [m]; consecutive duplicates are allowed.
+        segment_m: maximum piece length [m].
+        num_points: points per piece.
+
+    Returns:
+        List of (num_points, 2) pieces; empty when the polyline has no point. A single point
+        (or zero-length polyline) gives one piece of repeated points.
+    """
+    pts = np.asarray(points_xy, dtype=np.float64)
+    if pts.shape[0] == 0:
+        return []
+    step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(step)])
+    total = float(arc[-1])
+    if total < 1e-6:
+        return [np.repeat(pts[:1], num_points, axis=0)]
+    n_pieces = max(1, int(np.ceil(total / segment_m - 1e-9)))
+    bounds = np.linspace(0.0, total, n_pieces + 1)
+    targets = bounds[:-1, None] + (bounds[1:] - bounds[:-1])[:, None] * np.linspace(0.0, 1.0, num_points)
+    keep = np.concatenate([[True], step > 1e-9])
+    arc_k, pts_k = arc[keep], pts[keep]
+    x = np.interp(targets, arc_k, pts_k[:, 0])
+    y = np.interp(targets, arc_k, pts_k[:, 1])
+    return list(np.stack([x, y], axis=-1))
