@@ -64,6 +64,7 @@ class SceneFeatures:
         agent_history_valid: (A, H) bool.
         agent_xy: (A, 2) current positions [m], unscaled.
         agent_heading: (A,) current headings [rad].
+        agent_speed_mps: (A,) current speeds [m/s].
         agent_type: (A,) int64 `AgentType`.
         agent_index: (A,) int64 index of each kept agent in the source scene (ego first).
         lane_points: (L, P, LANE_FEATURES) lane point features.
@@ -79,6 +80,7 @@ class SceneFeatures:
     agent_history_valid: NDArrayBool
     agent_xy: NDArrayFloat32
     agent_heading: NDArrayFloat32
+    agent_speed_mps: NDArrayFloat32
     agent_type: NDArrayInt
     agent_index: NDArrayInt
     lane_points: NDArrayFloat32
@@ -164,6 +166,7 @@ def build_features(scene: Scene, config: FeatureConfig = FeatureConfig()) -> Sce
         agent_history_valid=hist_valid.copy(),
         agent_xy=xy[:, -1].astype(np.float32),
         agent_heading=_wrap_angle(heading[:, -1]).astype(np.float32),
+        agent_speed_mps=np.linalg.norm(vel[:, -1], axis=-1).astype(np.float32),
         agent_type=types,
         agent_index=kept.astype(np.int64),
         lane_points=lane_points,
@@ -251,3 +254,71 @@ def resample_polyline(points_xy: NDArrayFloat, segment_m: float, num_points: int
     x = np.interp(targets, arc_k, pts_k[:, 0])
     y = np.interp(targets, arc_k, pts_k[:, 1])
     return list(np.stack([x, y], axis=-1))
+
+
+ENCODER_INPUTS: Final = (
+    "agent_history",
+    "agent_history_valid",
+    "agent_valid",
+    "agent_xy",
+    "agent_heading",
+    "lane_points",
+    "lane_valid",
+)
+"""Names (and order) of the encoder's inputs, shared by torch training, export and runtime."""
+
+
+def stack_features(
+    batch: list[SceneFeatures], num_agents: int | None = None, num_lanes: int | None = None
+) -> dict[str, np.ndarray]:
+    """Pad and stack scene features into the network's batched input arrays.
+
+    Args:
+        batch: B scene features.
+        num_agents: A to pad to (default: the largest in the batch).
+        num_lanes: L to pad to (default: the largest in the batch).
+
+    Returns:
+        Arrays named as `ENCODER_INPUTS` (masks as float32) plus ``agent_speed`` (B, A),
+        ``agent_type`` (B, A) int64 and, when every scene has ground truth, ``future_xy``
+        (B, A, F, 2) and ``future_valid`` (B, A, F) float32.
+    """
+    B = len(batch)
+    A = num_agents if num_agents is not None else max(f.num_agents for f in batch)
+    L = num_lanes if num_lanes is not None else max(f.lane_points.shape[0] for f in batch)
+    H = batch[0].agent_history.shape[1]
+    P = batch[0].lane_valid.shape[1] if batch[0].lane_valid.ndim == 2 else 0
+    P = max(P, max(f.lane_points.shape[1] for f in batch))
+    out: dict[str, np.ndarray] = {
+        "agent_history": np.zeros((B, A, H, AGENT_FEATURES), np.float32),
+        "agent_history_valid": np.zeros((B, A, H), np.float32),
+        "agent_valid": np.zeros((B, A), np.float32),
+        "agent_xy": np.zeros((B, A, 2), np.float32),
+        "agent_heading": np.zeros((B, A), np.float32),
+        "lane_points": np.zeros((B, L, P, LANE_FEATURES), np.float32),
+        "lane_valid": np.zeros((B, L, P), np.float32),
+        "agent_speed": np.zeros((B, A), np.float32),
+        "agent_type": np.zeros((B, A), np.int64),
+    }
+    with_future = all(f.future_xy is not None for f in batch)
+    if with_future:
+        F = max(int(f.future_xy.shape[1]) for f in batch if f.future_xy is not None)
+        out["future_xy"] = np.zeros((B, A, F, 2), np.float32)
+        out["future_valid"] = np.zeros((B, A, F), np.float32)
+    for b, f in enumerate(batch):
+        a = min(A, f.num_agents)
+        n_l = min(L, f.lane_points.shape[0])
+        out["agent_history"][b, :a] = f.agent_history[:a]
+        out["agent_history_valid"][b, :a] = f.agent_history_valid[:a]
+        out["agent_valid"][b, :a] = 1.0
+        out["agent_xy"][b, :a] = f.agent_xy[:a]
+        out["agent_heading"][b, :a] = f.agent_heading[:a]
+        out["agent_speed"][b, :a] = f.agent_speed_mps[:a]
+        out["agent_type"][b, :a] = f.agent_type[:a]
+        out["lane_points"][b, :n_l] = f.lane_points[:n_l]
+        out["lane_valid"][b, :n_l] = f.lane_valid[:n_l]
+        if with_future and f.future_xy is not None and f.future_valid is not None:
+            steps = f.future_xy.shape[1]
+            out["future_xy"][b, :a, :steps] = f.future_xy[:a]
+            out["future_valid"][b, :a, :steps] = f.future_valid[:a]
+    return out

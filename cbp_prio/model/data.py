@@ -1,0 +1,183 @@
+"""Training data: scene shards → cached feature arrays → sampled (query, targets) batches.
+
+Features come from `cbp_prio.features.build_features` / `stack_features` (the runtime's own code
+path). They are cached once per shard under ``DATA_DIR/features-<hash>/`` (atomic writes, so an
+interrupted build resumes), then held in memory in compact dtypes.
+
+Shapes: S scenes, A agents (padded), H history, L lanes, P points, F future steps, B batch,
+N targets per sample.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cbp_prio.config import AgentType, FeatureConfig
+from cbp_prio.features import build_features, stack_features
+
+_COMPACT = {
+    "agent_history": np.float16,
+    "agent_history_valid": np.bool_,
+    "agent_valid": np.bool_,
+    "lane_points": np.float16,
+    "lane_valid": np.bool_,
+    "future_valid": np.bool_,
+    "agent_type": np.int8,
+}
+TRAIN_MAX_AGENTS = 64
+TRAIN_MAX_LANES = 64
+
+
+def _cache_dir(data_dir: Path, features: FeatureConfig) -> Path:
+    key = hashlib.sha256(json.dumps(asdict(features), sort_keys=True).encode()).hexdigest()[:10]
+    return data_dir / f"features-{key}"
+
+
+def _build_one(args: tuple[str, str, FeatureConfig]) -> str:
+    from cbp_prio.sources.shards import read_shard
+
+    shard, out, features = args
+    scenes = read_shard(Path(shard))
+    feats = [build_features(s, features) for s in scenes]
+    arrays = stack_features(feats, num_agents=TRAIN_MAX_AGENTS, num_lanes=TRAIN_MAX_LANES)
+    compact = {k: v.astype(_COMPACT.get(k, v.dtype)) for k, v in arrays.items()}
+    fd, tmp = tempfile.mkstemp(dir=Path(out).parent, prefix=".tmp-", suffix=".npz")
+    with os.fdopen(fd, "wb") as fh:
+        np.savez(fh, **compact)
+    os.replace(tmp, out)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureArrays:
+    """All scenes of a data folder as stacked compact arrays (keys as `stack_features`)."""
+
+    arrays: dict[str, np.ndarray]
+
+    @property
+    def num_scenes(self) -> int:
+        """S."""
+        return int(self.arrays["agent_valid"].shape[0])
+
+    @staticmethod
+    def load(
+        data_dir: str | os.PathLike[str],
+        features: FeatureConfig,
+        workers: int = 2,
+        max_scenes: int | None = None,
+        progress: bool = True,
+    ) -> FeatureArrays:
+        """Build (or reuse) the per-shard feature cache of a data folder and load it.
+
+        Args:
+            data_dir: folder written by ``cbp-prio generate``.
+            features: feature configuration (the cache is keyed by it).
+            workers: processes building missing cache files.
+            max_scenes: keep only the first scenes (shards in order).
+            progress: show a progress bar.
+
+        Returns:
+            The stacked arrays.
+        """
+        from tqdm import tqdm
+
+        from cbp_prio.sources.shards import list_shards
+
+        root = Path(data_dir)
+        shards = list_shards(root)
+        if not shards:
+            raise FileNotFoundError(f"{root}: no scene shards (run `cbp-prio generate --out {root}` first)")
+        cache = _cache_dir(root, features)
+        cache.mkdir(exist_ok=True)
+        targets = [cache / s.name for s in shards]
+        todo = [(str(s), str(t), features) for s, t in zip(shards, targets, strict=True) if not t.exists()]
+        if todo:
+            with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+                list(tqdm(pool.map(_build_one, todo), total=len(todo), desc="features", disable=not progress))
+        parts: dict[str, list[np.ndarray]] = {}
+        total = 0
+        for t in targets:
+            with np.load(t) as data:
+                for k in data.files:
+                    parts.setdefault(k, []).append(data[k])
+                total += data["agent_valid"].shape[0]
+            if max_scenes is not None and total >= max_scenes:
+                break
+        arrays = {k: np.concatenate(v)[:max_scenes] for k, v in parts.items()}
+        return FeatureArrays(arrays)
+
+
+def sample_batch(
+    data: FeatureArrays,
+    scene_index: Sequence[int],
+    rng: np.random.Generator,
+    max_targets: int,
+    conditional_fraction: float,
+) -> dict[str, np.ndarray]:
+    """One training batch: per scene a query agent (or none) and up to ``max_targets`` targets.
+
+    The query agent is drawn uniformly among vehicles whose whole future is known; with
+    probability ``conditional_fraction`` its ground-truth future is the query, otherwise the sample
+    is marginal (``query_agent = -1``). Targets are the vehicles nearest the ego (features are
+    sorted by distance, ego first) with at least one valid future step, the query agent excluded.
+
+    Args:
+        data: cached features.
+        scene_index: (B,) scenes to use.
+        rng: random generator (seeded per step for exact resume).
+        max_targets: N.
+        conditional_fraction: share of conditional samples.
+
+    Returns:
+        float32 model inputs trimmed to the batch's largest A and L, plus ``agent_speed``,
+        ``query_xy`` (B, 1, F, 2), ``query_agent`` (B, 1), ``predict_index`` (B, N),
+        ``predict_valid`` (B, N), ``target_xy`` (B, N, F, 2), ``target_valid`` (B, N, F).
+    """
+    idx = np.asarray(scene_index)
+    arr = data.arrays
+    agent_valid = arr["agent_valid"][idx]
+    lane_any = arr["lane_valid"][idx].any(axis=2)
+    A = max(1, int(agent_valid.sum(1).max()))
+    L = int(lane_any.sum(1).max())
+    out: dict[str, np.ndarray] = {}
+    for k in ("agent_history", "agent_history_valid", "agent_valid", "agent_xy", "agent_heading", "agent_speed"):
+        out[k] = arr[k][idx][:, :A].astype(np.float32)
+    out["lane_points"] = arr["lane_points"][idx][:, :L].astype(np.float32)
+    out["lane_valid"] = arr["lane_valid"][idx][:, :L].astype(np.float32)
+    fut = arr["future_xy"][idx][:, :A]
+    fut_valid = arr["future_valid"][idx][:, :A]
+    types = arr["agent_type"][idx][:, :A]
+    B, F = idx.shape[0], fut.shape[2]
+
+    vehicle = (types == AgentType.VEHICLE) & agent_valid[:, :A]
+    query_xy = np.zeros((B, 1, F, 2), np.float32)
+    query_agent = np.full((B, 1), -1, np.int64)
+    predict_index = np.zeros((B, max_targets), np.int64)
+    predict_valid = np.zeros((B, max_targets), np.float32)
+    for b in range(B):
+        full = np.flatnonzero(vehicle[b] & fut_valid[b].all(axis=1))
+        if full.size and rng.random() < conditional_fraction:
+            q = int(rng.choice(full))
+            query_agent[b, 0] = q
+            query_xy[b, 0] = fut[b, q]
+        cand = np.flatnonzero(vehicle[b] & fut_valid[b].any(axis=1))
+        cand = cand[cand != query_agent[b, 0]][:max_targets]
+        predict_index[b, : cand.size] = cand
+        predict_valid[b, : cand.size] = 1.0
+    rows = np.arange(B)[:, None]
+    out["query_xy"] = query_xy
+    out["query_agent"] = query_agent
+    out["predict_index"] = predict_index
+    out["predict_valid"] = predict_valid
+    out["target_xy"] = fut[rows, predict_index].astype(np.float32)
+    out["target_valid"] = (fut_valid[rows, predict_index] & (predict_valid[..., None] > 0)).astype(np.float32)
+    return out

@@ -1,0 +1,73 @@
+"""``cbp-prio train``: train a CBP model on generated scenes (also under ``torchrun``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+
+from cbp_prio.model.config import ExperimentConfig, Fusion
+
+HELP = "train the CBP model on generated scenes (resumable; runs under torchrun --nproc_per_node N)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the command's arguments.
+
+    Args:
+        parser: the subcommand's parser.
+    """
+    d = ExperimentConfig()
+    parser.add_argument("--data", required=True, help="folder written by `cbp-prio generate`")
+    parser.add_argument("--out", required=True, help="run folder (checkpoint.pt, model.pt, metrics.jsonl)")
+    parser.add_argument("--resume", action="store_true", help="continue exactly from OUT/checkpoint.pt")
+    parser.add_argument("--steps", type=int, default=d.train.steps)
+    parser.add_argument("--batch-size", type=int, default=d.train.batch_size)
+    parser.add_argument("--lr", type=float, default=d.train.learning_rate)
+    parser.add_argument("--seed", type=int, default=d.train.seed)
+    parser.add_argument("--threads", type=int, default=d.train.threads, help="torch threads per process (0 = default)")
+    parser.add_argument("--checkpoint-every", type=int, default=d.train.checkpoint_every)
+    parser.add_argument("--log-every", type=int, default=d.train.log_every)
+    parser.add_argument("--fusion", choices=[f.value for f in Fusion], default=d.model.fusion.value)
+    parser.add_argument("--hidden", type=int, default=d.model.hidden)
+    parser.add_argument("--modes", type=int, default=d.model.num_modes)
+    parser.add_argument("--overlap-weight", type=float, default=d.loss.overlap_weight)
+    parser.add_argument("--overlap-alpha", type=float, default=d.loss.overlap_alpha_m2, help="overlap alpha [m^2]")
+    parser.add_argument("--max-scenes", type=int, default=None, help="use only the first scenes of the data")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
+    """The experiment config the arguments describe.
+
+    Args:
+        args: parsed arguments.
+
+    Returns:
+        The config.
+    """
+    d = ExperimentConfig()
+    return ExperimentConfig(
+        model=replace(d.model, fusion=Fusion(args.fusion), hidden=args.hidden, num_modes=args.modes),
+        loss=replace(d.loss, overlap_weight=args.overlap_weight, overlap_alpha_m2=args.overlap_alpha),
+        train=replace(d.train, steps=args.steps, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
+                      threads=args.threads, checkpoint_every=args.checkpoint_every, log_every=args.log_every),
+        features=d.features,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train and print where the model is.
+
+    Args:
+        args: parsed arguments.
+
+    Returns:
+        Exit code.
+    """
+    from cbp_prio.model.train import train
+
+    path = train(args.data, args.out, config_from_args(args), resume=args.resume, max_scenes=args.max_scenes,
+                 progress=not args.no_progress)
+    print(json.dumps({"model": str(path)}))
+    return 0

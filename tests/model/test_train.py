@@ -1,0 +1,64 @@
+"""A few real training steps on a tiny generated set lower the loss; resume continues exactly."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cbp_prio.model.train import CHECKPOINT_NAME, METRICS_NAME, train
+from cbp_prio.sources.shards import write_index, write_shard
+from model_helpers import following_scene, tiny_config
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    rng = np.random.default_rng(0)
+    records = []
+    for shard in range(2):
+        name = f"shard-{shard:05d}.npz"
+        write_shard(root / name, [following_scene(rng, int(rng.integers(3, 9))) for _ in range(40)])
+        records.append({"file": name, "num_scenes": 40})
+    write_index(root, {"shards": records})
+    return root
+
+
+def test_training_lowers_the_loss(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(steps=60, log_every=10, checkpoint_every=60)
+    train(tiny_data, tmp_path, cfg, progress=False)
+    rows = [json.loads(x) for x in (tmp_path / METRICS_NAME).read_text().splitlines()]
+    assert rows[-1]["step"] == 60
+    assert rows[-1]["loss"] < 0.7 * rows[0]["loss"], rows
+    assert rows[-1]["wade"] < rows[0]["wade"]
+
+
+def test_resume_continues_exactly(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(steps=8, checkpoint_every=4, log_every=2)
+    straight = tmp_path / "straight"
+    train(tiny_data, straight, cfg, progress=False)
+    resumed = tmp_path / "resumed"
+    train(tiny_data, resumed, replace(cfg, train=replace(cfg.train, steps=4)), progress=False)
+    # same config as the straight run from here on: resume from step 4 to 8
+    blob = torch.load(resumed / CHECKPOINT_NAME, weights_only=False)
+    blob["config"] = cfg.to_dict()
+    torch.save(blob, resumed / CHECKPOINT_NAME)
+    train(tiny_data, resumed, cfg, resume=True, progress=False)
+    a = torch.load(straight / CHECKPOINT_NAME, weights_only=False)["model"]
+    b = torch.load(resumed / CHECKPOINT_NAME, weights_only=False)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=1e-6)
+    steps = [json.loads(x)["step"] for x in (resumed / METRICS_NAME).read_text().splitlines()]
+    assert steps == sorted(set(steps))
+
+
+def test_resume_refuses_a_different_config(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(steps=2, checkpoint_every=2, log_every=1)
+    train(tiny_data, tmp_path, cfg, progress=False)
+    with pytest.raises(ValueError, match="config differs"):
+        train(tiny_data, tmp_path, replace(cfg, train=replace(cfg.train, learning_rate=1.0)), resume=True,
+              progress=False)
