@@ -18,6 +18,7 @@ COMMANDS: Final[dict[str, str]] = {
     "show": "cbp_prio.viz.cli",
     "train": "cbp_prio.model.train_cli",
     "evaluate": "cbp_prio.model.evaluate_cli",
+    "fusion-table": "cbp_prio.model.fusion_table_cli",
     "select": "cbp_prio.select_cli",
     "bench-mi": "cbp_prio.interactivity_bench",
     "bench-select": "cbp_prio.runtime_bench",

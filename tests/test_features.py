@@ -1,0 +1,418 @@
+"""Ego-frame features: transform, invariance, agent cap, lane cropping, resampling, future."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cbp_prio.config import AgentType, FeatureConfig, TrafficLightState
+from cbp_prio.features import (
+    AGENT_FEATURES,
+    LANE_FEATURES,
+    EgoFrame,
+    SceneFeatures,
+    build_features,
+    resample_polyline,
+)
+from cbp_prio.scene import Scene, SceneError
+
+DEG = np.pi / 180.0
+
+
+def _rigid(kwargs: dict[str, Any], yaw_rad: float, shift_xy: tuple[float, float]) -> dict[str, Any]:
+    """The same scene rotated by ``yaw_rad`` about the origin and then shifted by ``shift_xy``."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    rot = np.array([[c, -s], [s, c]])
+    shift = np.asarray(shift_xy)
+    out = dict(kwargs)
+    for name in ("history_xy", "lane_xy", "future_xy"):
+        out[name] = kwargs[name] @ rot.T + shift
+    out["history_velocity"] = kwargs["history_velocity"] @ rot.T
+    out["history_heading"] = kwargs["history_heading"] + yaw_rad
+    return out
+
+
+def _line_agents(
+    positions: list[tuple[float, float]], valid_now: list[bool] | None = None, ego_index: int = 0
+) -> Scene:
+    """Static agents (H=6) at fixed positions, all vehicles, ids 100, 101, ..."""
+    A, H = len(positions), 6
+    xy = np.repeat(np.asarray(positions, dtype=np.float64)[:, None], H, axis=1)
+    valid = np.ones((A, H), dtype=bool)
+    if valid_now is not None:
+        valid[:, -1] = valid_now
+    return Scene(
+        ids=np.arange(100, 100 + A, dtype=np.int64),
+        types=np.ones(A, np.int64),
+        history_xy=xy,
+        history_heading=np.zeros((A, H)),
+        history_velocity=np.zeros((A, H, 2)),
+        history_valid=valid,
+        size_lw=np.tile([4.5, 2.0], (A, 1)),
+        ego_index=ego_index,
+        lane_xy=np.zeros((0, 4, 2)),
+        lane_valid=np.zeros((0, 4), bool),
+        dt_s=0.2,
+    )
+
+
+def _lane_scene(lanes: list[np.ndarray], ego_xy: tuple[float, float] = (0.0, 0.0)) -> Scene:
+    P = max(len(lane) for lane in lanes)
+    lane_xy = np.zeros((len(lanes), P, 2))
+    lane_valid = np.zeros((len(lanes), P), dtype=bool)
+    for i, lane in enumerate(lanes):
+        lane_xy[i, : len(lane)] = lane
+        lane_valid[i, : len(lane)] = True
+    H = 6
+    return Scene(
+        ids=np.array([0], np.int64),
+        types=np.array([1], np.int64),
+        history_xy=np.tile(np.asarray(ego_xy, dtype=np.float64), (1, H, 1)),
+        history_heading=np.zeros((1, H)),
+        history_velocity=np.zeros((1, H, 2)),
+        history_valid=np.ones((1, H), bool),
+        size_lw=np.array([[4.5, 2.0]]),
+        ego_index=0,
+        lane_xy=lane_xy,
+        lane_valid=lane_valid,
+        dt_s=0.2,
+        lane_tl_state=np.arange(len(lanes), dtype=np.int64) % 4,
+        lane_is_intersection=np.arange(len(lanes)) % 2 == 1,
+    )
+
+
+def _straight(x0: float, x1: float, y: float, n: int = 5) -> np.ndarray:
+    return np.stack([np.linspace(x0, x1, n), np.full(n, y)], axis=-1)
+
+
+# ---------------------------------------------------------------- ego frame
+
+
+def test_ego_first_at_origin_facing_plus_x(scene_factory: Callable[..., Scene]) -> None:
+    scene = scene_factory()
+    heading = scene.history_heading.copy()
+    heading[1] = 0.7  # ego (index 1) turned 40 degrees
+    scene = scene_factory(history_heading=heading)
+    f = build_features(scene)
+    assert isinstance(f, SceneFeatures)
+    assert f.agent_index[0] == scene.ego_index == 1
+    np.testing.assert_allclose(f.agent_xy[0], [0.0, 0.0], atol=1e-6)
+    assert f.agent_heading[0] == pytest.approx(0.0, abs=1e-6)
+    np.testing.assert_allclose(f.agent_history[0, -1, 4:6], [1.0, 0.0], atol=1e-6)  # cos, sin
+    np.testing.assert_allclose(f.frame.origin_xy, scene.current_xy[1])
+    assert f.frame.yaw_rad == pytest.approx(0.7)
+
+
+def test_layout_scaling_and_masks(small_scene: Scene) -> None:
+    cfg = FeatureConfig()
+    f = build_features(small_scene, cfg)
+    A, H = 3, cfg.history_steps
+    assert f.agent_history.shape == (A, H, AGENT_FEATURES)
+    assert f.agent_history.dtype == np.float32
+    assert f.lane_points.shape[1:] == (cfg.lane_points, LANE_FEATURES)
+    np.testing.assert_array_equal(f.agent_index, [1, 0, 2])  # ego, then by distance
+    # Ego drives +x at 8 m/s with heading 0: scaled velocity (8/15, 0).
+    np.testing.assert_allclose(f.agent_history[0, -1, 2:4], [8.0 / cfg.velocity_scale_mps, 0.0], atol=1e-6)
+    # Agent 0 is 7 m ahead and 3 m left of the ego at the current step.
+    np.testing.assert_allclose(f.agent_xy[1], [7.0, 3.0], atol=1e-5)
+    np.testing.assert_allclose(f.agent_history[1, -1, 0:2], [7.0 / 50.0, 3.0 / 50.0], atol=1e-6)
+    # Type one-hot, size.
+    np.testing.assert_array_equal(f.agent_history[2, -1, 7:11], [0, 1, 0, 0])  # pedestrian
+    np.testing.assert_allclose(f.agent_history[1, -1, 11:13], [4.5 / 5.0, 2.0 / 2.0], atol=1e-6)
+    # The pedestrian is missing at step 0: its row is all zeros (NaN never leaks).
+    assert not f.agent_history_valid[2, 0]
+    np.testing.assert_array_equal(f.agent_history[2, 0], np.zeros(AGENT_FEATURES))
+    assert np.isfinite(f.agent_history).all()
+    np.testing.assert_array_equal(f.agent_history[:, :, 6], f.agent_history_valid.astype(np.float32))
+
+
+def test_ego_frame_round_trip() -> None:
+    frame = EgoFrame(origin_xy=np.array([3.0, -2.0]), yaw_rad=1.1)
+    pts = np.random.default_rng(0).normal(size=(7, 4, 2)) * 30
+    np.testing.assert_allclose(frame.to_world(frame.to_ego(pts)), pts, atol=1e-9)
+    np.testing.assert_allclose(frame.to_ego(frame.origin_xy), [0.0, 0.0], atol=1e-12)
+    ahead = frame.origin_xy + 5.0 * np.array([np.cos(1.1), np.sin(1.1)])
+    np.testing.assert_allclose(frame.to_ego(ahead), [5.0, 0.0], atol=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    yaw=st.floats(-np.pi, np.pi),
+    dx=st.floats(-5000.0, 5000.0),
+    dy=st.floats(-5000.0, 5000.0),
+)
+def test_rotated_translated_scene_gives_identical_features(
+    scene_kwargs_factory: Callable[[], dict[str, Any]], yaw: float, dx: float, dy: float
+) -> None:
+    kwargs = scene_kwargs_factory()
+    base = build_features(Scene(**kwargs))
+    moved = build_features(Scene(**_rigid(kwargs, yaw, (dx, dy))))
+    np.testing.assert_array_equal(moved.agent_index, base.agent_index)
+    np.testing.assert_allclose(moved.agent_history, base.agent_history, atol=2e-5)
+    np.testing.assert_allclose(moved.agent_xy, base.agent_xy, atol=2e-4)
+    np.testing.assert_allclose(
+        np.angle(np.exp(1j * (moved.agent_heading - base.agent_heading))), 0.0, atol=1e-5
+    )
+    np.testing.assert_allclose(moved.lane_points, base.lane_points, atol=2e-5)
+    np.testing.assert_array_equal(moved.lane_valid, base.lane_valid)
+    assert moved.future_xy is not None and base.future_xy is not None
+    np.testing.assert_allclose(moved.future_xy, base.future_xy, atol=2e-4)
+    np.testing.assert_array_equal(moved.future_valid, base.future_valid)
+
+
+# ---------------------------------------------------------------- agent selection
+
+
+@pytest.mark.parametrize(
+    ("max_agents", "kept", "dropped"),
+    [
+        pytest.param(5, [2, 3, 1, 4, 0], [], id="no-cap"),
+        pytest.param(3, [2, 3, 1], [104, 100], id="cap-3"),
+        pytest.param(1, [2], [103, 101, 104, 100], id="ego-only"),
+    ],
+)
+def test_nearest_agent_cap_keeps_nearest_and_reports_dropped(
+    max_agents: int, kept: list[int], dropped: list[int]
+) -> None:
+    # Ego is agent 2 at (10, 0); distances: agent 3 -> 1 m, 1 -> 5 m, 4 -> 20 m, 0 -> 40 m.
+    scene = _line_agents([(50.0, 0.0), (10.0, 5.0), (10.0, 0.0), (9.0, 0.0), (-10.0, 0.0)], ego_index=2)
+    f = build_features(scene, FeatureConfig(max_agents=max_agents))
+    np.testing.assert_array_equal(f.agent_index, kept)
+    np.testing.assert_array_equal(f.dropped_ids, dropped)
+    assert f.invalid_ids.size == 0
+    assert f.num_agents == len(kept)
+
+
+def test_ego_stays_first_even_when_another_agent_shares_its_position() -> None:
+    scene = _line_agents([(0.0, 0.0), (0.0, 0.0)], ego_index=1)
+    f = build_features(scene)
+    np.testing.assert_array_equal(f.agent_index, [1, 0])
+
+
+def test_agents_absent_now_are_reported_and_excluded() -> None:
+    scene = _line_agents(
+        [(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0)], valid_now=[True, False, True, False]
+    )
+    f = build_features(scene, FeatureConfig(max_agents=2))
+    np.testing.assert_array_equal(f.agent_index, [0, 2])
+    np.testing.assert_array_equal(np.sort(f.invalid_ids), [101, 103])
+    assert f.dropped_ids.size == 0  # absent agents are invalid, not dropped
+
+
+def test_ego_alone_gives_one_agent_and_no_lanes() -> None:
+    f = build_features(_line_agents([(4.0, 2.0)]))
+    assert f.num_agents == 1
+    assert f.lane_points.shape == (0, FeatureConfig().lane_points, LANE_FEATURES)
+    assert f.lane_valid.shape == (0, FeatureConfig().lane_points)
+    assert f.dropped_ids.size == 0 and f.invalid_ids.size == 0
+
+
+# ---------------------------------------------------------------- lanes
+
+
+def test_lane_cropping_by_radius() -> None:
+    near = _straight(-10.0, 10.0, 5.0)
+    mid = _straight(-10.0, 10.0, 50.0)
+    far = _straight(-10.0, 10.0, 200.0)
+    f = build_features(_lane_scene([far, near, mid]), FeatureConfig(lane_radius_m=80.0))
+    assert f.lane_points.shape[0] == 2
+    ys = f.lane_points[:, 0, 1] * FeatureConfig().position_scale_m
+    np.testing.assert_allclose(ys, [5.0, 50.0], atol=1e-4)  # nearest first, far lane dropped
+    assert f.lane_valid.all()
+
+
+def test_lane_cap_keeps_the_nearest_pieces() -> None:
+    lanes = [_straight(-10.0, 10.0, y) for y in (30.0, 2.0, 60.0, 10.0)]
+    cfg = FeatureConfig(max_lanes=2)
+    f = build_features(_lane_scene(lanes), cfg)
+    np.testing.assert_allclose(f.lane_points[:, 0, 1] * cfg.position_scale_m, [2.0, 10.0], atol=1e-4)
+
+
+def test_a_long_lane_is_cut_and_far_pieces_cropped() -> None:
+    lane = _straight(0.0, 300.0, 0.0, n=31)  # 300 m, ten 30 m pieces, ego at x=0
+    cfg = FeatureConfig(lane_radius_m=80.0, lane_segment_m=30.0)
+    f = build_features(_lane_scene([lane]), cfg)
+    xs = f.lane_points[..., 0] * cfg.position_scale_m
+    assert f.lane_points.shape[0] == 3  # pieces starting at 0, 30, 60 m are within 80 m
+    np.testing.assert_allclose(xs[:, 0], [0.0, 30.0, 60.0], atol=1e-3)
+    np.testing.assert_allclose(xs[:, -1] - xs[:, 0], 30.0, atol=1e-3)
+
+
+def test_lane_direction_traffic_light_and_junction_features() -> None:
+    # Lane i has tl state i % 4 and is a junction lane when i is odd (see _lane_scene).
+    lanes = [_straight(-10.0, 10.0, y) for y in (1.0, 2.0, 3.0, 4.0)]
+    f = build_features(_lane_scene(lanes))
+    np.testing.assert_allclose(f.lane_points[:, :, 2:4], np.tile([1.0, 0.0], (4, 16, 1)), atol=1e-6)
+    one_hot = f.lane_points[:, 0, 4:8]
+    expected = np.zeros((4, 4), np.float32)
+    for lane, state in enumerate(
+        [TrafficLightState.NONE, TrafficLightState.GREEN, TrafficLightState.YELLOW, TrafficLightState.RED]
+    ):
+        if state != TrafficLightState.NONE:
+            expected[lane, int(state) - 1] = 1.0
+    np.testing.assert_array_equal(one_hot, expected)
+    np.testing.assert_array_equal(f.lane_points[:, 0, 8], [0.0, 1.0, 0.0, 1.0])
+
+
+def test_invalid_lane_points_are_ignored() -> None:
+    lane = _straight(-10.0, 10.0, 3.0, n=5)
+    scene = _lane_scene([lane])
+    lane_xy = scene.lane_xy.copy()
+    lane_valid = scene.lane_valid.copy()
+    lane_xy[0, 4] = np.nan
+    lane_valid[0, 4] = False
+    kwargs = scene.to_arrays()
+    kwargs.update(lane_xy=lane_xy, lane_valid=lane_valid)
+    f = build_features(Scene(**kwargs))
+    xs = f.lane_points[0, :, 0] * 50.0
+    np.testing.assert_allclose([xs[0], xs[-1]], [-10.0, 5.0], atol=1e-4)
+    assert np.isfinite(f.lane_points).all()
+
+
+# ---------------------------------------------------------------- resample_polyline
+
+
+@pytest.mark.parametrize(
+    ("points", "segment_m", "num_pieces", "straight"),
+    [
+        pytest.param([[0.0, 0.0], [75.0, 0.0]], 30.0, 3, True, id="75m-in-3"),
+        pytest.param([[0.0, 0.0], [60.0, 0.0]], 30.0, 2, True, id="exactly-2-segments"),
+        pytest.param([[0.0, 0.0], [10.0, 0.0]], 30.0, 1, True, id="shorter-than-segment"),
+        pytest.param(
+            [[0.0, 0.0], [20.0, 0.0], [20.0, 0.0], [20.0, 25.0]], 10.0, 5, False, id="corner-with-duplicate"
+        ),
+        pytest.param([[5.0, 5.0], [5.0, -95.0]], 30.0, 4, True, id="downwards-100m"),
+        pytest.param(
+            [[0.0, 0.0], [3.0, 4.0], [6.0, 8.0], [9.0, 12.0]], 7.0, 3, True, id="diagonal-multi-point"
+        ),
+    ],
+)
+def test_resample_polyline_piece_length_and_equal_spacing(
+    points: list[list[float]], segment_m: float, num_pieces: int, straight: bool
+) -> None:
+    pts = np.asarray(points)
+    P = 16
+    pieces = resample_polyline(pts, segment_m, P)
+    assert len(pieces) == num_pieces
+    total = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    arcs = []
+    for piece in pieces:
+        assert piece.shape == (P, 2)
+        gaps = np.linalg.norm(np.diff(piece, axis=0), axis=1)
+        arcs.append(gaps.sum())
+        if straight:  # equal spacing (on a corner the chord across it is shorter)
+            np.testing.assert_allclose(gaps, gaps[0], rtol=1e-9, atol=1e-9)
+    arcs_arr = np.asarray(arcs)
+    assert (arcs_arr <= segment_m + 1e-9).all()
+    np.testing.assert_allclose(pieces[0][0], pts[0], atol=1e-12)
+    np.testing.assert_allclose(pieces[-1][-1], pts[-1], atol=1e-12)
+    for a, b in zip(pieces[:-1], pieces[1:], strict=True):  # pieces are contiguous
+        np.testing.assert_allclose(a[-1], b[0], atol=1e-12)
+    if straight:
+        np.testing.assert_allclose(arcs_arr.sum(), total, rtol=1e-9)
+
+
+def test_resample_polyline_spacing_is_by_arc_length_around_corners() -> None:
+    pts = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])  # 20 m L-shape, one piece
+    (piece,) = resample_polyline(pts, 30.0, 5)  # targets at 0, 5, 10, 15, 20 m
+    np.testing.assert_allclose(piece, [[0, 0], [5, 0], [10, 0], [10, 5], [10, 10]], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("points", "expected_pieces"),
+    [
+        pytest.param(np.zeros((0, 2)), 0, id="empty"),
+        pytest.param(np.array([[3.0, 4.0]]), 1, id="single-point"),
+        pytest.param(np.array([[3.0, 4.0], [3.0, 4.0], [3.0, 4.0]]), 1, id="zero-length"),
+    ],
+)
+def test_resample_polyline_degenerate_inputs(points: np.ndarray, expected_pieces: int) -> None:
+    pieces = resample_polyline(points, 30.0, 8)
+    assert len(pieces) == expected_pieces
+    for piece in pieces:
+        np.testing.assert_array_equal(piece, np.tile([3.0, 4.0], (8, 1)))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    steps=st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20)), min_size=1, max_size=12),
+    segment_m=st.floats(1.0, 50.0),
+)
+def test_resample_polyline_never_exceeds_segment_length(
+    steps: list[tuple[float, float]], segment_m: float
+) -> None:
+    pts = np.concatenate([[[0.0, 0.0]], np.cumsum(np.asarray(steps), axis=0)])
+    total = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    pieces = resample_polyline(pts, segment_m, 16)
+    assert pieces
+    for piece in pieces:
+        # A chord path is never longer than the arc it samples.
+        assert float(np.linalg.norm(np.diff(piece, axis=0), axis=1).sum()) <= segment_m + 1e-6
+    if total > 1e-6:
+        assert len(pieces) == max(1, int(np.ceil(total / segment_m - 1e-9)))
+
+
+# ---------------------------------------------------------------- history and dt checks
+
+
+def test_history_shorter_than_config_raises(scene_kwargs: dict[str, Any]) -> None:
+    kw = scene_kwargs
+    short = {k: (v[:, -4:] if k.startswith("history_") else v) for k, v in kw.items()}
+    scene = Scene(**short)
+    with pytest.raises(SceneError, match=r"^history_xy: scene has 4 history steps, model needs 6"):
+        build_features(scene)
+    assert build_features(scene, FeatureConfig(history_steps=4)).agent_history.shape[1] == 4
+
+
+def test_longer_history_uses_the_last_steps(scene_factory: Callable[..., Scene]) -> None:
+    f = build_features(scene_factory(), FeatureConfig(history_steps=3))
+    assert f.agent_history.shape[1] == 3
+    np.testing.assert_allclose(f.agent_xy[0], [0.0, 0.0], atol=1e-6)
+
+
+def test_dt_mismatch_raises(scene_factory: Callable[..., Scene]) -> None:
+    with pytest.raises(SceneError, match=r"^dt_s: scene has 0.1 s, model needs 0.2 s"):
+        build_features(scene_factory(dt_s=0.1))
+
+
+# ---------------------------------------------------------------- future
+
+
+def test_future_transformed_consistently(small_scene: Scene) -> None:
+    cfg = FeatureConfig(future_steps=6)  # longer than the scene's 4 future steps: padded invalid
+    f = build_features(small_scene, cfg)
+    assert f.future_xy is not None and f.future_valid is not None
+    assert f.future_xy.shape == (3, 6, 2) and f.future_valid.shape == (3, 6)
+    assert small_scene.future_xy is not None and small_scene.future_valid is not None
+    src_valid = small_scene.future_valid[f.agent_index]
+    np.testing.assert_array_equal(f.future_valid[:, :4], src_valid)
+    assert not f.future_valid[:, 4:].any()
+    world = small_scene.future_xy[f.agent_index]
+    np.testing.assert_allclose(f.future_xy[:, :4][src_valid], f.frame.to_ego(world)[src_valid], atol=1e-5)
+    np.testing.assert_allclose(f.frame.to_world(f.future_xy[:, :4])[src_valid], world[src_valid], atol=1e-4)
+    np.testing.assert_array_equal(f.future_xy[~f.future_valid], 0.0)  # includes the NaN entry
+    # Ego keeps driving straight ahead at 8 m/s: future at (1.6, 0), (3.2, 0), ...
+    np.testing.assert_allclose(f.future_xy[0, :4], [[1.6, 0], [3.2, 0], [4.8, 0], [6.4, 0]], atol=1e-5)
+
+
+def test_future_cut_to_config_steps(small_scene: Scene) -> None:
+    f = build_features(small_scene, FeatureConfig(future_steps=2))
+    assert f.future_xy is not None and f.future_xy.shape == (3, 2, 2)
+
+
+def test_no_future_in_scene_gives_none(scene_factory: Callable[..., Scene]) -> None:
+    f = build_features(scene_factory(future_xy=None, future_valid=None))
+    assert f.future_xy is None and f.future_valid is None
+
+
+def test_all_agent_types_one_hot() -> None:
+    scene = _line_agents([(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0)])
+    kwargs = scene.to_arrays()
+    kwargs["types"] = np.array([int(t) for t in AgentType], np.int64)
+    f = build_features(Scene(**kwargs))
+    np.testing.assert_array_equal(f.agent_history[:, -1, 7:11], np.eye(4, dtype=np.float32))
