@@ -97,13 +97,13 @@ class SceneFeatures:
         return int(self.agent_index.shape[0])
 
 
-def build_features(scene: Scene, config: FeatureConfig = FeatureConfig()) -> SceneFeatures:
+def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFeatures:
     """Translate, rotate, cap and crop a scene into network inputs.
 
     Args:
         scene: a validated scene with ``history_steps`` or more history states (the last
             ``config.history_steps`` are used).
-        config: feature configuration.
+        config: feature configuration (default `FeatureConfig()`).
 
     Returns:
         The scene's features; agent 0 is the ego.
@@ -111,6 +111,7 @@ def build_features(scene: Scene, config: FeatureConfig = FeatureConfig()) -> Sce
     Raises:
         SceneError: the scene has fewer history steps than the config needs, or a different dt.
     """
+    config = FeatureConfig() if config is None else config
     H = config.history_steps
     if scene.history_steps < H:
         raise SceneError(f"history_xy: scene has {scene.history_steps} history steps, model needs {H}")
@@ -183,9 +184,7 @@ def _wrap_angle(angle_rad: NDArrayFloat) -> NDArrayFloat:
     return (angle_rad + np.pi) % (2 * np.pi) - np.pi
 
 
-def _lane_features(
-    scene: Scene, frame: EgoFrame, config: FeatureConfig
-) -> tuple[NDArrayFloat32, NDArrayBool]:
+def _lane_features(scene: Scene, frame: EgoFrame, config: FeatureConfig) -> tuple[NDArrayFloat32, NDArrayBool]:
     """Lane pieces near the ego as (L, P, LANE_FEATURES) features and (L, P) validity."""
     P = config.lane_points
     empty = (np.zeros((0, P, LANE_FEATURES), np.float32), np.zeros((0, P), bool))

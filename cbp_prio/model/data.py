@@ -52,7 +52,7 @@ def _build_one(args: tuple[str, str, FeatureConfig]) -> str:
     compact = {k: v.astype(_COMPACT.get(k, v.dtype)) for k, v in arrays.items()}
     fd, tmp = tempfile.mkstemp(dir=Path(out).parent, prefix=".tmp-", suffix=".npz")
     with os.fdopen(fd, "wb") as fh:
-        np.savez(fh, **compact)
+        np.savez(fh, **compact)  # type: ignore[arg-type]
     os.replace(tmp, out)
     return out
 
@@ -118,7 +118,7 @@ class FeatureArrays:
 
 def sample_batch(
     data: FeatureArrays,
-    scene_index: Sequence[int],
+    scene_index: Sequence[int] | np.ndarray,
     rng: np.random.Generator,
     max_targets: int,
     conditional_fraction: float,

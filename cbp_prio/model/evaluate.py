@@ -55,12 +55,30 @@ def predict_queries(
     x = stack_features([feats])
     t = {k: torch.from_numpy(v) for k, v in x.items()}
     with torch.no_grad():
-        emb = model.encode(*(t[k] for k in ("agent_history", "agent_history_valid", "agent_valid", "agent_xy",
-                                            "agent_heading", "lane_points", "lane_valid")))
+        emb = model.encode(
+            *(
+                t[k]
+                for k in (
+                    "agent_history",
+                    "agent_history_valid",
+                    "agent_valid",
+                    "agent_xy",
+                    "agent_heading",
+                    "lane_points",
+                    "lane_valid",
+                )
+            )
+        )
         refined, _ = model.query_head(
-            emb, t["agent_xy"], t["agent_heading"], t["agent_speed"],
-            torch.from_numpy(query_xy[None].astype(np.float32)), torch.from_numpy(query_agents[None].astype(np.int64)),
-            torch.from_numpy(predict[None].astype(np.int64)), torch.ones(1, predict.shape[0]))
+            emb,
+            t["agent_xy"],
+            t["agent_heading"],
+            t["agent_speed"],
+            torch.from_numpy(query_xy[None].astype(np.float32)),
+            torch.from_numpy(query_agents[None].astype(np.int64)),
+            torch.from_numpy(predict[None].astype(np.int64)),
+            torch.ones(1, predict.shape[0]),
+        )
     return gmm_to_numpy(refined)
 
 
@@ -125,7 +143,9 @@ def score_pairs(model: CBPModel, scenes: Iterable[Scene], max_queries: int = 8, 
         cv = metrics.constant_velocity_gmm(
             f.agent_xy[targets][pair_t].astype(np.float64),
             _velocity(f, cfg.velocity_scale_mps)[targets][pair_t],
-            cfg.future_steps, cfg.dt_s)
+            cfg.future_steps,
+            cfg.dt_s,
+        )
         for name, g in (("conditional", cond), ("marginal", marg), ("constant_velocity", cv)):
             for metric, v in _score(g, truth[pair_t], valid[pair_t]).items():
                 out.setdefault(f"{name}/{metric}", []).append(v)
@@ -164,8 +184,13 @@ def summarise(scores: PairScores) -> dict[str, Any]:
     return out
 
 
-def evaluate(model_path: str | os.PathLike[str], data_dir: str | os.PathLike[str], max_scenes: int | None = None,
-             max_queries: int = 8, progress: bool = True) -> dict[str, Any]:
+def evaluate(
+    model_path: str | os.PathLike[str],
+    data_dir: str | os.PathLike[str],
+    max_scenes: int | None = None,
+    max_queries: int = 8,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Evaluate a trained model on a held-out data folder.
 
     Args:

@@ -9,8 +9,12 @@ from typing import Any
 
 HELP = "Table I: evaluate non-conditional / early / late / early+late fusion models side by side"
 
-_ROWS = (("none", "Non-conditional"), ("early", "Early fusion"), ("late", "Late fusion"),
-         ("early_late", "Early + late fusion"))
+_ROWS = (
+    ("none", "Non-conditional"),
+    ("early", "Early fusion"),
+    ("late", "Late fusion"),
+    ("early_late", "Early + late fusion"),
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,7 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         parser: the subcommand's parser.
     """
     parser.add_argument("--data", required=True, help="held-out scenes")
-    parser.add_argument("--runs", required=True, help="folder with one run folder per variant: none, early, late, early_late")
+    parser.add_argument(
+        "--runs", required=True, help="folder with one run folder per variant: none, early, late, early_late"
+    )
     parser.add_argument("--out", required=True, help="output stem: writes OUT.json and OUT.md")
     parser.add_argument("--max-scenes", type=int, default=None)
     parser.add_argument("--max-queries", type=int, default=8)
@@ -35,16 +41,23 @@ def table_markdown(results: dict[str, dict[str, Any]]) -> str:
     Returns:
         The table (conditional predictions; for the non-conditional model they are its marginals).
     """
-    lines = ["| Method | wADE^6 (m) | minADE^6 (m) | minFDE^6 (m) | miss rate @2 m | pairs |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| Method | wADE^6 (m) | minADE^6 (m) | minFDE^6 (m) | miss rate @2 m | pairs |",
+        "|---|---|---|---|---|---|",
+    ]
     for key, label in _ROWS:
         if key not in results:
             continue
         c = results[key]["conditional"]
-        lines.append(f"| {label} | {c['wade6']:.3f} ± {c['wade6_se']:.3f} | {c['minade6']:.3f} ± {c['minade6_se']:.3f} "
-                     f"| {c['minfde6']:.3f} | {c['miss_rate']:.3f} | {c['pairs']} |")
+        lines.append(
+            f"| {label} | {c['wade6']:.3f} ± {c['wade6_se']:.3f} | {c['minade6']:.3f} ± {c['minade6_se']:.3f} "
+            f"| {c['minfde6']:.3f} | {c['miss_rate']:.3f} | {c['pairs']} |"
+        )
     cv = next(iter(results.values()))["constant_velocity"]
-    lines.append(f"| Constant velocity | {cv['wade6']:.3f} ± {cv['wade6_se']:.3f} | {cv['minade6']:.3f} ± "
-                 f"{cv['minade6_se']:.3f} | {cv['minfde6']:.3f} | {cv['miss_rate']:.3f} | {cv['pairs']} |")
+    lines.append(
+        f"| Constant velocity | {cv['wade6']:.3f} ± {cv['wade6_se']:.3f} | {cv['minade6']:.3f} ± "
+        f"{cv['minade6_se']:.3f} | {cv['minfde6']:.3f} | {cv['miss_rate']:.3f} | {cv['pairs']} |"
+    )
     return "\n".join(lines) + "\n"
 
 

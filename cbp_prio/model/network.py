@@ -161,6 +161,11 @@ class LaneEncoder(nn.Module):
 class CBPModel(nn.Module):
     """Conditional behaviour prediction network (see the module docstring)."""
 
+    mean_basis: Tensor
+    sigma_basis: Tensor
+    time_s: Tensor
+    summary_index: Tensor
+
     def __init__(self, config: ModelConfig, features: FeatureConfig) -> None:
         super().__init__()
         self.config = config
@@ -196,6 +201,9 @@ class CBPModel(nn.Module):
         self.decoder2 = nn.Sequential(nn.LayerNorm(D), _mlp(D, 2 * D, out_dim))
         # GNN refinement
         self.summary_steps = 10
+        self.register_buffer(
+            "summary_index", torch.linspace(F / self.summary_steps - 1, F - 1, self.summary_steps).round().long()
+        )
         self.traj_summary = _mlp(self.summary_steps * 2 + K, D, D)
         self.edge_bias = _mlp(5, 32, config.heads)
         self.edge_value = nn.Linear(5 * config.heads, D)
@@ -219,10 +227,12 @@ class CBPModel(nn.Module):
         predict_valid: Tensor,
     ) -> tuple[GMMTensors, GMMTensors]:
         """`encode` then `query_head` (arguments as there); returns (refined, first decoding)."""
-        emb = self.encode(agent_history, agent_history_valid, agent_valid, agent_xy, agent_heading, lane_points,
-                          lane_valid)
-        return self.query_head(emb, agent_xy, agent_heading, agent_speed, query_xy, query_agent, predict_index,
-                               predict_valid)
+        emb = self.encode(
+            agent_history, agent_history_valid, agent_valid, agent_xy, agent_heading, lane_points, lane_valid
+        )
+        return self.query_head(
+            emb, agent_xy, agent_heading, agent_speed, query_xy, query_agent, predict_index, predict_valid
+        )
 
     # ------------------------------------------------------------------ encoder
     def encode(
@@ -255,18 +265,32 @@ class CBPModel(nn.Module):
         local_xy = _to_local(hist_xy, agent_xy[:, :, None, :], cos[..., None], sin[..., None]) / 10.0
         vel = agent_history[..., 2:4]
         local_v = torch.stack(
-            [vel[..., 0] * cos[..., None] + vel[..., 1] * sin[..., None],
-             -vel[..., 0] * sin[..., None] + vel[..., 1] * cos[..., None]], dim=-1)
+            [
+                vel[..., 0] * cos[..., None] + vel[..., 1] * sin[..., None],
+                -vel[..., 0] * sin[..., None] + vel[..., 1] * cos[..., None],
+            ],
+            dim=-1,
+        )
         step_in = torch.cat([agent_history, local_xy, local_v], dim=-1) * agent_history_valid[..., None]
         x = self.history_in(step_in).reshape(B * A, H, -1)
         _, (h_n, _) = self.lstm(x)
         speed = torch.linalg.vector_norm(agent_history[:, :, -1, 2:4], dim=-1)
         agent = self.agent_in(
-            torch.cat([h_n[-1].reshape(B, A, -1), agent_xy / self.pos_scale, cos[..., None], sin[..., None],
-                       speed[..., None]], dim=-1)
+            torch.cat(
+                [
+                    h_n[-1].reshape(B, A, -1),
+                    agent_xy / self.pos_scale,
+                    cos[..., None],
+                    sin[..., None],
+                    speed[..., None],
+                ],
+                dim=-1,
+            )
         )
         lanes = self.lane_encoder(lane_points, lane_valid)
-        lane_centre = (lane_points[..., 0:2] * lane_valid[..., None]).sum(2) / lane_valid.sum(2).clamp(min=1.0)[..., None]
+        lane_centre = (lane_points[..., 0:2] * lane_valid[..., None]).sum(2) / lane_valid.sum(2).clamp(min=1.0)[
+            ..., None
+        ]
         lanes = lanes + self.lane_pos(lane_centre)
         lane_mask = lane_valid.amax(dim=2)
         for to_lane, to_agent in zip(self.agent_lane, self.agent_agent, strict=True):
@@ -315,7 +339,9 @@ class CBPModel(nn.Module):
         if fusion != Fusion.NONE:
             stride = self.config.query_stride
             q_pts = query_xy[:, :, stride - 1 :: stride, :]  # (B, Q, F', 2)
-            rel = _to_local(q_pts[:, :, None], tgt_xy[:, None, :, None, :], cos[:, None, :, None], sin[:, None, :, None])
+            rel = _to_local(
+                q_pts[:, :, None], tgt_xy[:, None, :, None, :], cos[:, None, :, None], sin[:, None, :, None]
+            )
             q_idx = query_agent.clamp(min=0)
             q_emb = torch.gather(agent_emb, 1, q_idx[..., None].expand(B, Q, D))
             q_xy = torch.gather(agent_xy, 1, q_idx[..., None].expand(B, Q, 2))
@@ -323,8 +349,15 @@ class CBPModel(nn.Module):
             is_self = (q_idx[:, :, None] == predict_index[:, None, :]).to(agent_emb.dtype)
             dist = torch.linalg.vector_norm(q_now, dim=-1, keepdim=True)
             q_in = torch.cat(
-                [rel.reshape(B, Q, N, -1) / self.pos_scale, q_now / self.pos_scale, dist / self.pos_scale,
-                 is_self[..., None], q_emb[:, :, None, :].expand(B, Q, N, D)], dim=-1)
+                [
+                    rel.reshape(B, Q, N, -1) / self.pos_scale,
+                    q_now / self.pos_scale,
+                    dist / self.pos_scale,
+                    is_self[..., None],
+                    q_emb[:, :, None, :].expand(B, Q, N, D),
+                ],
+                dim=-1,
+            )
             conditional = (query_agent >= 0).to(agent_emb.dtype)[:, :, None, None]
             q_feat = self.query_encoder(q_in) * conditional
 
@@ -335,18 +368,24 @@ class CBPModel(nn.Module):
 
         # GNN refinement among the predicted agents
         probs = torch.softmax(first.logits, dim=-1)  # (B, Q, N, K)
-        local_means = _to_local(first.means, tgt_xy[:, None, :, None, None, :], cos[:, None, :, None, None],
-                                sin[:, None, :, None, None])
-        F = local_means.shape[-2]
-        pick = torch.linspace(F / self.summary_steps - 1, F - 1, self.summary_steps).round().long()
-        mean_traj = (probs[..., None, None] * local_means[..., pick, :]).sum(dim=3)  # (B, Q, N, S, 2)
+        local_means = _to_local(
+            first.means, tgt_xy[:, None, :, None, None, :], cos[:, None, :, None, None], sin[:, None, :, None, None]
+        )
+        mean_traj = (probs[..., None, None] * local_means[..., self.summary_index, :]).sum(dim=3)  # (B, Q, N, S, 2)
         node = h + self.traj_summary(torch.cat([mean_traj.reshape(B, Q, N, -1) / self.pos_scale, probs], dim=-1))
         if q_feat is not None and fusion in (Fusion.LATE, Fusion.EARLY_LATE):
             node = node + q_feat
         rel_j = _to_local(tgt_xy[:, None, :, :], tgt_xy[:, :, None, :], cos[:, :, None], sin[:, :, None])  # (B,N,N,2)
         d_heading = tgt_heading[:, None, :] - tgt_heading[:, :, None]
-        edges = torch.cat([rel_j / self.pos_scale, torch.linalg.vector_norm(rel_j, dim=-1, keepdim=True) / self.pos_scale,
-                           torch.cos(d_heading)[..., None], torch.sin(d_heading)[..., None]], dim=-1)  # (B, N, N, 5)
+        edges = torch.cat(
+            [
+                rel_j / self.pos_scale,
+                torch.linalg.vector_norm(rel_j, dim=-1, keepdim=True) / self.pos_scale,
+                torch.cos(d_heading)[..., None],
+                torch.sin(d_heading)[..., None],
+            ],
+            dim=-1,
+        )  # (B, N, N, 5)
         heads = self.config.heads
         bias = self.edge_bias(edges).permute(0, 3, 1, 2)  # (B, heads, N, N)
         bias = bias[:, None].expand(B, Q, heads, N, N).reshape(B * Q, heads, N, N)
@@ -361,7 +400,9 @@ class CBPModel(nn.Module):
         refined = self._decode(self.decoder2, node, tgt_xy, cos, sin, tgt_speed)
         return refined, first
 
-    def _decode(self, decoder: nn.Module, h: Tensor, tgt_xy: Tensor, cos: Tensor, sin: Tensor, speed: Tensor) -> GMMTensors:
+    def _decode(
+        self, decoder: nn.Module, h: Tensor, tgt_xy: Tensor, cos: Tensor, sin: Tensor, speed: Tensor
+    ) -> GMMTensors:
         """h (B, Q, N, D) → GMM in the ego frame; geometry tensors are (B, N[, 2])."""
         B, Q, N = h.shape[0], h.shape[1], h.shape[2]
         K = self.config.num_modes

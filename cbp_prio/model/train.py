@@ -30,8 +30,18 @@ CHECKPOINT_NAME = "checkpoint.pt"
 MODEL_NAME = "model.pt"
 METRICS_NAME = "metrics.jsonl"
 MODEL_INPUT_NAMES = (
-    "agent_history", "agent_history_valid", "agent_valid", "agent_xy", "agent_heading", "lane_points",
-    "lane_valid", "agent_speed", "query_xy", "query_agent", "predict_index", "predict_valid",
+    "agent_history",
+    "agent_history_valid",
+    "agent_valid",
+    "agent_xy",
+    "agent_heading",
+    "lane_points",
+    "lane_valid",
+    "agent_speed",
+    "query_xy",
+    "query_agent",
+    "predict_index",
+    "predict_valid",
 )
 
 
@@ -43,13 +53,20 @@ def to_tensors(batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
 def _gmm_nll(gmm: GMMTensors, target_xy: Tensor, target_valid: Tensor) -> tuple[Tensor, Tensor]:
     B, Q, N, K, F, _ = gmm.means.shape
     nll, _ = closest_mode_nll(
-        gmm.logits.reshape(-1, K), gmm.means.reshape(-1, K, F, 2), gmm.log_sigmas.reshape(-1, K, F, 2),
-        gmm.rho.reshape(-1, K, F), target_xy.reshape(-1, F, 2), target_valid.reshape(-1, F))
+        gmm.logits.reshape(-1, K),
+        gmm.means.reshape(-1, K, F, 2),
+        gmm.log_sigmas.reshape(-1, K, F, 2),
+        gmm.rho.reshape(-1, K, F),
+        target_xy.reshape(-1, F, 2),
+        target_valid.reshape(-1, F),
+    )
     rows = (target_valid.reshape(-1, F).sum(-1) > 0).to(nll.dtype)
     return nll.sum() / rows.sum().clamp(min=1.0), rows.sum()
 
 
-def compute_loss(model: torch.nn.Module, batch: dict[str, Tensor], config: ExperimentConfig) -> tuple[Tensor, dict[str, float]]:
+def compute_loss(
+    model: torch.nn.Module, batch: dict[str, Tensor], config: ExperimentConfig
+) -> tuple[Tensor, dict[str, float]]:
     """Total loss of one batch and its parts.
 
     Args:
@@ -67,9 +84,13 @@ def compute_loss(model: torch.nn.Module, batch: dict[str, Tensor], config: Exper
     nll1, _ = _gmm_nll(first, tgt_xy, tgt_valid)
     lc = config.loss
     B, Q, N, K, F, _ = refined.means.shape
-    ov = overlap_loss(refined.logits.reshape(B * Q, N, K), refined.means.reshape(B * Q, N, K, F, 2),
-                      batch["predict_valid"][:, None].expand(B, Q, N).reshape(B * Q, N), lc.overlap_alpha_m2,
-                      lc.overlap_stride)
+    ov = overlap_loss(
+        refined.logits.reshape(B * Q, N, K),
+        refined.means.reshape(B * Q, N, K, F, 2),
+        batch["predict_valid"][:, None].expand(B, Q, N).reshape(B * Q, N),
+        lc.overlap_alpha_m2,
+        lc.overlap_stride,
+    )
     loss = nll2 + lc.first_decoding_weight * nll1 + lc.overlap_weight * ov
     with torch.no_grad():
         probs = torch.softmax(refined.logits, -1)
@@ -79,8 +100,14 @@ def compute_loss(model: torch.nn.Module, batch: dict[str, Tensor], config: Exper
         rows = (tgt_valid.sum(-1) > 0).to(ade.dtype)
         wade = ((probs * ade).sum(-1) * rows).sum() / rows.sum().clamp(min=1.0)
         minade = (ade.min(-1).values * rows).sum() / rows.sum().clamp(min=1.0)
-    return loss, {"loss": float(loss.detach()), "nll": float(nll2.detach()), "nll_first": float(nll1.detach()), "overlap": float(ov.detach()),
-                  "wade": float(wade), "minade": float(minade)}
+    return loss, {
+        "loss": float(loss.detach()),
+        "nll": float(nll2.detach()),
+        "nll_first": float(nll1.detach()),
+        "overlap": float(ov.detach()),
+        "wade": float(wade),
+        "minade": float(minade),
+    }
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
@@ -203,7 +230,9 @@ def train(
         sums: dict[str, float] = {}
         with torch.no_grad():
             for i in range(0, idx.size, tc.batch_size):
-                b = to_tensors(sample_batch(data, idx[i : i + tc.batch_size], rng, tc.max_targets, tc.conditional_fraction))
+                b = to_tensors(
+                    sample_batch(data, idx[i : i + tc.batch_size], rng, tc.max_targets, tc.conditional_fraction)
+                )
                 _, m = compute_loss(model, b, config)
                 for k, v in m.items():
                     sums[k] = sums.get(k, 0.0) + v * len(idx[i : i + tc.batch_size])
@@ -211,10 +240,24 @@ def train(
         return {f"val_{k}": v / idx.size for k, v in sums.items()}
 
     def save(step: int) -> None:
-        meta = {"steps": step, "train_time_s": elapsed, "world_size": world, "train_scenes": train_scenes,
-                "batch_size": tc.batch_size, "data_dir": str(data_dir)}
-        _atomic_torch_save({"config": config.to_dict(), "model": model.state_dict(), "optimizer": optim.state_dict(),
-                            "step": step, "elapsed_s": elapsed}, ckpt_path)
+        meta = {
+            "steps": step,
+            "train_time_s": elapsed,
+            "world_size": world,
+            "train_scenes": train_scenes,
+            "batch_size": tc.batch_size,
+            "data_dir": str(data_dir),
+        }
+        _atomic_torch_save(
+            {
+                "config": config.to_dict(),
+                "model": model.state_dict(),
+                "optimizer": optim.state_dict(),
+                "step": step,
+                "elapsed_s": elapsed,
+            },
+            ckpt_path,
+        )
         _atomic_torch_save({"config": config.to_dict(), "model": model.state_dict(), "meta": meta}, out / MODEL_NAME)
 
     model.train()
@@ -223,8 +266,11 @@ def train(
     for step in range(start, tc.steps):
         t0 = time.perf_counter()
         rng = np.random.default_rng([tc.seed, rank, step])
-        batch = to_tensors(sample_batch(data, rng.integers(0, train_scenes, tc.batch_size), rng, tc.max_targets,
-                                        tc.conditional_fraction))
+        batch = to_tensors(
+            sample_batch(
+                data, rng.integers(0, train_scenes, tc.batch_size), rng, tc.max_targets, tc.conditional_fraction
+            )
+        )
         for group in optim.param_groups:
             group["lr"] = _lr(step, config)
         loss, m = compute_loss(net, batch, config)

@@ -50,8 +50,16 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
     return ExperimentConfig(
         model=replace(d.model, fusion=Fusion(args.fusion), hidden=args.hidden, num_modes=args.modes),
         loss=replace(d.loss, overlap_weight=args.overlap_weight, overlap_alpha_m2=args.overlap_alpha),
-        train=replace(d.train, steps=args.steps, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
-                      threads=args.threads, checkpoint_every=args.checkpoint_every, log_every=args.log_every),
+        train=replace(
+            d.train,
+            steps=args.steps,
+            batch_size=args.batch_size,
+            learning_rate=args.lr,
+            seed=args.seed,
+            threads=args.threads,
+            checkpoint_every=args.checkpoint_every,
+            log_every=args.log_every,
+        ),
         features=d.features,
     )
 
@@ -67,7 +75,13 @@ def run(args: argparse.Namespace) -> int:
     """
     from cbp_prio.model.train import train
 
-    path = train(args.data, args.out, config_from_args(args), resume=args.resume, max_scenes=args.max_scenes,
-                 progress=not args.no_progress)
+    path = train(
+        args.data,
+        args.out,
+        config_from_args(args),
+        resume=args.resume,
+        max_scenes=args.max_scenes,
+        progress=not args.no_progress,
+    )
     print(json.dumps({"model": str(path)}))
     return 0

@@ -17,8 +17,12 @@ def tiny_config(**train: object) -> ExperimentConfig:
     return replace(
         base,
         model=ModelConfig(hidden=32, lstm_hidden=16, heads=2, encoder_blocks=1, num_modes=3),
-        train=replace(TrainConfig(batch_size=8, steps=30, warmup_steps=5, checkpoint_every=10, log_every=5,
-                                  learning_rate=3e-3, threads=1), **train),  # type: ignore[arg-type]
+        train=replace(
+            TrainConfig(
+                batch_size=8, steps=30, warmup_steps=5, checkpoint_every=10, log_every=5, learning_rate=3e-3, threads=1
+            ),
+            **train,
+        ),  # type: ignore[arg-type]
     )
 
 

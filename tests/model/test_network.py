@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
+from model_helpers import following_scene, tiny_config
 
 from cbp_prio.features import build_features, stack_features
-from cbp_prio.model.network import CBPModel
 from cbp_prio.model.config import Fusion
-from dataclasses import replace
-from model_helpers import following_scene, tiny_config
+from cbp_prio.model.network import CBPModel
 
 ENC = ("agent_history", "agent_history_valid", "agent_valid", "agent_xy", "agent_heading", "lane_points", "lane_valid")
 
@@ -31,8 +32,9 @@ def _inputs(num_agents: int = 6, num_lanes: int = 4, pad_agents: int | None = No
 def _run(model, t, q_xy, q_agent, predict):
     with torch.no_grad():
         emb = model.encode(*(t[k] for k in ENC))
-        refined, first = model.query_head(emb, t["agent_xy"], t["agent_heading"], t["agent_speed"], q_xy, q_agent,
-                                          predict, torch.ones(predict.shape))
+        refined, first = model.query_head(
+            emb, t["agent_xy"], t["agent_heading"], t["agent_speed"], q_xy, q_agent, predict, torch.ones(predict.shape)
+        )
     return emb, refined, first
 
 

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from model_helpers import following_scene, tiny_config
 
 from cbp_prio.model.train import CHECKPOINT_NAME, METRICS_NAME, train
 from cbp_prio.sources.shards import write_index, write_shard
-from model_helpers import following_scene, tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -60,5 +60,6 @@ def test_resume_refuses_a_different_config(tiny_data: Path, tmp_path: Path) -> N
     cfg = tiny_config(steps=2, checkpoint_every=2, log_every=1)
     train(tiny_data, tmp_path, cfg, progress=False)
     with pytest.raises(ValueError, match="config differs"):
-        train(tiny_data, tmp_path, replace(cfg, train=replace(cfg.train, learning_rate=1.0)), resume=True,
-              progress=False)
+        train(
+            tiny_data, tmp_path, replace(cfg, train=replace(cfg.train, learning_rate=1.0)), resume=True, progress=False
+        )
