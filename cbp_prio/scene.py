@@ -222,7 +222,7 @@ def _validate(s: Scene) -> None:
     if s.lane_is_intersection is not None:
         _check_array(s, "lane_is_intersection", (num_lanes,), "bool")
     if s.id_names is not None:
-        names = getattr(s, "id_names")
+        names = s.id_names
         if not isinstance(names, np.ndarray) or names.shape != (num_agents,):
             raise _fail("id_names", f"expected shape ({num_agents},)")
 

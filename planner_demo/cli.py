@@ -1,0 +1,146 @@
+"""``python -m planner_demo``: closed-loop episodes of the demo planner in SUMO.
+
+Examples::
+
+    python -m planner_demo --scenario merge --episodes 3 --budget 4 --strategy cv --seed 0 \\
+        --json out/merge.json --frames out/merge.png
+    python -m planner_demo --demo            # one short episode per scenario, summary table, picture
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Final
+
+from planner_demo.config import LoopConfig
+from planner_demo.predictions import PROVIDERS, ProviderUnavailableError, make_provider
+from planner_demo.scenarios import SCENARIOS
+
+DEMO_SCENARIOS: Final = ("merge", "left_turn", "roundabout", "car_following", "random")
+DEMO_DURATION_S: Final = 20.0
+EPISODE_DURATION_S: Final = 30.0
+DEFAULT_WORKDIR: Final = Path(tempfile.gettempdir()) / "cbp_prio_planner_demo"
+
+
+def parse_budget(text: str) -> int | None:
+    """``"all"`` or a non-negative integer.
+
+    Args:
+        text: the command-line value.
+
+    Returns:
+        None for all, else the integer.
+
+    Raises:
+        argparse.ArgumentTypeError: anything else.
+    """
+    if text.lower() == "all":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"budget must be an integer or 'all', got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError("budget must be >= 0")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser.
+
+    Returns:
+        The parser.
+    """
+    p = argparse.ArgumentParser(prog="python -m planner_demo", description=__doc__.splitlines()[0])
+    p.add_argument("--scenario", choices=sorted(SCENARIOS), default="merge")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--budget", type=parse_budget, default=8, help="predicted agents at most, or 'all'")
+    p.add_argument("--strategy", choices=sorted(PROVIDERS), default="cv")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 per episode)")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help=f"simulated seconds per episode (default {EPISODE_DURATION_S:.0f}; "
+                   f"{DEMO_DURATION_S:.0f} with --demo)")
+    p.add_argument("--json", type=Path, default=None, help="write per-episode and summary figures here")
+    p.add_argument("--frames", type=Path, default=None, help="PNG strip of frames of the first episode")
+    p.add_argument("--workdir", type=Path, default=DEFAULT_WORKDIR, help="networks and demand (cached)")
+    p.add_argument("--demo", action="store_true", help="one short episode per scenario, table and picture")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the episodes the arguments ask for.
+
+    Args:
+        args: parsed arguments.
+
+    Returns:
+        Exit code.
+    """
+    from tqdm import tqdm
+
+    from planner_demo.closed_loop import EpisodeResult, run_episode
+    from planner_demo.frames import save_frames
+    from planner_demo.io import format_table, summarize, write_json_atomic
+
+    try:
+        provider = make_provider(args.strategy)
+    except ProviderUnavailableError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.demo:
+        jobs = [(name, args.seed) for name in DEMO_SCENARIOS]
+        duration = DEMO_DURATION_S if args.duration_s is None else args.duration_s
+        frames_path = args.frames or (args.workdir / "demo_frames.png")
+        frames_scenario = "left_turn"
+    else:
+        jobs = [(args.scenario, args.seed + i) for i in range(args.episodes)]
+        duration = EPISODE_DURATION_S if args.duration_s is None else args.duration_s
+        frames_path = args.frames
+        frames_scenario = args.scenario
+    loop_cfg = replace(LoopConfig(), duration_s=duration)
+    t0 = time.perf_counter()
+    results: list[EpisodeResult] = []
+    frame_done = False
+    for name, seed in tqdm(jobs, desc="episodes", unit="ep"):
+        want_frames = frames_path is not None and not frame_done and name == frames_scenario
+        res = run_episode(name, seed, args.strategy, args.budget, args.workdir, loop_cfg, record=want_frames,
+                          provider=provider)
+        results.append(res)
+        if want_frames and frames_path is not None:
+            save_frames(res.frames, frames_path, res.metrics)
+            frame_done = True
+    wall = time.perf_counter() - t0
+    rows = [(f"{r.metrics.scenario}/{r.metrics.seed}", summarize([r])) for r in results]
+    summary = summarize(results)
+    rows.append(("all", summary))
+    budget = "all" if args.budget is None else str(args.budget)
+    print(f"\nstrategy {args.strategy}, budget {budget}, {len(results)} episodes of {duration:.0f} s "
+          f"in {wall:.1f} s wall time")
+    print(format_table(rows))
+    if args.json is not None:
+        write_json_atomic(args.json, {
+            "strategy": args.strategy, "budget": budget, "duration_s": duration, "wall_time_s": wall,
+            "episodes": [r.metrics.to_json() for r in results], "summary": summary,
+        })
+        print(f"figures written to {args.json}")
+    if frame_done:
+        print(f"picture written to {frames_path}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m planner_demo``.
+
+    Args:
+        argv: arguments without the program name (default ``sys.argv[1:]``).
+
+    Returns:
+        Exit code.
+    """
+    return run(build_parser().parse_args(argv))
