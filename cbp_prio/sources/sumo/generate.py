@@ -1,0 +1,384 @@
+"""Generate sharded scene data with SUMO: work units, multiprocessing, index and resume.
+
+Seeds: a run with ``--seed S`` consists of work units u = 0, 1, ...; unit u uses the *unit seed*
+``S * 100_000 + u`` for everything: its network (kind and geometry, `networks.build_network`), its
+demand (randomTrips ``--seed``, driver types), SUMO's ``--seed`` and the numpy generator that picks
+egos. Runs with different S therefore never share a network or a simulation. Convention: training
+sets use S < 1000 and held-out sets S >= 1000 (`TEST_SEED_MIN`).
+
+Unit u writes shards ``u * shards_per_unit ...`` of ``shard_size`` scenes each (the last shard of the
+run may be smaller). The parent process records each finished shard in ``index.json`` (atomically);
+re-running with the same arguments skips shards that the index lists and whose sha256 matches,
+redoes the others, and deletes stale temp files. The same arguments give byte-identical shards.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from cbp_prio.scene import Scene
+from cbp_prio.sources.shards import (
+    ShardError,
+    file_sha256,
+    load_index,
+    shard_name,
+    write_index,
+    write_shard,
+)
+from cbp_prio.sources.sumo import demand, networks
+from cbp_prio.sources.sumo.network_map import load_network_map
+from cbp_prio.sources.sumo.scenes import INTERACTION_KINDS, CutConfig, SceneStats, cut_scenes
+from cbp_prio.sources.sumo.simulate import FRAME_S, simulate_windows, sumo_command
+
+GENERATOR_VERSION: Final = "sumo-gen-1"
+UNIT_SEED_STRIDE: Final = 100_000
+TEST_SEED_MIN: Final = 1000
+"""Held-out sets use ``--seed >= TEST_SEED_MIN``, training sets ``--seed < TEST_SEED_MIN``."""
+NETWORK_DIR: Final = "_networks"
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """Arguments of a generation run (all of them define the data, except none: workers is separate).
+
+    Attributes:
+        scenes: total number of scenes.
+        seed: run seed S (unit seeds are S * 100_000 + u).
+        shard_size: scenes per shard.
+        shards_per_unit: shards written by one simulation.
+        warmup_s: simulated time before the first cut [s].
+        cut_every_s: time between cut frames [s].
+        cut: scene cutting parameters.
+    """
+
+    scenes: int
+    seed: int
+    shard_size: int = 500
+    shards_per_unit: int = 1
+    warmup_s: float = 60.0
+    cut_every_s: float = 2.0
+    cut: CutConfig = field(default_factory=CutConfig)
+
+    def to_json(self) -> dict[str, Any]:
+        """Arguments as a JSON object (stored in the index).
+
+        Returns:
+            The dict.
+        """
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One simulation: a network, a demand and the shards it fills.
+
+    Attributes:
+        index: unit number u.
+        seed: unit seed.
+        shards: (shard number, scenes in it) pairs.
+    """
+
+    index: int
+    seed: int
+    shards: tuple[tuple[int, int], ...]
+
+    @property
+    def num_scenes(self) -> int:
+        """Scenes this unit makes."""
+        return sum(n for _, n in self.shards)
+
+
+def unit_seed(seed: int, unit: int) -> int:
+    """Seed of work unit ``unit`` of a run with seed ``seed``.
+
+    Args:
+        seed: run seed (>= 0).
+        unit: unit number (< 100,000).
+
+    Returns:
+        ``seed * 100_000 + unit``.
+    """
+    if not 0 <= unit < UNIT_SEED_STRIDE:
+        raise ValueError(f"unit {unit} out of range [0, {UNIT_SEED_STRIDE})")
+    return seed * UNIT_SEED_STRIDE + unit
+
+
+def plan_units(cfg: GenerateConfig) -> list[Unit]:
+    """Split a run into work units.
+
+    Args:
+        cfg: run arguments.
+
+    Returns:
+        The units, in order.
+    """
+    num_shards = math.ceil(cfg.scenes / cfg.shard_size)
+    units = []
+    for u, first in enumerate(range(0, num_shards, cfg.shards_per_unit)):
+        shards = tuple(
+            (k, min(cfg.shard_size, cfg.scenes - k * cfg.shard_size))
+            for k in range(first, min(first + cfg.shards_per_unit, num_shards))
+        )
+        units.append(Unit(index=u, seed=unit_seed(cfg.seed, u), shards=shards))
+    return units
+
+
+@dataclass(frozen=True)
+class UnitResult:
+    """What a work unit produced.
+
+    Attributes:
+        unit: unit number.
+        records: index entries of the shards it wrote.
+        seconds: wall time [s].
+        sim_time_s: simulated time [s].
+    """
+
+    unit: int
+    records: list[dict[str, Any]]
+    seconds: float
+    sim_time_s: float
+
+
+def simulate_unit(
+    unit: Unit, cfg: GenerateConfig, cache_dir: Path
+) -> tuple[list[tuple[Scene, SceneStats]], dict[str, Any]]:
+    """Run the simulation of a unit and cut its scenes.
+
+    Args:
+        unit: the unit.
+        cfg: run arguments.
+        cache_dir: network cache folder.
+
+    Returns:
+        (scene, stats) pairs (exactly ``unit.num_scenes``) and facts about the unit (network kind,
+        demand, simulated time).
+    """
+    net_file, spec = networks.build_network(unit.seed, cache_dir)
+    nm = load_network_map(net_file)
+    rng_demand = np.random.default_rng([unit.seed, 1])
+    dspec = demand.demand_spec(rng_demand, spec.kind, nm.total_lane_km)
+    add_file = cache_dir / f"unit-{unit.seed}.vtypes.add.xml"
+    if not add_file.exists():
+        demand.write_vtypes(add_file, rng_demand, dspec.truck_share)
+    need = unit.num_scenes
+    cut_every = max(1, round(cfg.cut_every_s / FRAME_S))
+    first = round(cfg.warmup_s / FRAME_S)
+    h, f = cfg.cut.history_steps - 1, cfg.cut.future_steps
+    # expected scenes per cut frame is below egos_per_cut; plan generously, extend if short
+    for attempt in range(4):
+        num_cuts = math.ceil(need / (cfg.cut.egos_per_cut * 0.5)) * (2**attempt) + 5
+        cut_frames = [first + k * cut_every for k in range(num_cuts)]
+        end_s = (cut_frames[-1] + f + 2) * FRAME_S
+        trips = cache_dir / f"unit-{unit.seed}.a{attempt}.trips.xml"
+        if not trips.exists():
+            tmp = trips.with_name(f".tmp-{os.getpid()}-{trips.name}")
+            demand.write_trips(net_file, tmp, unit.seed, dspec, end_s)
+            os.replace(tmp, trips)
+        cmd = sumo_command(net_file, trips, add_file, unit.seed, end_s)
+        rng = np.random.default_rng([unit.seed, 2, attempt])
+        out: list[tuple[Scene, SceneStats]] = []
+        sim_end = 0.0
+        windows = simulate_windows(cmd, nm, cut_frames, h, f)
+        try:
+            for group, window in windows:
+                out.extend(cut_scenes(window, nm, group, rng, cfg.cut))
+                sim_end = (group[-1] + f) * FRAME_S
+                if len(out) >= need:
+                    break
+        finally:
+            windows.close()
+        if len(out) >= need:
+            facts = {
+                "network_kind": spec.kind,
+                "network_seed": spec.seed,
+                "period_s": dspec.period_s,
+                "fringe_factor": dspec.fringe_factor,
+                "truck_share": dspec.truck_share,
+                "sim_time_s": sim_end,
+                "attempt": attempt,
+            }
+            return out[:need], facts
+    raise RuntimeError(f"unit {unit.index} (seed {unit.seed}): only {len(out)} of {need} scenes")
+
+
+def run_unit(unit: Unit, cfg: GenerateConfig, out_dir: Path, skip: frozenset[int]) -> UnitResult:
+    """Simulate a unit and write its shards (except those in ``skip``).
+
+    Args:
+        unit: the unit.
+        cfg: run arguments.
+        out_dir: data folder.
+        skip: shard numbers already complete.
+
+    Returns:
+        Index entries of the shards written.
+    """
+    t0 = time.perf_counter()
+    pairs, facts = simulate_unit(unit, cfg, out_dir / NETWORK_DIR)
+    records = []
+    pos = 0
+    for k, n in unit.shards:
+        chunk = pairs[pos : pos + n]
+        pos += n
+        if k in skip:
+            continue
+        name = shard_name(k)
+        digest = write_shard(out_dir / name, [s for s, _ in chunk])
+        rec: dict[str, Any] = {
+            "file": name,
+            "shard": k,
+            "num_scenes": n,
+            "sha256": digest,
+            "unit": unit.index,
+            "unit_seed": unit.seed,
+            **facts,
+            "agents_per_scene": [st.num_agents for _, st in chunk],
+            "interactions": {
+                kind: int(sum(getattr(st, kind) for _, st in chunk)) for kind in INTERACTION_KINDS
+            },
+        }
+        records.append(rec)
+    return UnitResult(unit=unit.index, records=records, seconds=time.perf_counter() - t0,
+                      sim_time_s=float(facts["sim_time_s"]))
+
+
+def _worker(job: tuple[Unit, GenerateConfig, Path, frozenset[int]]) -> UnitResult:
+    return run_unit(*job)
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Totals over shard records: scene count, agents per scene, interaction shares, network kinds.
+
+    Args:
+        records: index entries of shards.
+
+    Returns:
+        Summary dict.
+    """
+    n = sum(r["num_scenes"] for r in records)
+    agents = [a for r in records for a in r["agents_per_scene"]]
+    kinds: dict[str, int] = {}
+    for r in records:
+        kinds[r["network_kind"]] = kinds.get(r["network_kind"], 0) + r["num_scenes"]
+    return {
+        "num_scenes": n,
+        "mean_agents_per_scene": float(np.mean(agents)) if agents else 0.0,
+        "interaction_share": {
+            k: (sum(r["interactions"][k] for r in records) / n if n else 0.0) for k in INTERACTION_KINDS
+        },
+        "scenes_per_network_kind": dict(sorted(kinds.items())),
+    }
+
+
+def _base_index(cfg: GenerateConfig) -> dict[str, Any]:
+    return {
+        "format": "cbp-prio-shards",
+        "generator": "cbp_prio.sources.sumo",
+        "generator_version": GENERATOR_VERSION,
+        "arguments": cfg.to_json(),
+        "seed_policy": (
+            f"unit seed = seed * {UNIT_SEED_STRIDE} + unit; "
+            "network, demand and SUMO seeds are the unit seed; "
+            f"training sets use seed < {TEST_SEED_MIN}, held-out sets seed >= {TEST_SEED_MIN}"
+        ),
+        "interaction_definitions": "see cbp_prio/sources/sumo/scenes.py module docstring",
+        "shards": [],
+    }
+
+
+def _finished_shards(out_dir: Path, cfg: GenerateConfig) -> dict[int, dict[str, Any]]:
+    try:
+        index = load_index(out_dir)
+    except ShardError:
+        if (out_dir / "index.json").exists():
+            raise
+        return {}
+    base = _base_index(cfg)
+    for key in ("generator_version", "arguments"):
+        if index.get(key) != base[key]:
+            raise ShardError(
+                f"{out_dir / 'index.json'}: was written with different {key} "
+                f"({index.get(key)!r}); use another --out folder"
+            )
+    done = {}
+    for rec in index["shards"]:
+        path = out_dir / rec["file"]
+        if path.exists() and file_sha256(path) == rec.get("sha256"):
+            done[int(rec["shard"])] = rec
+    return done
+
+
+def generate(
+    out_dir: Path,
+    cfg: GenerateConfig,
+    workers: int = 1,
+    progress: bool = True,
+    on_result: Callable[[UnitResult], None] | None = None,
+) -> dict[str, Any]:
+    """Generate (or resume) a data folder.
+
+    Args:
+        out_dir: data folder.
+        cfg: run arguments.
+        workers: processes (one libsumo simulation each); 1 runs in this process.
+        progress: show a tqdm bar over scenes.
+        on_result: called in the parent after each finished unit.
+
+    Returns:
+        The final index.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob(".tmp-*"):
+        stale.unlink(missing_ok=True)
+    done = _finished_shards(out_dir, cfg)
+    index = _base_index(cfg)
+    units = plan_units(cfg)
+    todo = [u for u in units if any(k not in done for k, _ in u.shards)]
+    all_shards = {k for u in units for k, _ in u.shards}
+
+    def save() -> None:
+        recs = [done[k] for k in sorted(done)]
+        index["shards"] = recs
+        index["summary"] = summarize(recs)
+        index["complete"] = set(done) == all_shards
+        write_index(out_dir, index)
+
+    save()
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.scenes, initial=sum(r["num_scenes"] for r in done.values()), unit="scene",
+               disable=not progress, smoothing=0.05)
+    jobs = [(u, cfg, out_dir, frozenset(k for k, _ in u.shards if k in done)) for u in todo]
+    try:
+        if workers <= 1:
+            results = map(_worker, jobs)
+            for res in results:
+                _absorb(res, done, bar, save, on_result)
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ctx.Pool(workers, maxtasksperchild=20) as pool:
+                for res in pool.imap_unordered(_worker, jobs):
+                    _absorb(res, done, bar, save, on_result)
+    finally:
+        bar.close()
+    return index
+
+
+def _absorb(res: UnitResult, done: dict[int, dict[str, Any]], bar: Any, save: Callable[[], None],
+            on_result: Callable[[UnitResult], None] | None) -> None:
+    for rec in res.records:
+        done[int(rec["shard"])] = rec
+        bar.update(rec["num_scenes"])
+    save()
+    if on_result is not None:
+        on_result(res)
