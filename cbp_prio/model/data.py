@@ -57,6 +57,34 @@ def _build_one(args: tuple[str, str, FeatureConfig]) -> str:
     return out
 
 
+def _merge(parts: Sequence[Path], merged: Path) -> None:
+    """Concatenate per-shard caches into one ``.npy`` per array (memory-mapped by every reader).
+
+    Written key by key into a temp folder that is renamed at the end, so a reader never sees a
+    partial merge; several training processes then share one copy in the page cache.
+    """
+    import shutil
+
+    tmp = Path(tempfile.mkdtemp(dir=merged.parent, prefix=".tmp-merge-"))
+    try:
+        with np.load(parts[0]) as first:
+            keys = list(first.files)
+        for key in keys:
+            chunks = []
+            for part in parts:
+                with np.load(part) as data:
+                    chunks.append(data[key])
+            np.save(tmp / f"{key}.npy", np.concatenate(chunks))
+            del chunks
+        (tmp / "complete").write_text("ok\n")
+        if merged.exists():
+            shutil.rmtree(merged)
+        os.replace(tmp, merged)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 @dataclass(frozen=True, eq=False)
 class FeatureArrays:
     """All scenes of a data folder as stacked compact arrays (keys as `stack_features`)."""
@@ -103,16 +131,12 @@ class FeatureArrays:
         if todo:
             with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
                 list(tqdm(pool.map(_build_one, todo), total=len(todo), desc="features", disable=not progress))
-        parts: dict[str, list[np.ndarray]] = {}
-        total = 0
-        for t in targets:
-            with np.load(t) as data:
-                for k in data.files:
-                    parts.setdefault(k, []).append(data[k])
-                total += data["agent_valid"].shape[0]
-            if max_scenes is not None and total >= max_scenes:
-                break
-        arrays = {k: np.concatenate(v)[:max_scenes] for k, v in parts.items()}
+        merged = cache / f"all-{len(shards)}"
+        if not (merged / "complete").exists():
+            _merge(targets, merged)
+        arrays = {p.stem: np.load(p, mmap_mode="r") for p in sorted(merged.glob("*.npy"))}
+        if max_scenes is not None:
+            arrays = {k: v[:max_scenes] for k, v in arrays.items()}
         return FeatureArrays(arrays)
 
 
