@@ -1,41 +1,16 @@
-"""Atomic JSON writing and episode summaries shared by the CLI and the experiment."""
+"""Episode summaries shared by the CLI and the experiment (atomic JSON from `cbp_prio.io_utils`)."""
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from cbp_prio.io_utils import write_json_atomic
 from planner_demo.closed_loop import EpisodeResult
 
-
-def write_json_atomic(path: Path, data: Any) -> Path:
-    """Write JSON via a temp file and a rename.
-
-    Args:
-        path: destination.
-        data: JSON-serialisable data (non-finite floats should already be None).
-
-    Returns:
-        The path written.
-    """
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, sort_keys=False)
-            fh.write("\n")
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+__all__ = ["format_table", "summarize", "write_json_atomic"]
 
 
 def _finite(x: float) -> float | None:

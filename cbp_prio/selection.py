@@ -1,0 +1,451 @@
+"""Budgeted agent selection for a planner: `select`, `predict_conditional`, `influence` (numpy + onnxruntime).
+
+``select(scene, budget)`` scores every agent the model sees and predicts the ``budget`` best in
+full, all others staying in the scene as context. The default strategy ``"mi"`` is the paper's
+interactivity score (Method section), with the ego as query agent:
+
+1. one marginal query-head call predicting the ego and every candidate; the ego's top-6 marginal
+   modes become the conditional queries, weighted by their renormalised probabilities;
+2. one query-head call with Q = 1 + 6 rows predicting all candidates: row 0 marginal, rows 1..6
+   conditioned on the ego following each mode. Taking the candidates' marginals from row 0 (same
+   predicted set as the conditionals) means a KL measures the effect of the ego's plan only, not the
+   removal of the ego from the predicted set (which the GNN refinement would otherwise register);
+3. ``MI_n = sum_q w_q KL[p(S^n | s_q) || p(S^n)]`` per candidate
+   (`cbp_prio.interactivity.mutual_information`, its default estimator, seeded: deterministic);
+4. one marginal call predicting only the selected agents, returned in the world frame.
+
+Strategies live in a registry (`STRATEGIES`, `register_strategy`): ``mi``, ``distance`` (the
+nearest agents now, the usual heuristic) and ``hybrid`` (agents that come within
+``SelectionConfig.hybrid_radius_m`` of the ego's most likely marginal mode at the same time step,
+closest first, then the rest by MI).
+
+Agents not valid at the current step are never selected (``invalid_ids``); agents beyond the model's
+agent cap are never seen (``dropped_ids``). An ego-only scene returns an empty selection without
+running a graph. Every structural problem raises `SceneError` before inference.
+
+Shapes: A agents kept (ego first), C = A - 1 candidates, Q queries, P ego plans, N selected agents,
+K modes, F future steps.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+
+from cbp_prio.array_types import NDArrayFloat, NDArrayInt
+from cbp_prio.config import TOP_MODES
+from cbp_prio.features import SceneFeatures
+from cbp_prio.gmm import TrajectoryGMM
+from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, kl_matrix, mutual_information
+from cbp_prio.runtime import MARGINAL, EncodedScene, Predictor, check_trajectories
+from cbp_prio.scene import Scene, SceneError
+
+TIMING_KEYS: Final = ("encode", "ego_marginal", "conditionals", "mi", "final", "total")
+"""Keys of `Selection.timings_ms` (stages a strategy does not need are 0)."""
+
+
+@dataclass(frozen=True)
+class SelectionConfig:
+    """Knobs of `select` (defaults per the paper).
+
+    Attributes:
+        top_modes: ego marginal modes used as conditional queries (6).
+        num_samples: samples per KL estimate.
+        estimator: KL estimator name (`cbp_prio.interactivity.ESTIMATORS`).
+        hybrid_radius_m: ``hybrid`` gives priority to agents whose most likely marginal mode comes
+            this close to the ego's most likely mode at the same time step (current step included).
+    """
+
+    top_modes: int = TOP_MODES
+    num_samples: int = DEFAULT_NUM_SAMPLES
+    estimator: str = DEFAULT_ESTIMATOR
+    hybrid_radius_m: float = 3.0
+
+
+@dataclass(frozen=True, eq=False)
+class Selection:
+    """The result of `select` (DESIGN.md, "Contracts").
+
+    Attributes:
+        selected_ids: (N,) int64 ids chosen for full prediction, best first (N <= budget, no ego).
+        context_ids: (M,) int64 ids the model sees as context but does not predict.
+        invalid_ids: (M,) int64 ids not valid at the current step (never selected).
+        dropped_ids: (M,) int64 ids valid now but beyond the model's agent cap.
+        scores: id -> score of every candidate (MI in nats for ``mi``/``hybrid``, minus the current
+            distance in metres for ``distance``; higher = more important).
+        strategy: the strategy used.
+        budget: the budget asked for.
+        marginals: world-frame marginal mixtures of batch (N,), aligned with ``selected_ids``.
+        timings_ms: stage -> milliseconds (`TIMING_KEYS`).
+        ego_id: the ego's id.
+        seed: the seed of the MI estimate.
+        model_version: the predictor's model version.
+    """
+
+    selected_ids: NDArrayInt
+    context_ids: NDArrayInt
+    invalid_ids: NDArrayInt
+    dropped_ids: NDArrayInt
+    scores: Mapping[int, float]
+    strategy: str
+    budget: int
+    marginals: TrajectoryGMM
+    timings_ms: Mapping[str, float]
+    ego_id: int
+    seed: int = 0
+    model_version: str = ""
+    encoded: EncodedScene | None = field(default=None, repr=False, compare=False)
+    """The encoding `select` ran on (reused by `predict_conditional` for the same scene)."""
+
+    def __repr__(self) -> str:
+        sel = ", ".join(f"{int(i)}: {self.scores.get(int(i), float('nan')):.3g}" for i in self.selected_ids)
+        return (
+            f"Selection(strategy={self.strategy!r}, budget={self.budget}, selected={{{sel}}}, "
+            f"context={len(self.context_ids)}, invalid={len(self.invalid_ids)}, "
+            f"dropped={len(self.dropped_ids)}, "
+            f"total_ms={self.timings_ms.get('total', 0.0):.2f})"
+        )
+
+    def to_dict(self, with_marginals: bool = True) -> dict[str, Any]:
+        """JSON-ready dict.
+
+        Args:
+            with_marginals: include the marginal mixtures (nested lists, (N, K, F, 2) means etc.).
+
+        Returns:
+            Ids as lists, scores keyed by id string, timings, and optionally the marginals.
+        """
+        out: dict[str, Any] = {
+            "strategy": self.strategy,
+            "budget": self.budget,
+            "ego_id": self.ego_id,
+            "selected_ids": [int(i) for i in self.selected_ids],
+            "context_ids": [int(i) for i in self.context_ids],
+            "invalid_ids": [int(i) for i in self.invalid_ids],
+            "dropped_ids": [int(i) for i in self.dropped_ids],
+            "scores": {str(k): float(v) for k, v in self.scores.items()},
+            "timings_ms": {k: float(v) for k, v in self.timings_ms.items()},
+            "seed": self.seed,
+            "model_version": self.model_version,
+        }
+        if with_marginals:
+            out["marginals"] = self.marginals.to_dict()
+        return out
+
+
+# ---------------------------------------------------------------------- strategy context
+class _Context:
+    """Per-call state shared by the strategies; the model calls they need run lazily, once, timed."""
+
+    def __init__(
+        self,
+        predictor: Predictor,
+        encoded: EncodedScene,
+        config: SelectionConfig,
+        seed: int,
+        timings: dict[str, float],
+    ) -> None:
+        self.predictor = predictor
+        self.encoded = encoded
+        self.config = config
+        self.seed = seed
+        self.timings = timings
+        self.candidates = np.arange(1, encoded.num_agents, dtype=np.int64)  # agent-axis indices
+        self._marginal: TrajectoryGMM | None = None
+        self._mi: NDArrayFloat | None = None
+
+    def distance_m(self) -> NDArrayFloat:
+        """(C,) current distance of each candidate to the ego [m]."""
+        xy = self.encoded.features.agent_xy.astype(np.float64)
+        return np.asarray(np.linalg.norm(xy[self.candidates] - xy[0], axis=-1))
+
+    def marginal(self) -> TrajectoryGMM:
+        """(A,) ego-frame marginals of the ego (index 0) and every candidate, one query-head call."""
+        if self._marginal is None:
+            t0 = time.perf_counter()
+            F = self.predictor.future_steps
+            pred = np.arange(self.encoded.num_agents, dtype=np.int64)
+            self._marginal = self.predictor.predict_ego_frame(
+                self.encoded, np.zeros((1, F, 2)), np.array([MARGINAL]), pred
+            )[0]
+            self.timings["ego_marginal"] += _ms(t0)
+        return self._marginal
+
+    def mutual_information(self) -> NDArrayFloat:
+        """(C,) MI between the ego's and each candidate's future [nats]."""
+        if self._mi is None:
+            ego = self.marginal()[0].top_k(self.config.top_modes)
+            modes, weights = ego.means, ego.mode_probs()
+            t0 = time.perf_counter()
+            F = self.predictor.future_steps
+            q_xy = np.concatenate([np.zeros((1, F, 2), modes.dtype), modes])
+            q_agent = np.array([MARGINAL] + [0] * modes.shape[0], dtype=np.int64)
+            out = self.predictor.predict_ego_frame(self.encoded, q_xy, q_agent, self.candidates)
+            self.timings["conditionals"] += _ms(t0)
+            t0 = time.perf_counter()
+            rng = np.random.default_rng(self.seed)
+            self._mi = mutual_information(weights, out[1:], out[0], self.config.num_samples, rng, self.config.estimator)
+            self.timings["mi"] += _ms(t0)
+        return self._mi
+
+
+StrategyFn = Callable[[_Context], tuple[NDArrayInt, NDArrayFloat]]
+"""A strategy: context -> (candidate positions best first (C,), scores (C,), higher = more important)."""
+
+STRATEGIES: dict[str, StrategyFn] = {}
+"""Selection strategies by name (`register_strategy`)."""
+
+
+def register_strategy(name: str) -> Callable[[StrategyFn], StrategyFn]:
+    """Decorator adding a strategy to `STRATEGIES`.
+
+    Args:
+        name: the strategy's name (``select(..., strategy=name)``).
+
+    Returns:
+        The decorator (returns the function unchanged).
+    """
+
+    def add(fn: StrategyFn) -> StrategyFn:
+        STRATEGIES[name] = fn
+        return fn
+
+    return add
+
+
+def _rank(scores: NDArrayFloat, tie: NDArrayFloat) -> NDArrayInt:
+    """Positions by descending score, ties broken by ascending ``tie`` (distance)."""
+    return np.lexsort((tie, -scores)).astype(np.int64)
+
+
+@register_strategy("mi")
+def _mi_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
+    mi = ctx.mutual_information()
+    return _rank(mi, ctx.distance_m()), mi
+
+
+@register_strategy("distance")
+def _distance_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
+    d = ctx.distance_m()
+    return np.argsort(d, kind="stable").astype(np.int64), -d
+
+
+@register_strategy("hybrid")
+def _hybrid_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
+    mi = ctx.mutual_information()
+    marg = ctx.marginal()
+    best = marg.top_k(1).means[:, 0]  # (A, F, 2) most likely mode of every agent
+    now = ctx.encoded.features.agent_xy.astype(np.float64)[:, None]  # (A, 1, 2)
+    path = np.concatenate([now, best.astype(np.float64)], axis=1)  # (A, 1 + F, 2)
+    gap = np.linalg.norm(path[ctx.candidates] - path[0], axis=-1).min(axis=1)  # (C,)
+    close = gap <= ctx.config.hybrid_radius_m
+    first = np.flatnonzero(close)[np.argsort(gap[close], kind="stable")]
+    rest = np.flatnonzero(~close)
+    rest = rest[_rank(mi[rest], ctx.distance_m()[rest])]
+    return np.concatenate([first, rest]).astype(np.int64), mi
+
+
+# ---------------------------------------------------------------------- public API
+def _ms(t0: float) -> float:
+    return 1e3 * (time.perf_counter() - t0)
+
+
+def _check_budget(budget: Any) -> int:
+    if isinstance(budget, bool) or not isinstance(budget, int | np.integer):
+        raise SceneError(f"budget: expected a non-negative int, got {type(budget).__name__}")
+    if budget < 0:
+        raise SceneError(f"budget: must be >= 0, got {budget}")
+    return int(budget)
+
+
+def _predictor(predictor: Predictor | None) -> Predictor:
+    return Predictor.default() if predictor is None else predictor
+
+
+def select(
+    scene: Scene,
+    budget: int,
+    *,
+    strategy: str = "mi",
+    predictor: Predictor | None = None,
+    seed: int = 0,
+    config: SelectionConfig = SelectionConfig(),
+) -> Selection:
+    """Choose at most ``budget`` agents for full prediction and predict their marginals.
+
+    Args:
+        scene: a validated scene (ego at ``scene.ego_index``).
+        budget: agents to predict at most (>= 0; the ego is never counted).
+        strategy: a key of `STRATEGIES` (``"mi"``, ``"distance"``, ``"hybrid"``).
+        predictor: the model; None uses the shipped one (`Predictor.default`, cached).
+        seed: seed of the MI estimate (same scene, model and seed -> same selection).
+        config: selection knobs.
+
+    Returns:
+        The selection; ``marginals`` is world-frame of batch (N,), aligned with ``selected_ids``.
+
+    Raises:
+        SceneError: malformed scene, budget, or a scene that does not fit the model.
+        ValueError: unknown strategy.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(scene, Scene):
+        raise SceneError(f"scene: expected a cbp_prio.Scene, got {type(scene).__name__}")
+    n_budget = _check_budget(budget)
+    try:
+        strategy_fn = STRATEGIES[strategy]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown strategy {strategy!r}; known: {sorted(STRATEGIES)}") from None
+    pred = _predictor(predictor)
+    timings = dict.fromkeys(TIMING_KEYS, 0.0)
+    t0 = time.perf_counter()
+    feats = pred.features(scene)
+    kept_ids = scene.ids[feats.agent_index].astype(np.int64)
+    common: dict[str, Any] = {
+        "invalid_ids": feats.invalid_ids.astype(np.int64),
+        "dropped_ids": feats.dropped_ids.astype(np.int64),
+        "strategy": strategy,
+        "budget": n_budget,
+        "ego_id": scene.ego_id,
+        "seed": int(seed),
+        "model_version": pred.model_version,
+    }
+    if feats.num_agents <= 1:  # ego alone: nothing to score, no graph runs
+        timings["encode"] = _ms(t0)
+        timings["total"] = _ms(t_start)
+        return Selection(
+            selected_ids=np.zeros(0, np.int64),
+            context_ids=np.zeros(0, np.int64),
+            scores={},
+            marginals=pred.empty_gmm((0,)),
+            timings_ms=timings,
+            **common,
+        )
+    encoded = pred.encode(scene, feats)
+    timings["encode"] = _ms(t0)
+    ctx = _Context(pred, encoded, config, int(seed), timings)
+    order, scores = strategy_fn(ctx)
+    if not np.all(np.isfinite(scores)):
+        raise FloatingPointError(f"strategy {strategy!r} produced non-finite scores")
+    chosen = ctx.candidates[order[:n_budget]]
+    chosen_set = set(chosen.tolist())
+    context = np.array([i for i in ctx.candidates.tolist() if i not in chosen_set], dtype=np.int64)
+    if chosen.size:
+        t0 = time.perf_counter()
+        final = pred.predict_ego_frame(encoded, np.zeros((1, pred.future_steps, 2)), np.array([MARGINAL]), chosen)
+        marginals = pred.to_world(encoded, final[0])
+        timings["final"] = _ms(t0)
+    else:
+        marginals = pred.empty_gmm((0,))
+    timings["total"] = _ms(t_start)
+    return Selection(
+        selected_ids=kept_ids[chosen],
+        context_ids=kept_ids[context],
+        scores={int(kept_ids[c]): float(s) for c, s in zip(ctx.candidates, scores, strict=True)},
+        marginals=marginals,
+        timings_ms=timings,
+        encoded=encoded,
+        **common,
+    )
+
+
+def _encoded_for(scene: Scene, predictor: Predictor, selection: Selection | None) -> EncodedScene:
+    cached = None if selection is None else selection.encoded
+    if (
+        cached is not None
+        and cached.scene is scene
+        and selection is not None
+        and selection.model_version == predictor.model_version
+    ):
+        return cached
+    return predictor.encode(scene)
+
+
+def predict_conditional(
+    scene: Scene,
+    selection: Selection,
+    ego_plans: NDArrayFloat,
+    predictor: Predictor | None = None,
+) -> TrajectoryGMM:
+    """Predictions of the selected agents given each candidate ego plan, in one batched call.
+
+    Args:
+        scene: the scene the selection was made on (its encoding is reused when it is the same object).
+        selection: from `select`.
+        ego_plans: (P, F, 2) candidate ego trajectories, world frame, at the model's dt.
+        predictor: the model; None uses the shipped one.
+
+    Returns:
+        World-frame mixtures of batch (P, N), N = ``len(selection.selected_ids)`` (rows in that
+        order); N = 0 gives an empty batch without running a graph.
+
+    Raises:
+        SceneError: malformed plans, or a selected id that is not a kept agent of the scene.
+    """
+    if not isinstance(scene, Scene):
+        raise SceneError(f"scene: expected a cbp_prio.Scene, got {type(scene).__name__}")
+    pred = _predictor(predictor)
+    plans = check_trajectories("ego_plans", ego_plans, pred.future_steps)
+    ids = np.asarray(selection.selected_ids, dtype=np.int64)
+    if ids.size == 0:
+        return pred.empty_gmm((plans.shape[0], 0))
+    encoded = _encoded_for(scene, pred, selection)
+    index = encoded.indices_of(ids)
+    plans_ego = encoded.frame.to_ego(plans)
+    gmm = pred.predict_ego_frame(encoded, plans_ego, np.zeros(plans.shape[0], np.int64), index)
+    return pred.to_world(encoded, gmm)
+
+
+def influence(
+    scene: Scene,
+    ego_plans: NDArrayFloat,
+    predictor: Predictor | None = None,
+    *,
+    agent_ids: NDArrayInt | None = None,
+    num_samples: int = DEFAULT_NUM_SAMPLES,
+    seed: int = 0,
+    estimator: str = DEFAULT_ESTIMATOR,
+) -> tuple[NDArrayFloat, NDArrayInt]:
+    """How much each ego plan changes each agent's prediction: ``KL[p(S^n | plan) || p(S^n)]`` (paper Eq. 2).
+
+    One query-head call with Q = 1 + P rows (row 0 marginal, then one row per plan) predicting all
+    the agents; the KL is estimated in the ego frame (it is invariant to the frame).
+
+    Args:
+        scene: a validated scene.
+        ego_plans: (P, F, 2) candidate ego trajectories, world frame.
+        predictor: the model; None uses the shipped one.
+        agent_ids: (A',) ids to score (default: every kept agent but the ego).
+        num_samples: samples per KL estimate.
+        seed: seed of the estimate.
+        estimator: KL estimator name.
+
+    Returns:
+        (P, A') KL in nats and the (A',) agent ids of the columns.
+
+    Raises:
+        SceneError: malformed scene or plans, or an id that is not a kept agent.
+    """
+    if not isinstance(scene, Scene):
+        raise SceneError(f"scene: expected a cbp_prio.Scene, got {type(scene).__name__}")
+    pred = _predictor(predictor)
+    plans = check_trajectories("ego_plans", ego_plans, pred.future_steps)
+    feats: SceneFeatures = pred.features(scene)
+    kept_ids = scene.ids[feats.agent_index].astype(np.int64)
+    ids = kept_ids[1:] if agent_ids is None else np.asarray(agent_ids, dtype=np.int64).reshape(-1)
+    if ids.size == 0:
+        return np.zeros((plans.shape[0], 0)), ids
+    if np.any(ids == scene.ego_id):
+        raise SceneError("agent_ids: the ego cannot be scored against its own plans")
+    encoded = pred.encode(scene, feats)
+    index = encoded.indices_of(ids)
+    F = pred.future_steps
+    q_xy = np.concatenate([np.zeros((1, F, 2)), encoded.frame.to_ego(plans)])
+    q_agent = np.array([MARGINAL] + [0] * plans.shape[0], dtype=np.int64)
+    out = pred.predict_ego_frame(encoded, q_xy, q_agent, index)
+    kl = kl_matrix(out[1:], out[0], num_samples, np.random.default_rng(seed), estimator)
+    return np.asarray(kl, dtype=np.float64), ids

@@ -1,0 +1,599 @@
+"""Checkpoint -> two ONNX graphs + ``manifest.json``, verified against torch before anything counts.
+
+The graphs (torch dynamo exporter, onnxscript, opset 18) are the two halves of `CBPModel`:
+
+- ``cbp_encoder.onnx``: `ENCODER_INPUTS` (batch 1, dynamic A agents and L lanes, L may be 0)
+  -> ``agent_emb`` (1, A, D);
+- ``cbp_query_head.onnx``: ``agent_emb, agent_xy, agent_heading, agent_speed`` (1, A, ...),
+  ``query_xy`` (1, Q, F, 2), ``query_agent`` (1, Q) int64 (-1 marginal), ``predict_index`` (1, N)
+  int64, ``predict_valid`` (1, N) -> the refined ``logits`` (1, Q, N, K), ``means`` (1, Q, N, K, F, 2),
+  ``log_sigmas`` (1, Q, N, K, F, 2), ``rho`` (1, Q, N, K, F), ego frame.
+
+Both are traced with example sizes that are >= 2 and differ from each other (A=7, L=5, Q=3, N=4)
+so that no dimension is frozen. After writing, `verify_export` runs ``onnx.checker`` (full check)
+and compares onnxruntime with torch on generated and AV2 scenes at several sizes (one agent, no
+lanes, 200 agents, padded rows, 1 and 64 queries); a mean difference above `MEANS_TOLERANCE_M` or
+any non-finite output fails the export (`ExportVerificationError`, naming the case and the
+difference). The manifest is written last, so a folder whose verification failed never gets a new
+manifest. All files are written atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import hashlib
+import warnings
+import zlib
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import onnx
+import torch
+from torch import Tensor, nn
+
+from cbp_prio.config import FeatureConfig
+from cbp_prio.features import ENCODER_INPUTS, build_features, stack_features
+from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic
+from cbp_prio.model.config import ExperimentConfig
+from cbp_prio.model.network import CBPModel
+from cbp_prio.model.train import load_model
+from cbp_prio.runtime import (
+    CHECKPOINT_FILE,
+    ENCODER_FILE,
+    ENCODER_OUTPUTS,
+    MANIFEST_FILE,
+    MARGINAL,
+    MODEL_FORMAT_VERSION,
+    QUERY_HEAD_FILE,
+    QUERY_HEAD_OUTPUTS,
+)
+from cbp_prio.runtime_bench import synthetic_scene
+from cbp_prio.scene import Scene
+
+OPSET: Final = 18
+MEANS_TOLERANCE_M: Final = 1e-4
+"""Largest allowed |onnxruntime - torch| of predicted means [m]."""
+EXAMPLE_SIZES: Final = {"A": 7, "L": 5, "Q": 3, "N": 4}
+"""Sizes of the example inputs the graphs are traced with (>= 2 and pairwise different)."""
+_MAX_DIM: Final = 1 << 16
+
+
+class ExportVerificationError(RuntimeError):
+    """onnxruntime and torch disagree (or produce non-finite values) on a verification case."""
+
+
+class EncoderGraph(nn.Module):
+    """`CBPModel.encode` as a module whose inputs are `ENCODER_INPUTS` and output ``agent_emb``."""
+
+    def __init__(self, model: CBPModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self,
+        agent_history: Tensor,
+        agent_history_valid: Tensor,
+        agent_valid: Tensor,
+        agent_xy: Tensor,
+        agent_heading: Tensor,
+        lane_points: Tensor,
+        lane_valid: Tensor,
+    ) -> Tensor:
+        """Run the encoder.
+
+        Args:
+            agent_history: (1, A, H, AGENT_FEATURES).
+            agent_history_valid: (1, A, H) float mask.
+            agent_valid: (1, A) float mask.
+            agent_xy: (1, A, 2) current positions, ego frame [m].
+            agent_heading: (1, A) current headings [rad].
+            lane_points: (1, L, P, LANE_FEATURES), L may be 0.
+            lane_valid: (1, L, P) float mask.
+
+        Returns:
+            (1, A, D) agent embeddings.
+        """
+        return self.model.encode(
+            agent_history, agent_history_valid, agent_valid, agent_xy, agent_heading, lane_points, lane_valid
+        )
+
+
+class QueryHeadGraph(nn.Module):
+    """`CBPModel.query_head` returning only the refined GMM as four tensors."""
+
+    def __init__(self, model: CBPModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self,
+        agent_emb: Tensor,
+        agent_xy: Tensor,
+        agent_heading: Tensor,
+        agent_speed: Tensor,
+        query_xy: Tensor,
+        query_agent: Tensor,
+        predict_index: Tensor,
+        predict_valid: Tensor,
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Run the query head.
+
+        Args:
+            agent_emb: (1, A, D) from the encoder.
+            agent_xy: (1, A, 2) current positions, ego frame [m].
+            agent_heading: (1, A) current headings [rad].
+            agent_speed: (1, A) current speeds [m/s].
+            query_xy: (1, Q, F, 2) query trajectories, ego frame [m].
+            query_agent: (1, Q) int64 query agent index, -1 = marginal.
+            predict_index: (1, N) int64 agents to predict.
+            predict_valid: (1, N) float mask.
+
+        Returns:
+            Refined logits (1, Q, N, K), means (1, Q, N, K, F, 2), log_sigmas (1, Q, N, K, F, 2),
+            rho (1, Q, N, K, F), ego frame.
+        """
+        refined, _ = self.model.query_head(
+            agent_emb,
+            agent_xy,
+            agent_heading,
+            agent_speed,
+            query_xy,
+            query_agent,
+            predict_index,
+            predict_valid,
+        )
+        return refined.logits, refined.means, refined.log_sigmas, refined.rho
+
+
+# ---------------------------------------------------------------------- example inputs
+def _example_encoder_inputs(config: ExperimentConfig) -> dict[str, Tensor]:
+    A, L = EXAMPLE_SIZES["A"], EXAMPLE_SIZES["L"]
+    feats = build_features(synthetic_scene(A, num_lanes=L, seed=1, config=config.features), config.features)
+    arrays = stack_features([feats], num_agents=A, num_lanes=L)
+    return {k: torch.from_numpy(arrays[k]) for k in ENCODER_INPUTS}
+
+
+def _example_query_inputs(config: ExperimentConfig, model: CBPModel) -> dict[str, Tensor]:
+    A, Q, N = EXAMPLE_SIZES["A"], EXAMPLE_SIZES["Q"], EXAMPLE_SIZES["N"]
+    F = config.features.future_steps
+    enc = _example_encoder_inputs(config)
+    with torch.no_grad():
+        emb = model.encode(*(enc[k] for k in ENCODER_INPUTS))
+    rng = np.random.default_rng(2)
+    return {
+        "agent_emb": emb,
+        "agent_xy": enc["agent_xy"],
+        "agent_heading": enc["agent_heading"],
+        "agent_speed": torch.rand(1, A) * 10.0,
+        "query_xy": torch.from_numpy(rng.normal(0.0, 20.0, (1, Q, F, 2)).astype(np.float32)),
+        "query_agent": torch.tensor([[0, MARGINAL, 2]], dtype=torch.int64),
+        "predict_index": torch.tensor([[1, 3, 4, 6]], dtype=torch.int64),
+        "predict_valid": torch.ones(1, N),
+    }
+
+
+def _dims() -> dict[str, Any]:
+    Dim = torch.export.Dim
+    return {
+        "A": Dim("A", min=1, max=_MAX_DIM),
+        "L": Dim("L", min=0, max=_MAX_DIM),
+        "Q": Dim("Q", min=1, max=_MAX_DIM),
+        "N": Dim("N", min=1, max=_MAX_DIM),
+    }
+
+
+ENCODER_DYNAMIC: Final = {
+    "agent_history": "A",
+    "agent_history_valid": "A",
+    "agent_valid": "A",
+    "agent_xy": "A",
+    "agent_heading": "A",
+    "lane_points": "L",
+    "lane_valid": "L",
+}
+QUERY_HEAD_DYNAMIC: Final = {
+    "agent_emb": "A",
+    "agent_xy": "A",
+    "agent_heading": "A",
+    "agent_speed": "A",
+    "query_xy": "Q",
+    "query_agent": "Q",
+    "predict_index": "N",
+    "predict_valid": "N",
+}
+
+
+def _export_one(
+    module: nn.Module, inputs: dict[str, Tensor], dynamic: dict[str, str], output_names: Sequence[str]
+) -> onnx.ModelProto:
+    dims = _dims()
+    dynamic_shapes = {name: {1: dims[axis]} for name, axis in dynamic.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(
+            module,
+            tuple(inputs.values()),
+            dynamo=True,
+            dynamic_shapes=dynamic_shapes,
+            opset_version=OPSET,
+            input_names=list(inputs),
+            output_names=list(output_names),
+            verbose=False,
+        )
+    assert program is not None
+    proto = program.model_proto
+    _name_dynamic_dims(proto, dynamic)
+    return proto
+
+
+def _name_dynamic_dims(proto: onnx.ModelProto, dynamic: dict[str, str]) -> None:
+    """Give the graph inputs' dynamic axis the manifest's name (A, L, Q, N)."""
+    for value in proto.graph.input:
+        axis = dynamic.get(value.name)
+        if axis is None:
+            continue
+        dim = value.type.tensor_type.shape.dim[1]
+        if dim.HasField("dim_param") or not dim.HasField("dim_value"):
+            dim.dim_param = axis
+
+
+def _shape_of(value: onnx.ValueInfoProto) -> list[int | str]:
+    out: list[int | str] = []
+    for d in value.type.tensor_type.shape.dim:
+        out.append(d.dim_value if d.HasField("dim_value") else (d.dim_param or "?"))
+    return out
+
+
+def _io_spec(proto: onnx.ModelProto) -> dict[str, list[dict[str, Any]]]:
+    def one(v: onnx.ValueInfoProto) -> dict[str, Any]:
+        elem = onnx.helper.tensor_dtype_to_np_dtype(v.type.tensor_type.elem_type)
+        return {"name": v.name, "shape": _shape_of(v), "dtype": str(np.dtype(elem))}
+
+    return {"inputs": [one(v) for v in proto.graph.input], "outputs": [one(v) for v in proto.graph.output]}
+
+
+# ---------------------------------------------------------------------- verification
+@dataclass(frozen=True)
+class CaseResult:
+    """Max abs differences onnxruntime - torch of one verification case.
+
+    Attributes:
+        name: the case.
+        sizes: A, L, Q, N of the case.
+        diffs: output name -> max abs difference.
+    """
+
+    name: str
+    sizes: dict[str, int]
+    diffs: dict[str, float]
+
+
+@dataclass(frozen=True)
+class _Case:
+    name: str
+    scene: Scene
+    features: FeatureConfig
+    queries: str  # "marginal", "ego_modes", "mixed64"
+    pad_agents: int = 0
+    pad_lanes: int = 0
+    pad_predict: int = 0
+
+
+def _torch_run(module: nn.Module, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+    with torch.no_grad():
+        out = module(*(torch.from_numpy(v) for v in feeds.values()))
+    outs = out if isinstance(out, tuple) else (out,)
+    return [o.numpy() for o in outs]
+
+
+def _queries(
+    kind: str,
+    feeds_enc: dict[str, np.ndarray],
+    emb_t: np.ndarray,
+    qh: nn.Module,
+    F: int,
+    A: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    if kind == "marginal":
+        return np.zeros((1, 1, F, 2), np.float32), np.full((1, 1), MARGINAL, np.int64)
+    if kind == "ego_modes":
+        feeds = _query_feeds(
+            feeds_enc,
+            emb_t,
+            np.zeros((1, 1, F, 2), np.float32),
+            np.full((1, 1), MARGINAL, np.int64),
+            np.zeros((1, 1), np.int64),
+        )
+        _, means, _, _ = _torch_run(qh, feeds)
+        modes = means[0, 0, 0]  # (K, F, 2) the ego's marginal modes
+        q_xy = np.concatenate([np.zeros((1, F, 2), np.float32), modes])[None]
+        q_agent = np.array([[MARGINAL] + [0] * modes.shape[0]], np.int64)
+        return q_xy.astype(np.float32), q_agent
+    if kind == "mixed64":
+        q_agent = rng.integers(-1, A, size=(1, 64)).astype(np.int64)
+        start = feeds_enc["agent_xy"][0][np.maximum(q_agent[0], 0)]
+        steps = np.arange(1, F + 1)[None, :, None]
+        vel = rng.normal(0.0, 6.0, (64, 1, 2))
+        q_xy = start[:, None, :] + vel * steps * 0.2
+        return q_xy[None].astype(np.float32), q_agent
+    raise ValueError(kind)
+
+
+def _query_feeds(
+    enc: dict[str, np.ndarray],
+    emb: np.ndarray,
+    query_xy: np.ndarray,
+    query_agent: np.ndarray,
+    predict_index: np.ndarray,
+    predict_valid: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    pv = np.ones(predict_index.shape, np.float32) if predict_valid is None else predict_valid
+    return {
+        "agent_emb": emb,
+        "agent_xy": enc["agent_xy"],
+        "agent_heading": enc["agent_heading"],
+        "agent_speed": enc["agent_speed"],
+        "query_xy": query_xy,
+        "query_agent": query_agent,
+        "predict_index": predict_index,
+        "predict_valid": pv,
+    }
+
+
+def default_cases(features: FeatureConfig, av2_dir: Path | None, data_dir: Path | None) -> list[_Case]:
+    """The verification cases: generated scenes at several sizes, AV2 and SUMO scenes when available.
+
+    Args:
+        features: the model's feature config.
+        av2_dir: an AV2 scenario folder (skipped when None or unreadable).
+        data_dir: a generated data folder whose first scenes are added (skipped when None/absent).
+
+    Returns:
+        The cases.
+    """
+    wide = dataclasses.replace(features, max_agents=max(features.max_agents, 200))
+    cases = [
+        _Case(
+            "ego_only_no_lanes",
+            synthetic_scene(1, num_lanes=0, seed=10, config=features),
+            features,
+            "marginal",
+        ),
+        _Case(
+            "generated_no_lanes",
+            synthetic_scene(6, num_lanes=0, seed=11, config=features),
+            features,
+            "ego_modes",
+        ),
+        _Case(
+            "generated_padded",
+            synthetic_scene(9, num_lanes=3, seed=12, config=features),
+            features,
+            "ego_modes",
+            pad_agents=3,
+            pad_lanes=2,
+            pad_predict=2,
+        ),
+        _Case("generated_2_agents_1_query", synthetic_scene(2, seed=13, config=features), features, "marginal"),
+        _Case(
+            "generated_16_agents_64_queries",
+            synthetic_scene(16, seed=14, config=features),
+            features,
+            "mixed64",
+        ),
+        _Case(
+            "generated_200_agents",
+            synthetic_scene(200, num_lanes=12, seed=15, config=wide),
+            wide,
+            "ego_modes",
+        ),
+    ]
+    if data_dir is not None and (data_dir / "index.json").is_file():
+        from itertools import islice
+
+        from cbp_prio.sources.shards import iter_scenes
+
+        for i, scene in enumerate(islice(iter_scenes(data_dir), 2)):
+            cases.append(_Case(f"sumo_{i}_ego_modes", scene, features, "ego_modes"))
+    if av2_dir is not None:
+        try:
+            from cbp_prio.sources.av2 import load_scenario
+
+            scene = load_scenario(av2_dir, features)
+        except (ImportError, FileNotFoundError) as e:
+            warnings.warn(f"AV2 verification skipped: {e}", stacklevel=2)
+        else:
+            cases.append(_Case("av2_marginal", scene, features, "marginal"))
+            cases.append(_Case("av2_ego_modes", scene, features, "ego_modes"))
+            cases.append(_Case("av2_64_queries", scene, features, "mixed64"))
+    return cases
+
+
+def verify_export(
+    model: CBPModel,
+    out_dir: Path,
+    cases: Iterable[_Case],
+    tolerance_m: float = MEANS_TOLERANCE_M,
+) -> list[CaseResult]:
+    """Check the written graphs and compare onnxruntime with torch on every case.
+
+    Args:
+        model: the torch model the graphs were exported from (eval mode).
+        out_dir: folder holding the two graphs.
+        cases: verification cases (`default_cases`).
+        tolerance_m: largest allowed max abs difference of the means [m].
+
+    Returns:
+        One result per case.
+
+    Raises:
+        ExportVerificationError: a graph fails ``onnx.checker``, an output is non-finite, or the
+            means differ by more than ``tolerance_m`` (the message names the case and the value).
+    """
+    import onnxruntime as ort
+
+    sessions = {}
+    for name in (ENCODER_FILE, QUERY_HEAD_FILE):
+        path = out_dir / name
+        try:
+            onnx.checker.check_model(onnx.load(str(path)), full_check=True)
+        except onnx.checker.ValidationError as e:
+            raise ExportVerificationError(f"{path}: onnx.checker failed: {e}") from e
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3
+        sessions[name] = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    enc_t, qh_t = EncoderGraph(model).eval(), QueryHeadGraph(model).eval()
+    F = model.features.future_steps
+    results = []
+    for case in cases:
+        rng = np.random.default_rng(zlib.crc32(case.name.encode()))
+        feats = build_features(case.scene, case.features)
+        A_real = feats.num_agents
+        arrays = stack_features(
+            [feats],
+            num_agents=A_real + case.pad_agents,
+            num_lanes=feats.lane_points.shape[0] + case.pad_lanes,
+        )
+        A = A_real + case.pad_agents
+        enc_feeds = {k: arrays[k] for k in ENCODER_INPUTS}
+        (emb_o,) = sessions[ENCODER_FILE].run(list(ENCODER_OUTPUTS), enc_feeds)
+        (emb_t,) = _torch_run(enc_t, enc_feeds)
+        q_xy, q_agent = _queries(case.queries, arrays, emb_t, qh_t, F, A_real, rng)
+        predict = np.arange(A_real, dtype=np.int64)
+        valid = np.ones(A_real, np.float32)
+        if case.pad_predict:
+            predict = np.concatenate([predict, np.zeros(case.pad_predict, np.int64)])
+            valid = np.concatenate([valid, np.zeros(case.pad_predict, np.float32)])
+        feeds_t = _query_feeds(arrays, emb_t, q_xy, q_agent, predict[None], valid[None])
+        feeds_o = dict(feeds_t, agent_emb=emb_o)
+        out_o = sessions[QUERY_HEAD_FILE].run(list(QUERY_HEAD_OUTPUTS), feeds_o)
+        out_t = _torch_run(qh_t, feeds_t)
+        diffs = {"agent_emb": float(np.abs(emb_o - emb_t).max()) if emb_o.size else 0.0}
+        for name, o, t in zip(QUERY_HEAD_OUTPUTS, out_o, out_t, strict=True):
+            if not np.isfinite(o).all():
+                raise ExportVerificationError(f"case {case.name}: onnxruntime output {name} is not finite")
+            diffs[name] = float(np.abs(o - t).max())
+        if not np.isfinite(emb_o).all():
+            raise ExportVerificationError(f"case {case.name}: onnxruntime agent_emb is not finite")
+        sizes = {
+            "A": A,
+            "L": int(arrays["lane_valid"].shape[1]),
+            "Q": int(q_xy.shape[1]),
+            "N": int(predict.size),
+        }
+        results.append(CaseResult(case.name, sizes, diffs))
+        if not diffs["means"] <= tolerance_m:
+            raise ExportVerificationError(
+                f"case {case.name} {sizes}: max |means onnxruntime - torch| = {diffs['means']:.3g} m "
+                f"> {tolerance_m:g} m (all diffs: {diffs})"
+            )
+    return results
+
+
+# ---------------------------------------------------------------------- the export
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def export_model(
+    checkpoint: str | Path,
+    out_dir: str | Path,
+    eval_json: str | Path | None = None,
+    av2_dir: str | Path | None = None,
+    data_dir: str | Path | None = None,
+    model_version: str | None = None,
+    verify: bool = True,
+) -> dict[str, Any]:
+    """Export a checkpoint to a models folder and verify it.
+
+    Args:
+        checkpoint: ``model.pt`` (or a folder holding it).
+        out_dir: destination folder (created); the checkpoint is copied there when it lives elsewhere.
+        eval_json: optional output of ``cbp-prio evaluate`` stored as the manifest's ``evaluation``.
+        av2_dir: AV2 scenario folder for the verification (None: skip that case).
+        data_dir: generated data folder whose first scenes join the verification (None: skip).
+        model_version: the manifest's model version (default: ``meta.model_version`` of the
+            checkpoint, else ``cbp-<first 12 hex of the checkpoint's sha256>``).
+        verify: run `verify_export` (the manifest is only written when it passes).
+
+    Returns:
+        The manifest written.
+
+    Raises:
+        ExportVerificationError: verification failed (graphs are left, the manifest is not written).
+    """
+    import json
+
+    ckpt = Path(checkpoint)
+    if ckpt.is_dir():
+        ckpt = ckpt / CHECKPOINT_FILE
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_bytes = ckpt.read_bytes()
+    ckpt_sha = _sha256(ckpt_bytes)
+    model, config, meta = load_model(ckpt)
+    model.eval()
+
+    enc_proto = _export_one(
+        EncoderGraph(model).eval(), _example_encoder_inputs(config), ENCODER_DYNAMIC, ENCODER_OUTPUTS
+    )
+    qh_proto = _export_one(
+        QueryHeadGraph(model).eval(),
+        _example_query_inputs(config, model),
+        QUERY_HEAD_DYNAMIC,
+        QUERY_HEAD_OUTPUTS,
+    )
+    graphs: dict[str, Any] = {}
+    for key, file, proto in (("encoder", ENCODER_FILE, enc_proto), ("query_head", QUERY_HEAD_FILE, qh_proto)):
+        data = proto.SerializeToString()
+        write_bytes_atomic(out / file, data)
+        graphs[key] = {"file": file, "sha256": _sha256(data), "bytes": len(data), **_io_spec(proto)}
+    if ckpt.resolve().parent != out.resolve():
+        write_bytes_atomic(out / CHECKPOINT_FILE, ckpt_bytes)
+
+    results: list[CaseResult] = []
+    if verify:
+        cases = default_cases(config.features, Path(av2_dir) if av2_dir else None, Path(data_dir) if data_dir else None)
+        results = verify_export(model, out, cases)
+
+    evaluation = None
+    if eval_json is not None:
+        evaluation = json.loads(Path(eval_json).read_text())
+    elif isinstance(meta.get("evaluation"), dict):
+        evaluation = meta["evaluation"]
+    manifest: dict[str, Any] = {
+        "format_version": MODEL_FORMAT_VERSION,
+        "model_version": model_version or str(meta.get("model_version") or f"cbp-{ckpt_sha[:12]}"),
+        "created_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "opset": OPSET,
+        "graphs": graphs,
+        "dynamic_axes": {
+            "A": "agents (ego first, >= 1)",
+            "L": "lane pieces (>= 0)",
+            "Q": "queries (>= 1)",
+            "N": "predicted agents (>= 1)",
+        },
+        "batch_size": 1,
+        "feature_config": dataclasses.asdict(config.features),
+        "num_modes": config.model.num_modes,
+        "hidden": config.model.hidden,
+        "future_steps": config.features.future_steps,
+        "history_steps": config.features.history_steps,
+        "dt_s": config.features.dt_s,
+        "model_config": config.to_dict()["model"],
+        "training": meta,
+        "evaluation": evaluation,
+        "checkpoint": {"file": CHECKPOINT_FILE, "sha256": ckpt_sha},
+        "verification": {
+            "means_tolerance_m": MEANS_TOLERANCE_M,
+            "cases": [dataclasses.asdict(r) for r in results],
+        },
+        "exporter": {"torch": torch.__version__, "onnx": onnx.__version__, "dynamo": True},
+    }
+    write_json_atomic(out / MANIFEST_FILE, manifest)
+    return manifest
