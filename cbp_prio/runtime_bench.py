@@ -173,7 +173,7 @@ def torch_predictor(checkpoint: str | os.PathLike[str], manifest: Mapping[str, A
     model, _, _ = load_model(checkpoint)
 
     def head(*args: Any) -> tuple[Any, ...]:
-        refined, _ = model.query_head(*args)
+        refined, _ = model.query_head(*args, with_first=False)  # type: ignore[misc]
         return refined.logits, refined.means, refined.log_sigmas, refined.rho
 
     return Predictor(

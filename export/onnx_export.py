@@ -145,6 +145,7 @@ class QueryHeadGraph(nn.Module):
             query_agent,
             predict_index,
             predict_valid,
+            with_first=False,
         )
         return refined.logits, refined.means, refined.log_sigmas, refined.rho
 

@@ -78,6 +78,7 @@ def predict_queries(
             torch.from_numpy(query_agents[None].astype(np.int64)),
             torch.from_numpy(predict[None].astype(np.int64)),
             torch.ones(1, predict.shape[0]),
+            with_first=False,
         )
     return gmm_to_numpy(refined)
 

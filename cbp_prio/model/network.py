@@ -225,7 +225,7 @@ class CBPModel(nn.Module):
         query_agent: Tensor,
         predict_index: Tensor,
         predict_valid: Tensor,
-    ) -> tuple[GMMTensors, GMMTensors]:
+    ) -> tuple[GMMTensors, GMMTensors | None]:
         """`encode` then `query_head` (arguments as there); returns (refined, first decoding)."""
         emb = self.encode(
             agent_history, agent_history_valid, agent_valid, agent_xy, agent_heading, lane_points, lane_valid
@@ -309,7 +309,8 @@ class CBPModel(nn.Module):
         query_agent: Tensor,
         predict_index: Tensor,
         predict_valid: Tensor,
-    ) -> tuple[GMMTensors, GMMTensors]:
+        with_first: bool = True,
+    ) -> tuple[GMMTensors, GMMTensors | None]:
         """Decode GMMs of the predicted agents for each query.
 
         Args:
@@ -321,9 +322,11 @@ class CBPModel(nn.Module):
             query_agent: (B, Q) int64 index of the query agent, -1 for a marginal query.
             predict_index: (B, N) int64 agent indices to predict.
             predict_valid: (B, N) float mask over ``predict_index``.
+            with_first: also return the first decoding's full GMM (training's auxiliary loss);
+                inference passes False and skips it.
 
         Returns:
-            The refined GMM and the first decoding's GMM, each (B, Q, N, ...).
+            The refined GMM and the first decoding's GMM (or None), each (B, Q, N, ...).
         """
         B, Q, N = query_xy.shape[0], query_xy.shape[1], predict_index.shape[1]
         D = agent_emb.shape[-1]
@@ -364,14 +367,13 @@ class CBPModel(nn.Module):
         h = tgt_emb[:, None].expand(B, Q, N, D)
         if q_feat is not None and fusion in (Fusion.EARLY, Fusion.EARLY_LATE):
             h = h + self.fuse(h + q_feat)
-        first = self._decode(self.decoder1, h, tgt_xy, cos, sin, tgt_speed)
+        raw1 = self._raw(self.decoder1, h)
+        first = self._gmm_from_raw(raw1, tgt_xy, cos, sin, tgt_speed) if with_first else None
 
-        # GNN refinement among the predicted agents
-        probs = torch.softmax(first.logits, dim=-1)  # (B, Q, N, K)
-        local_means = _to_local(
-            first.means, tgt_xy[:, None, :, None, None, :], cos[:, None, :, None, None], sin[:, None, :, None, None]
-        )
-        mean_traj = (probs[..., None, None] * local_means[..., self.summary_index, :]).sum(dim=3)  # (B, Q, N, S, 2)
+        # GNN refinement among the predicted agents: each node sees a summary of its first decoding
+        probs = torch.softmax(raw1[..., 0], dim=-1)  # (B, Q, N, K)
+        local_means = self._local_means(raw1, tgt_speed, self.summary_index)  # (B, Q, N, K, S, 2)
+        mean_traj = (probs[..., None, None] * local_means).sum(dim=3)  # (B, Q, N, S, 2)
         node = h + self.traj_summary(torch.cat([mean_traj.reshape(B, Q, N, -1) / self.pos_scale, probs], dim=-1))
         if q_feat is not None and fusion in (Fusion.LATE, Fusion.EARLY_LATE):
             node = node + q_feat
@@ -397,16 +399,25 @@ class CBPModel(nn.Module):
         msg = msg + self.edge_value(agg_edges.transpose(1, 2).reshape(B * Q, N, heads * 5))
         node = node + msg.reshape(B, Q, N, D)
         node = node + self.gnn_ff(node)
-        refined = self._decode(self.decoder2, node, tgt_xy, cos, sin, tgt_speed)
+        refined = self._gmm_from_raw(self._raw(self.decoder2, node), tgt_xy, cos, sin, tgt_speed)
         return refined, first
 
-    def _decode(
-        self, decoder: nn.Module, h: Tensor, tgt_xy: Tensor, cos: Tensor, sin: Tensor, speed: Tensor
-    ) -> GMMTensors:
-        """h (B, Q, N, D) → GMM in the ego frame; geometry tensors are (B, N[, 2])."""
+    def _raw(self, decoder: nn.Module, h: Tensor) -> Tensor:
+        """h (B, Q, N, D) → raw decoder outputs (B, Q, N, K, 1 + mean + sigma coefficients)."""
         B, Q, N = h.shape[0], h.shape[1], h.shape[2]
-        K = self.config.num_modes
-        raw = decoder(h).reshape(B, Q, N, K, 1 + self.n_mean + self.n_sigma)
+        return decoder(h).reshape(B, Q, N, self.config.num_modes, 1 + self.n_mean + self.n_sigma)
+
+    def _local_means(self, raw: Tensor, speed: Tensor, steps: Tensor) -> Tensor:
+        """Mode means in each target's own frame at the given step indices: (B, Q, N, K, S, 2)."""
+        B, Q, N, K = raw.shape[0], raw.shape[1], raw.shape[2], raw.shape[3]
+        coeff = raw[..., 1 : 1 + self.n_mean].reshape(B, Q, N, K, self.config.poly_degree, 2)
+        offsets = torch.einsum("fd,bqnkdc->bqnkfc", self.mean_basis[steps], coeff) * 10.0
+        cv = speed[:, None, :, None, None] * self.time_s[steps]
+        return torch.stack([offsets[..., 0] + cv, offsets[..., 1]], dim=-1)
+
+    def _gmm_from_raw(self, raw: Tensor, tgt_xy: Tensor, cos: Tensor, sin: Tensor, speed: Tensor) -> GMMTensors:
+        """Raw decoder outputs → GMM in the ego frame; geometry tensors are (B, N[, 2])."""
+        B, Q, N, K = raw.shape[0], raw.shape[1], raw.shape[2], raw.shape[3]
         logits = raw[..., 0]
         coeff = raw[..., 1 : 1 + self.n_mean].reshape(B, Q, N, K, self.config.poly_degree, 2)
         s_coeff = raw[..., 1 + self.n_mean :].reshape(B, Q, N, K, self.config.sigma_degree + 1, 3)

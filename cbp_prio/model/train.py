@@ -78,6 +78,7 @@ def compute_loss(
         Scalar loss and a dict of logged floats.
     """
     refined, first = model(*(batch[k] for k in MODEL_INPUT_NAMES))
+    assert first is not None
     tgt_xy = batch["target_xy"][:, None]
     tgt_valid = batch["target_valid"][:, None]
     nll2, _ = _gmm_nll(refined, tgt_xy, tgt_valid)
