@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m planner_demo --demo
+	$(PY) -m planner_demo --demo --strategy mi --budget 4 --frames out/demo_frames.png --json out/demo.json
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -206,7 +206,7 @@ def evaluate(
     """
     from itertools import islice
 
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.train import data_summary, load_model
     from cbp_prio.sources.shards import iter_scenes
 
     model, _, _ = load_model(model_path)
@@ -215,5 +215,5 @@ def evaluate(
         scenes = islice(scenes, max_scenes)
     summary = summarise(score_pairs(model, scenes, max_queries=max_queries, progress=progress))
     summary["model"] = str(model_path)
-    summary["data"] = str(data_dir)
+    summary["data"] = data_summary(data_dir)
     return summary

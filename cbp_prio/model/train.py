@@ -130,6 +130,26 @@ def _lr(step: int, config: ExperimentConfig) -> float:
     return tc.learning_rate * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
 
 
+def data_summary(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
+    """What a model was trained or evaluated on: the generator's arguments, seeds and counts.
+
+    Args:
+        data_dir: a folder written by ``cbp-prio generate``.
+
+    Returns:
+        ``{"dir", "arguments", "seed_policy", "summary"}`` from its ``index.json``.
+    """
+    from cbp_prio.sources.shards import load_index
+
+    index = load_index(data_dir)
+    return {
+        "dir": str(data_dir),
+        "arguments": index.get("arguments"),
+        "seed_policy": index.get("seed_policy"),
+        "summary": index.get("summary"),
+    }
+
+
 def build_model(config: ExperimentConfig) -> CBPModel:
     """A freshly initialised model, seeded by the training seed."""
     torch.manual_seed(config.train.seed)
@@ -164,6 +184,7 @@ def train(
     config: ExperimentConfig,
     *,
     resume: bool = False,
+    init_from: str | os.PathLike[str] | None = None,
     max_scenes: int | None = None,
     progress: bool = True,
 ) -> Path:
@@ -175,6 +196,9 @@ def train(
             ``metrics.jsonl``, ``config.json``.
         config: the experiment.
         resume: continue from ``out_dir/checkpoint.pt`` exactly.
+        init_from: warm start: initial weights from this ``model.pt`` (same model config), with a
+            fresh optimiser and learning-rate schedule; recorded in the meta (``init_from``, and the
+            steps and time of that model added to this run's).
         max_scenes: use only the first scenes of the data.
         progress: show a progress bar (rank 0).
 
@@ -201,6 +225,17 @@ def train(
         raise ValueError(f"{data_dir}: {data.num_scenes} scenes is too few to train on")
 
     model = build_model(config)
+    prior: dict[str, Any] = {}
+    if init_from is not None:
+        init_model, init_config, prior = load_model(init_from)
+        if init_config.model != config.model:
+            raise ValueError(f"{init_from}: model config differs from the one given; cannot warm start")
+        model.load_state_dict(init_model.state_dict())
+        prior = {
+            "init_from": str(init_from),
+            "prior_steps": int(prior.get("steps", 0)) + int(prior.get("prior_steps", 0)),
+            "prior_train_time_s": float(prior.get("train_time_s", 0.0)) + float(prior.get("prior_train_time_s", 0.0)),
+        }
     optim = torch.optim.AdamW(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
     start, elapsed = 0, 0.0
     if resume:
@@ -248,6 +283,8 @@ def train(
             "train_scenes": train_scenes,
             "batch_size": tc.batch_size,
             "data_dir": str(data_dir),
+            "data": data_summary(data_dir),
+            **prior,
         }
         _atomic_torch_save(
             {

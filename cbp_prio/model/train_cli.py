@@ -21,6 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="folder written by `cbp-prio generate`")
     parser.add_argument("--out", required=True, help="run folder (checkpoint.pt, model.pt, metrics.jsonl)")
     parser.add_argument("--resume", action="store_true", help="continue exactly from OUT/checkpoint.pt")
+    parser.add_argument("--init-from", default=None, help="warm start from this model.pt (fresh optimiser/schedule)")
     parser.add_argument("--steps", type=int, default=d.train.steps)
     parser.add_argument("--batch-size", type=int, default=d.train.batch_size)
     parser.add_argument("--lr", type=float, default=d.train.learning_rate)
@@ -80,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         config_from_args(args),
         resume=args.resume,
+        init_from=args.init_from,
         max_scenes=args.max_scenes,
         progress=not args.no_progress,
     )

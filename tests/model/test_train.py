@@ -63,3 +63,16 @@ def test_resume_refuses_a_different_config(tiny_data: Path, tmp_path: Path) -> N
         train(
             tiny_data, tmp_path, replace(cfg, train=replace(cfg.train, learning_rate=1.0)), resume=True, progress=False
         )
+
+
+def test_warm_start_begins_where_the_model_left_off(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(steps=40, log_every=5, checkpoint_every=40)
+    first = train(tiny_data, tmp_path / "first", cfg, progress=False)
+    short = tiny_config(steps=5, log_every=5, checkpoint_every=5)
+    train(tiny_data, tmp_path / "fresh", short, progress=False)
+    train(tiny_data, tmp_path / "warm", short, init_from=first, progress=False)
+    fresh = json.loads((tmp_path / "fresh" / METRICS_NAME).read_text().splitlines()[0])
+    warm = json.loads((tmp_path / "warm" / METRICS_NAME).read_text().splitlines()[0])
+    assert warm["loss"] < fresh["loss"]
+    meta = torch.load(tmp_path / "warm" / "model.pt", weights_only=False)["meta"]
+    assert meta["init_from"] == str(first) and meta["prior_steps"] == 40
