@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the shipped model and its Table I from scratch on this CPU (about 2 hours on 2 cores):
-# data -> four fusion variants trained with the same budget -> Table I -> ship the early-fusion
+# data -> four fusion variants trained with the same budget -> Table I -> ship the best (late-fusion)
 # variant into models/ -> ONNX export verified against torch.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -22,8 +22,8 @@ $PY -m cbp_prio.cli fusion-table --data data/test --runs runs/table1 --out repor
 $PY - <<'PYEOF'
 import json
 rows = json.load(open("reports/table1.json"))
-json.dump(rows["early"], open("reports/eval_shipped.json", "w"), indent=2)
+json.dump(rows["late"], open("reports/eval_shipped.json", "w"), indent=2)
 PYEOF
 mkdir -p models
-cp runs/table1/early/model.pt models/model.pt
+cp runs/table1/late/model.pt models/model.pt  # late fusion: best wADE, minADE and conditional gain of the four here
 $PY -m export --checkpoint models/model.pt --out models --eval-json reports/eval_shipped.json --data data/test
