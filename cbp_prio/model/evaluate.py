@@ -19,7 +19,7 @@ import torch
 
 from cbp_prio import metrics
 from cbp_prio.config import TOP_MODES, AgentType
-from cbp_prio.features import SceneFeatures, build_features, stack_features
+from cbp_prio.features import ENCODER_INPUTS, SceneFeatures, build_features, stack_features
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.model.network import CBPModel, GMMTensors
 from cbp_prio.scene import Scene
@@ -55,20 +55,7 @@ def predict_queries(
     x = stack_features([feats])
     t = {k: torch.from_numpy(v) for k, v in x.items()}
     with torch.no_grad():
-        emb = model.encode(
-            *(
-                t[k]
-                for k in (
-                    "agent_history",
-                    "agent_history_valid",
-                    "agent_valid",
-                    "agent_xy",
-                    "agent_heading",
-                    "lane_points",
-                    "lane_valid",
-                )
-            )
-        )
+        emb = model.encode(*(t[k] for k in ENCODER_INPUTS))
         refined, _ = model.query_head(
             emb,
             t["agent_xy"],

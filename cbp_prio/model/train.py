@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cbp_prio.features import ENCODER_INPUTS
 from cbp_prio.model.config import ExperimentConfig
 from cbp_prio.model.data import FeatureArrays, sample_batch
 from cbp_prio.model.losses import closest_mode_nll, overlap_loss
@@ -30,13 +31,7 @@ CHECKPOINT_NAME = "checkpoint.pt"
 MODEL_NAME = "model.pt"
 METRICS_NAME = "metrics.jsonl"
 MODEL_INPUT_NAMES = (
-    "agent_history",
-    "agent_history_valid",
-    "agent_valid",
-    "agent_xy",
-    "agent_heading",
-    "lane_points",
-    "lane_valid",
+    *ENCODER_INPUTS,
     "agent_speed",
     "query_xy",
     "query_agent",
