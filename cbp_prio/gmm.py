@@ -397,7 +397,7 @@ class TrajectoryGMM:
         if R.shape != (2, 2) or o.shape != (2,):
             raise ValueError(f"TrajectoryGMM.transform: expected (2, 2) and (2,), got {R.shape} and {o.shape}")
         means = self.means @ R.T + o
-        cov = np.einsum("ij,...jk,lk->...il", R, self.covariance(), R)
+        cov = np.einsum("ij,...jk,lk->...il", R, self.covariance(), R, optimize=True)
         return TrajectoryGMM.from_covariance(self.logits, means, cov)
 
     def to_dict(self) -> dict[str, Any]:
