@@ -132,6 +132,18 @@ def test_cli_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert load_index(tmp_path / "c")["summary"]["num_scenes"] == 5
 
 
+def test_cli_with_a_relative_out_leaves_nothing_in_the_working_folder(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    args = parser.parse_args(["--out", "rel", "--scenes", "3", "--seed", "2009", "--workers", "1", "--no-progress"])
+    assert cli.run(args) == 0
+    assert load_index(tmp_path / "rel")["summary"]["num_scenes"] == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rel"]  # no stray routes.rou.xml
+
+
 def test_seeds_of_train_and_test_never_meet() -> None:
     assert unit_seed(TEST_SEED_MIN - 1, 99_999) < unit_seed(TEST_SEED_MIN, 0)
     with pytest.raises(ValueError):

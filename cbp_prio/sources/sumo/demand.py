@@ -138,7 +138,7 @@ def write_trips(net_file: Path, out_file: Path, seed: int, spec: DemandSpec, end
     """
     cmd = [
         sys.executable, str(sumo_tools_dir() / "randomTrips.py"),
-        "-n", str(net_file), "-o", str(out_file), "--seed", str(seed % (2**31 - 1)),
+        "-n", str(Path(net_file).resolve()), "-o", str(Path(out_file).resolve()), "--seed", str(seed % (2**31 - 1)),
         "-b", "0", "-e", f"{end_s:.1f}", "--period", f"{spec.period_s:.4f}",
         "--fringe-factor", f"{spec.fringe_factor:.2f}", "--min-distance", "150",
         "--trip-attributes", 'type="mix" departLane="best" departSpeed="max"',
@@ -146,6 +146,8 @@ def write_trips(net_file: Path, out_file: Path, seed: int, spec: DemandSpec, end
     ]
     env = dict(os.environ)
     env.setdefault("SUMO_HOME", str(sumo_tools_dir().parent))
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
+    # --validate makes randomTrips leave a routes.rou.xml in its working folder: keep it beside the trips
+    workdir = Path(out_file).resolve().parent
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env, cwd=workdir)
     if proc.returncode != 0 or not out_file.exists():
         raise DemandError(f"randomTrips failed ({proc.returncode}) on {net_file}: {proc.stderr[-2000:]}")

@@ -337,6 +337,7 @@ def generate(
     Returns:
         The final index.
     """
+    out_dir = Path(out_dir).resolve()  # SUMO's tools run in other working folders: no relative paths
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob(".tmp-*"):
         stale.unlink(missing_ok=True)
