@@ -9,14 +9,6 @@ from typing import Any
 
 HELP = "Table I: evaluate non-conditional / early / late / early+late fusion models side by side"
 
-_ROWS = (
-    ("none", "Non-conditional"),
-    ("early", "Early fusion"),
-    ("late", "Late fusion"),
-    ("early_late", "Early + late fusion"),
-)
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's arguments.
 
@@ -32,35 +24,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-queries", type=int, default=8)
 
 
-def table_markdown(results: dict[str, dict[str, Any]]) -> str:
-    """Markdown of Table I from per-variant evaluation summaries.
-
-    Args:
-        results: variant name → `cbp_prio.model.evaluate.summarise` output.
-
-    Returns:
-        The table (conditional predictions; for the non-conditional model they are its marginals).
-    """
-    lines = [
-        "| Method | wADE^6 (m) | minADE^6 (m) | minFDE^6 (m) | miss rate @2 m | pairs |",
-        "|---|---|---|---|---|---|",
-    ]
-    for key, label in _ROWS:
-        if key not in results:
-            continue
-        c = results[key]["conditional"]
-        lines.append(
-            f"| {label} | {c['wade6']:.3f} ± {c['wade6_se']:.3f} | {c['minade6']:.3f} ± {c['minade6_se']:.3f} "
-            f"| {c['minfde6']:.3f} | {c['miss_rate']:.3f} | {c['pairs']} |"
-        )
-    cv = next(iter(results.values()))["constant_velocity"]
-    lines.append(
-        f"| Constant velocity | {cv['wade6']:.3f} ± {cv['wade6_se']:.3f} | {cv['minade6']:.3f} ± "
-        f"{cv['minade6_se']:.3f} | {cv['minfde6']:.3f} | {cv['miss_rate']:.3f} | {cv['pairs']} |"
-    )
-    return "\n".join(lines) + "\n"
-
-
 def run(args: argparse.Namespace) -> int:
     """Evaluate every variant found and write the table.
 
@@ -72,17 +35,18 @@ def run(args: argparse.Namespace) -> int:
     """
     from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic
     from cbp_prio.model.evaluate import evaluate
+    from cbp_prio.report.page import TABLE1_ROWS, table1_markdown
 
     runs = Path(args.runs)
     results: dict[str, dict[str, Any]] = {}
-    for key, _ in _ROWS:
+    for key, _ in TABLE1_ROWS:
         if (runs / key / "model.pt").exists():
             results[key] = evaluate(runs / key, args.data, max_scenes=args.max_scenes, max_queries=args.max_queries)
     if not results:
         raise SystemExit(f"{runs}: no variant run folders (none/, early/, late/, early_late/) with model.pt")
     out = Path(args.out)
     write_json_atomic(out.with_suffix(".json"), results)
-    md = table_markdown(results)
+    md = table1_markdown(results)
     write_bytes_atomic(out.with_suffix(".md"), md.encode())
     print(md)
     print(json.dumps({"json": str(out.with_suffix(".json")), "markdown": str(out.with_suffix(".md"))}))

@@ -126,6 +126,33 @@ def evaluate_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def table1_markdown(table: Mapping[str, Any]) -> str:
+    """The paper's Table I as Markdown, from ``cbp-prio fusion-table``'s JSON.
+
+    Args:
+        table: fusion variant (``none``, ``early``, ``late``, ``early_late``) → evaluation summary
+            (`cbp_prio.model.evaluate.summarise`); missing variants are left out.
+
+    Returns:
+        One row per variant (its prediction given the query's ground truth; for the non-conditional
+        model that is its marginal) and a constant-velocity row, ± standard errors.
+    """
+    lines = [
+        "| Method | wADE^6 (m) | minADE^6 (m) | minFDE^6 (m) | miss rate @2 m | pairs |",
+        "|---|---|---|---|---|---|",
+    ]
+    rows = [(label, table[key]["conditional"]) for key, label in TABLE1_ROWS if key in table]
+    cv = next(iter(table.values())).get("constant_velocity") if table else None
+    if cv:
+        rows.append(("Constant velocity", cv))
+    for label, c in rows:
+        lines.append(
+            f"| {label} | {_f(c.get('wade6'))} ± {_f(c.get('wade6_se'), 4)} | {_f(c.get('minade6'))} ± "
+            f"{_f(c.get('minade6_se'), 4)} | {_f(c.get('minfde6'))} | {_f(c.get('miss_rate'))} | {c.get('pairs', '')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _table1(table: Mapping[str, Any] | None, source: str | None) -> list[str]:
     if not table:
         return [
@@ -134,25 +161,7 @@ def _table1(table: Mapping[str, Any] | None, source: str | None) -> list[str]:
             "(trains nothing; evaluates the four fusion runs) and rerun the report.",
             "",
         ]
-    lines = [
-        "| Method | wADE^6 (m) | minADE^6 (m) | minFDE^6 (m) | miss rate @2 m | pairs |",
-        "|---|---|---|---|---|---|",
-    ]
-    for key, label in TABLE1_ROWS:
-        if key not in table:
-            continue
-        c = table[key]["conditional"]
-        lines.append(
-            f"| {label} | {_f(c.get('wade6'))} ± {_f(c.get('wade6_se'), 4)} | {_f(c.get('minade6'))} ± "
-            f"{_f(c.get('minade6_se'), 4)} | {_f(c.get('minfde6'))} | {_f(c.get('miss_rate'))} | {c.get('pairs', '')} |"
-        )
-    cv = next(iter(table.values())).get("constant_velocity")
-    if cv:
-        lines.append(
-            f"| Constant velocity | {_f(cv.get('wade6'))} ± {_f(cv.get('wade6_se'), 4)} | {_f(cv.get('minade6'))} ± "
-            f"{_f(cv.get('minade6_se'), 4)} | {_f(cv.get('minfde6'))} | {_f(cv.get('miss_rate'))} | "
-            f"{cv.get('pairs', '')} |"
-        )
+    lines = table1_markdown(table).splitlines()
     lines += [
         "",
         f"From `{source}` (written by `cbp-prio fusion-table`; not recomputed here). Each row is that "

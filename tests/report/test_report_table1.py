@@ -1,0 +1,20 @@
+"""Table I formatting shared by `cbp-prio fusion-table` and the report page."""
+
+from __future__ import annotations
+
+from cbp_prio.report.page import table1_markdown
+
+
+def _row(wade: float) -> dict[str, float | int]:
+    return {"wade6": wade, "wade6_se": 0.01, "minade6": wade / 2, "minade6_se": 0.005, "minfde6": wade * 2,
+            "miss_rate": 0.5, "pairs": 10}
+
+
+def test_table1_rows_in_paper_order_with_cv_and_missing_variants_left_out() -> None:
+    table = {
+        "late": {"conditional": _row(3.0), "constant_velocity": _row(6.0)},
+        "none": {"conditional": _row(4.0), "constant_velocity": _row(6.0)},
+    }
+    lines = table1_markdown(table).strip().splitlines()
+    assert [ln.split("|")[1].strip() for ln in lines[2:]] == ["Non-conditional", "Late fusion", "Constant velocity"]
+    assert "| Late fusion | 3.000 ± 0.0100 | 1.500 ± 0.0050 | 6.000 | 0.500 | 10 |" in lines
