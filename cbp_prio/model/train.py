@@ -270,6 +270,8 @@ def train(
         model.train()
         return {f"val_{k}": v / idx.size for k, v in sums.items()}
 
+    trained_on = data_summary(data_dir)
+
     def save(step: int) -> None:
         meta = {
             "steps": step,
@@ -278,7 +280,7 @@ def train(
             "train_scenes": train_scenes,
             "batch_size": tc.batch_size,
             "data_dir": str(data_dir),
-            "data": data_summary(data_dir),
+            "data": trained_on,
             **prior,
         }
         _atomic_torch_save(
