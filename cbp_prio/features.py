@@ -17,6 +17,7 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
 from cbp_prio.config import AgentType, FeatureConfig, TrafficLightState
+from cbp_prio.geometry import resample_polyline, wrap_angle
 from cbp_prio.scene import Scene, SceneError
 
 AGENT_FEATURES: Final = 13
@@ -166,7 +167,7 @@ def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFe
         agent_history=feats,
         agent_history_valid=hist_valid.copy(),
         agent_xy=xy[:, -1].astype(np.float32),
-        agent_heading=_wrap_angle(heading[:, -1]).astype(np.float32),
+        agent_heading=wrap_angle(heading[:, -1]).astype(np.float32),
         agent_speed_mps=np.linalg.norm(vel[:, -1], axis=-1).astype(np.float32),
         agent_type=types,
         agent_index=kept.astype(np.int64),
@@ -178,10 +179,6 @@ def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFe
         future_xy=future_xy,
         future_valid=future_valid,
     )
-
-
-def _wrap_angle(angle_rad: NDArrayFloat) -> NDArrayFloat:
-    return (angle_rad + np.pi) % (2 * np.pi) - np.pi
 
 
 def _lane_features(scene: Scene, frame: EgoFrame, config: FeatureConfig) -> tuple[NDArrayFloat32, NDArrayBool]:
@@ -223,36 +220,6 @@ def _lane_features(scene: Scene, frame: EgoFrame, config: FeatureConfig) -> tupl
     if scene.lane_is_intersection is not None:
         out[..., 8] = scene.lane_is_intersection[lane_of].astype(np.float32)[:, None]
     return out, np.ones((L, P), dtype=bool)
-
-
-def resample_polyline(points_xy: NDArrayFloat, segment_m: float, num_points: int) -> list[NDArrayFloat]:
-    """Cut a polyline into pieces of at most ``segment_m`` and resample each to equal spacing.
-
-    Args:
-        points_xy: (M, 2) ordered points [m]; consecutive duplicates are allowed.
-        segment_m: maximum piece length [m].
-        num_points: points per piece.
-
-    Returns:
-        List of (num_points, 2) pieces; empty when the polyline has no point. A single point
-        (or zero-length polyline) gives one piece of repeated points.
-    """
-    pts = np.asarray(points_xy, dtype=np.float64)
-    if pts.shape[0] == 0:
-        return []
-    step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(step)])
-    total = float(arc[-1])
-    if total < 1e-6:
-        return [np.repeat(pts[:1], num_points, axis=0)]
-    n_pieces = max(1, int(np.ceil(total / segment_m - 1e-9)))
-    bounds = np.linspace(0.0, total, n_pieces + 1)
-    targets = bounds[:-1, None] + (bounds[1:] - bounds[:-1])[:, None] * np.linspace(0.0, 1.0, num_points)
-    keep = np.concatenate([[True], step > 1e-9])
-    arc_k, pts_k = arc[keep], pts[keep]
-    x = np.interp(targets, arc_k, pts_k[:, 0])
-    y = np.interp(targets, arc_k, pts_k[:, 1])
-    return list(np.stack([x, y], axis=-1))
 
 
 ENCODER_INPUTS: Final = (

@@ -1,12 +1,76 @@
-"""Atomic file writes (temp file in the same folder + rename), used by every command that writes."""
+"""File output helpers: atomic writes (temp file in the same folder + rename) and sha256 digests.
+
+Every file the package writes goes through `atomic_path` (directly or via `open_atomic`,
+`write_bytes_atomic`, `write_text_atomic`, `write_json_atomic`), every folder that must appear
+complete through `atomic_directory`, so a reader sees the old content or the whole new one,
+never a part, and an interrupted write leaves no partial file under the final name. Every digest
+is `sha256_bytes` or `sha256_file`.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
+import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO, Final
+
+TEMP_PREFIX: Final = ".tmp-"
+"""Name prefix of the temp files and folders (a crashed writer's leftovers can be found by it)."""
+
+_SHARED_FILE_MODE: Final = 0o644  # mkstemp creates 0600; results are meant to be shared
+_SHARED_DIR_MODE: Final = 0o755
+_HASH_BLOCK_BYTES: Final = 1 << 20
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """A temp path beside ``path`` that becomes ``path`` when the block exits without error.
+
+    The temp file exists (empty) and has ``path``'s suffix, so writers that pick a format from the
+    suffix (``np.savez``, ``fig.savefig``, SUMO tools) behave as for the final name. On an
+    exception the temp file is removed and ``path`` is left untouched.
+
+    Args:
+        path: destination (parent folders are created).
+
+    Yields:
+        The temp path to write to.
+    """
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_str = tempfile.mkstemp(dir=out.parent, prefix=TEMP_PREFIX, suffix=out.suffix)
+    os.close(fd)
+    tmp = Path(tmp_str)
+    try:
+        yield tmp
+        os.chmod(tmp, _SHARED_FILE_MODE)
+        os.replace(tmp, out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def open_atomic(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
+    """A binary file handle whose content replaces ``path`` when the block exits without error.
+
+    The data is flushed and fsynced before the rename (see `atomic_path`).
+
+    Args:
+        path: destination (parent folders are created).
+
+    Yields:
+        The open file (mode ``wb``).
+    """
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        yield fh
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
@@ -19,22 +83,26 @@ def write_bytes_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
     Returns:
         The path written.
     """
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-", suffix=out.suffix)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out
+    with open_atomic(path) as fh:
+        fh.write(data)
+    return Path(path)
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
+    """Write UTF-8 text atomically (see `write_bytes_atomic`).
+
+    Args:
+        path: destination.
+        text: content.
+
+    Returns:
+        The path written.
+    """
+    return write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def write_json_atomic(path: str | os.PathLike[str], obj: Any, indent: int = 2) -> Path:
-    """Write JSON atomically (see `write_bytes_atomic`).
+    """Write JSON atomically (see `write_bytes_atomic`), with a trailing newline.
 
     Args:
         path: destination.
@@ -44,4 +112,63 @@ def write_json_atomic(path: str | os.PathLike[str], obj: Any, indent: int = 2) -
     Returns:
         The path written.
     """
-    return write_bytes_atomic(path, (json.dumps(obj, indent=indent) + "\n").encode())
+    return write_text_atomic(path, json.dumps(obj, indent=indent) + "\n")
+
+
+@contextlib.contextmanager
+def atomic_directory(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """A temp folder beside ``path`` that replaces ``path`` (folder) when the block exits without error.
+
+    An existing folder at ``path`` is removed just before the rename (the only moment a reader can
+    find neither; readers that need the old one must hold it open). On an exception the temp
+    folder is removed and ``path`` is left untouched.
+
+    Args:
+        path: destination folder (parent folders are created).
+
+    Yields:
+        The temp folder to fill.
+    """
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=TEMP_PREFIX))
+    try:
+        yield tmp
+        os.chmod(tmp, _SHARED_DIR_MODE)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def sha256_bytes(data: bytes) -> str:
+    """Hex sha256 of some bytes.
+
+    Args:
+        data: the bytes.
+
+    Returns:
+        The 64-character hex digest.
+    """
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file's content, read in 1 MiB blocks.
+
+    Args:
+        path: the file.
+
+    Returns:
+        The 64-character hex digest.
+
+    Raises:
+        FileNotFoundError: the file does not exist (callers wrap it with their own error type).
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(_HASH_BLOCK_BYTES), b""):
+            h.update(block)
+    return h.hexdigest()

@@ -1,4 +1,4 @@
-"""Ego-frame features: transform, invariance, agent cap, lane cropping, resampling, future."""
+"""Ego-frame features: transform, invariance, agent cap, lane cropping, future."""
 
 from __future__ import annotations
 
@@ -17,7 +17,6 @@ from cbp_prio.features import (
     EgoFrame,
     SceneFeatures,
     build_features,
-    resample_polyline,
 )
 from cbp_prio.scene import Scene, SceneError
 
@@ -272,89 +271,6 @@ def test_invalid_lane_points_are_ignored() -> None:
     xs = f.lane_points[0, :, 0] * 50.0
     np.testing.assert_allclose([xs[0], xs[-1]], [-10.0, 5.0], atol=1e-4)
     assert np.isfinite(f.lane_points).all()
-
-
-# ---------------------------------------------------------------- resample_polyline
-
-
-@pytest.mark.parametrize(
-    ("points", "segment_m", "num_pieces", "straight"),
-    [
-        pytest.param([[0.0, 0.0], [75.0, 0.0]], 30.0, 3, True, id="75m-in-3"),
-        pytest.param([[0.0, 0.0], [60.0, 0.0]], 30.0, 2, True, id="exactly-2-segments"),
-        pytest.param([[0.0, 0.0], [10.0, 0.0]], 30.0, 1, True, id="shorter-than-segment"),
-        pytest.param(
-            [[0.0, 0.0], [20.0, 0.0], [20.0, 0.0], [20.0, 25.0]], 10.0, 5, False, id="corner-with-duplicate"
-        ),
-        pytest.param([[5.0, 5.0], [5.0, -95.0]], 30.0, 4, True, id="downwards-100m"),
-        pytest.param(
-            [[0.0, 0.0], [3.0, 4.0], [6.0, 8.0], [9.0, 12.0]], 7.0, 3, True, id="diagonal-multi-point"
-        ),
-    ],
-)
-def test_resample_polyline_piece_length_and_equal_spacing(
-    points: list[list[float]], segment_m: float, num_pieces: int, straight: bool
-) -> None:
-    pts = np.asarray(points)
-    P = 16
-    pieces = resample_polyline(pts, segment_m, P)
-    assert len(pieces) == num_pieces
-    total = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-    arcs = []
-    for piece in pieces:
-        assert piece.shape == (P, 2)
-        gaps = np.linalg.norm(np.diff(piece, axis=0), axis=1)
-        arcs.append(gaps.sum())
-        if straight:  # equal spacing (on a corner the chord across it is shorter)
-            np.testing.assert_allclose(gaps, gaps[0], rtol=1e-9, atol=1e-9)
-    arcs_arr = np.asarray(arcs)
-    assert (arcs_arr <= segment_m + 1e-9).all()
-    np.testing.assert_allclose(pieces[0][0], pts[0], atol=1e-12)
-    np.testing.assert_allclose(pieces[-1][-1], pts[-1], atol=1e-12)
-    for a, b in zip(pieces[:-1], pieces[1:], strict=True):  # pieces are contiguous
-        np.testing.assert_allclose(a[-1], b[0], atol=1e-12)
-    if straight:
-        np.testing.assert_allclose(arcs_arr.sum(), total, rtol=1e-9)
-
-
-def test_resample_polyline_spacing_is_by_arc_length_around_corners() -> None:
-    pts = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])  # 20 m L-shape, one piece
-    (piece,) = resample_polyline(pts, 30.0, 5)  # targets at 0, 5, 10, 15, 20 m
-    np.testing.assert_allclose(piece, [[0, 0], [5, 0], [10, 0], [10, 5], [10, 10]], atol=1e-12)
-
-
-@pytest.mark.parametrize(
-    ("points", "expected_pieces"),
-    [
-        pytest.param(np.zeros((0, 2)), 0, id="empty"),
-        pytest.param(np.array([[3.0, 4.0]]), 1, id="single-point"),
-        pytest.param(np.array([[3.0, 4.0], [3.0, 4.0], [3.0, 4.0]]), 1, id="zero-length"),
-    ],
-)
-def test_resample_polyline_degenerate_inputs(points: np.ndarray, expected_pieces: int) -> None:
-    pieces = resample_polyline(points, 30.0, 8)
-    assert len(pieces) == expected_pieces
-    for piece in pieces:
-        np.testing.assert_array_equal(piece, np.tile([3.0, 4.0], (8, 1)))
-
-
-@settings(max_examples=40, deadline=None)
-@given(
-    steps=st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20)), min_size=1, max_size=12),
-    segment_m=st.floats(1.0, 50.0),
-)
-def test_resample_polyline_never_exceeds_segment_length(
-    steps: list[tuple[float, float]], segment_m: float
-) -> None:
-    pts = np.concatenate([[[0.0, 0.0]], np.cumsum(np.asarray(steps), axis=0)])
-    total = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-    pieces = resample_polyline(pts, segment_m, 16)
-    assert pieces
-    for piece in pieces:
-        # A chord path is never longer than the arc it samples.
-        assert float(np.linalg.norm(np.diff(piece, axis=0), axis=1).sum()) <= segment_m + 1e-6
-    if total > 1e-6:
-        assert len(pieces) == max(1, int(np.ceil(total / segment_m - 1e-9)))
 
 
 # ---------------------------------------------------------------- history and dt checks

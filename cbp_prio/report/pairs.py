@@ -43,9 +43,10 @@ from typing import Any, Final
 import numpy as np
 
 from cbp_prio import metrics
-from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat64, NDArrayInt
+from cbp_prio.array_types import NDArrayBool, NDArrayFloat64, NDArrayInt
 from cbp_prio.config import TOP_MODES, AgentType, TrafficLightState
 from cbp_prio.features import SceneFeatures
+from cbp_prio.geometry import wrap_angle
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, kl_matrix, mutual_information
 from cbp_prio.runtime import MARGINAL, EncodedScene, Predictor, Queries
@@ -482,7 +483,7 @@ def lane_signals(
     t = np.clip((rel * ab[None]).sum(-1) / length2[None], 0.0, 1.0)
     d = np.linalg.norm(rel - t[..., None] * ab[None], axis=-1)  # (A, L, P-1)
     seg_dir = np.arctan2(ab[..., 1], ab[..., 0])  # (L, P-1)
-    diff = np.abs(_wrap(seg_dir[None] - heading[:, None, None]))
+    diff = np.abs(wrap_angle(seg_dir[None] - heading[:, None, None]))
     ok = seg_ok[None] & (d <= config.lane_match_m) & (diff <= math.radians(config.lane_heading_deg))
     d = np.where(ok, d, np.inf).min(axis=-1)  # (A, L)
     best = np.argmin(d, axis=-1)
@@ -493,10 +494,6 @@ def lane_signals(
     if scene.lane_is_intersection is not None:
         junction[matched] = scene.lane_is_intersection[best[matched]]
     return lane, signal, junction
-
-
-def _wrap(angle: NDArrayFloat) -> NDArrayFloat64:
-    return np.asarray((np.asarray(angle, dtype=np.float64) + np.pi) % (2 * np.pi) - np.pi)
 
 
 def future_motion(
@@ -698,8 +695,8 @@ def score_scene(
                 "distance_m": np.linalg.norm(rel, axis=-1),
                 "lateral_m": -s * rel[:, 0] + c * rel[:, 1],
                 "longitudinal_m": c * rel[:, 0] + s * rel[:, 1],
-                "heading_diff_deg": np.degrees(_wrap(heading[tgt] - heading[q])),
-                "final_heading_diff_deg": np.degrees(_wrap(final_dir[tgt] - final_dir[q])),
+                "heading_diff_deg": np.degrees(wrap_angle(heading[tgt] - heading[q])),
+                "final_heading_diff_deg": np.degrees(wrap_angle(final_dir[tgt] - final_dir[q])),
                 "query_in_junction": np.full(tgt.size, junction[q], dtype=bool),
                 "target_in_junction": junction[tgt].astype(bool),
                 "query_signal": np.full(tgt.size, signal[q], dtype=np.int64),

@@ -16,7 +16,7 @@ and 10 Hz timestep: 110 steps, timestep 49 is the current one, 5 s history and 6
 - lane centrelines are the mean of the left and right boundaries after interpolating both by arc
   length to the same number of points (as ``av2.geometry.interpolate.compute_midpoint_line``),
   cut into pieces of at most ``lane_segment_m`` with ``lane_points`` points each
-  (`cbp_prio.features.resample_polyline`); AV2 has no traffic-light states (all NONE).
+  (`cbp_prio.geometry.resample_polyline`); AV2 has no traffic-light states (all NONE).
 
 pyarrow is imported only when a scenario is read, so ``import cbp_prio`` stays light.
 """
@@ -33,7 +33,7 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat, NDArrayFloat64
 from cbp_prio.config import AgentType, FeatureConfig, TrafficLightState
-from cbp_prio.features import resample_polyline
+from cbp_prio.geometry import resample_polyline
 from cbp_prio.scene import Scene, SceneError
 
 AV2_SCENARIO_STEP_HZ: Final = 10

@@ -14,7 +14,7 @@ from typing import Any, Final
 import numpy as np
 
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
-from cbp_prio.features import resample_polyline
+from cbp_prio.geometry import resample_polyline
 
 LANE_PIECE_M: Final = 30.0
 """Lanes are cut into pieces of at most this length [m]."""

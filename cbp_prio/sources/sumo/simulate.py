@@ -12,7 +12,6 @@ Shapes: T frames of a window, V vehicles seen so far in the simulation, N lanes 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Generator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
 from cbp_prio.config import TrafficLightState
+from cbp_prio.geometry import wrap_angle
 from cbp_prio.sources.sumo.network_map import NetworkMap
 from cbp_prio.sources.sumo.networks import sumo_binary
 
@@ -267,7 +267,7 @@ def _dense(
             lane_pos[f - start, frames[f][0]] = frames[f][1][:, 4]
     length = np.asarray(lengths, dtype=np.float64)
     heading = np.radians(90.0 - raw[..., 2])
-    heading = (heading + math.pi) % (2 * math.pi) - math.pi
+    heading = wrap_angle(heading)
     cos_h, sin_h = np.cos(heading), np.sin(heading)
     xy = np.stack([raw[..., 0] - 0.5 * length * cos_h, raw[..., 1] - 0.5 * length * sin_h], axis=-1)
     drop = np.zeros(num_v, dtype=bool)
