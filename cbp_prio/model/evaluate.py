@@ -5,13 +5,23 @@ For every scene, queries are vehicles whose whole future is known (nearest the e
 target's conditional prediction given q's ground-truth future and its marginal prediction are
 scored with wADE^6, minADE^6, minFDE^6 and miss rate (`cbp_prio.metrics`), as is a
 constant-velocity baseline.
+
+Controls (issue 15): ``conditional_shuffled`` gives the same query agent another vehicle's true
+motion (a model that reads the query's content gets worse, one that only reads which agent is the
+query does not); ``by_pair_type`` splits the pairs into in-lane leader/follower, crossing paths and
+other (`cbp_prio.model.pairs`); ``brake_test`` replaces an in-lane leader's future with a 4 m/s²
+stop and measures how far its follower's predicted endpoint moves, next to the least shift that
+keeps the follower behind the stopped leader. Scenes are read interleaved across network kinds
+(`iter_stratified`), so ``--max-scenes`` takes a stratified subset.
 """
 
 from __future__ import annotations
 
+import math
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,6 +32,7 @@ from cbp_prio.config import TOP_MODES, AgentType
 from cbp_prio.features import ENCODER_INPUTS, SceneFeatures, build_features, stack_features
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.model.network import CBPModel, GMMTensors
+from cbp_prio.model.pairs import PAIR_TYPES, braking_plan, leader_matrix, pair_types, transplant_motion
 from cbp_prio.scene import Scene
 
 METRIC_NAMES = ("wade6", "minade6", "minfde6", "miss")
@@ -76,12 +87,19 @@ class PairScores:
 
     Attributes:
         values: mapping ``"<predictor>/<metric>"`` → (M,) per-pair values, predictor in
-            ``marginal``, ``conditional``, ``constant_velocity``.
+            ``marginal``, ``conditional``, ``conditional_shuffled`` (the query agent given another
+            agent's true motion; NaN where the scene has no donor), ``constant_velocity``.
         scene: (M,) scene number of each pair.
+        pair_type: (M,) index into `PAIR_TYPES` of each pair.
+        brake: per brake-test pair (leader query braking, follower target): ``predicted_shift_m``
+            (B,) shift of the follower's predicted mean endpoint, ``required_shift_m`` (B,) the
+            least shift that keeps the follower 5 m behind the leader's stop point.
     """
 
     values: dict[str, np.ndarray]
     scene: np.ndarray
+    pair_type: np.ndarray
+    brake: dict[str, np.ndarray]
 
 
 def _score(gmm: TrajectoryGMM, truth: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
@@ -94,23 +112,68 @@ def _score(gmm: TrajectoryGMM, truth: np.ndarray, valid: np.ndarray) -> dict[str
     }
 
 
-def score_pairs(model: CBPModel, scenes: Iterable[Scene], max_queries: int = 8, progress: bool = True) -> PairScores:
-    """Score every (query, target) vehicle pair of the scenes.
+def mean_endpoint(gmm: TrajectoryGMM) -> np.ndarray:
+    """(..., 2) mixture-mean final position of a GMM of batch shape (...)."""
+    p = np.exp(gmm.logits - gmm.logits.max(-1, keepdims=True))
+    p = p / p.sum(-1, keepdims=True)
+    return np.asarray((p[..., None] * gmm.means[..., -1, :]).sum(-2))
+
+
+def _arc_length_at(path: np.ndarray, point: np.ndarray) -> float:
+    """Arc length along ``path`` (T, 2) of its vertex nearest ``point`` (2,)."""
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))])
+    return float(cum[int(np.argmin(np.linalg.norm(path - point, axis=-1)))])
+
+
+@dataclass(frozen=True)
+class BrakeTestConfig:
+    """The brake test: an in-lane leader's future replaced by a constant-deceleration stop.
+
+    Attributes:
+        decel_mps2: the leader's deceleration [m/s²].
+        max_gap_m: followers at most this far behind the leader (centre to centre) [m].
+        min_leader_speed_mps: leaders at least this fast now [m/s].
+        standstill_gap_m: a follower stops at least this far behind the leader's stop point [m].
+    """
+
+    decel_mps2: float = 4.0
+    max_gap_m: float = 30.0
+    min_leader_speed_mps: float = 3.0
+    standstill_gap_m: float = 5.0
+
+
+def score_pairs(
+    model: CBPModel,
+    scenes: Iterable[Scene],
+    max_queries: int = 8,
+    progress: bool = True,
+    brake: BrakeTestConfig | None = None,
+) -> PairScores:
+    """Score every (query, target) vehicle pair of the scenes, with the wrong-query control and the brake test.
+
+    Per scene one batched query head call holds: the marginal query, each query vehicle with its
+    true future, each query vehicle with a donor's motion (the next vehicle with a full future,
+    cyclically: its displacements rotated to start at the query's pose), and each in-lane leader
+    query braking to a stop along its true path (`pairs.braking_plan`).
 
     Args:
         model: the network (eval mode).
         scenes: scenes with ground-truth futures.
         max_queries: query agents per scene (nearest the ego first).
         progress: show a progress bar.
+        brake: brake-test settings (default `BrakeTestConfig()`).
 
     Returns:
         Per-pair scores.
     """
     from tqdm import tqdm
 
+    bcfg = BrakeTestConfig() if brake is None else brake
     cfg = model.features
     out: dict[str, list[np.ndarray]] = {}
     scene_of: list[np.ndarray] = []
+    type_of: list[np.ndarray] = []
+    shifts: dict[str, list[float]] = {"predicted_shift_m": [], "required_shift_m": []}
     for s_idx, scene in enumerate(tqdm(scenes, desc="evaluate", disable=not progress)):
         if scene.future_xy is None:
             continue
@@ -118,15 +181,46 @@ def score_pairs(model: CBPModel, scenes: Iterable[Scene], max_queries: int = 8, 
         assert f.future_xy is not None and f.future_valid is not None
         vehicle = f.agent_type == AgentType.VEHICLE
         targets = np.flatnonzero(vehicle & f.future_valid.any(axis=1))
-        queries = np.flatnonzero(vehicle & f.future_valid.all(axis=1))[:max_queries]
+        full = np.flatnonzero(vehicle & f.future_valid.all(axis=1))
+        queries = full[:max_queries]
         if targets.size < 2 or queries.size == 0:
             continue
-        q_agents = np.concatenate([[-1], queries])
-        q_xy = np.concatenate([np.zeros((1, cfg.future_steps, 2)), f.future_xy[queries]])
+        fut = f.future_xy.astype(np.float64)
+        xy = f.agent_xy.astype(np.float64)
+        heading = f.agent_heading.astype(np.float64)
+        types = pair_types(xy, heading, fut, f.future_valid)
+        leads = leader_matrix(xy, heading, fut, f.future_valid)
+        nq = queries.size
+        # wrong-query control: the next full-future vehicle's motion, moved to the query's pose
+        shuffled = np.full((nq, cfg.future_steps, 2), np.nan)
+        if full.size >= 2:
+            pos = {int(a): i for i, a in enumerate(full)}
+            for i, q in enumerate(queries):
+                donor = int(full[(pos[int(q)] + 1) % full.size])
+                shuffled[i] = transplant_motion(fut[donor], xy[donor], heading[donor], xy[q], heading[q])
+        # brake test: leader queries with followers among the targets
+        brake_rows: list[tuple[int, np.ndarray, np.ndarray]] = []  # (query, followers, braked plan)
+        for q in queries:
+            gap = np.linalg.norm(xy[targets] - xy[q], axis=-1)
+            followers = targets[leads[targets, q] & (gap <= bcfg.max_gap_m) & f.future_valid[targets, -1]]
+            if followers.size and f.agent_speed_mps[q] >= bcfg.min_leader_speed_mps:
+                path = np.concatenate([xy[q][None], fut[q]])
+                plan = braking_plan(path, float(f.agent_speed_mps[q]), bcfg.decel_mps2, cfg.dt_s)
+                brake_rows.append((int(q), followers, plan))
+        q_agents = np.concatenate([[-1], queries, queries, [r[0] for r in brake_rows]]).astype(np.int64)
+        q_xy = np.concatenate(
+            [
+                np.zeros((1, cfg.future_steps, 2)),
+                fut[queries],
+                np.nan_to_num(shuffled),
+                np.zeros((0, cfg.future_steps, 2)) if not brake_rows else np.stack([r[2] for r in brake_rows]),
+            ]
+        )
         gmm = predict_queries(model, f, q_agents, q_xy, targets)
         truth, valid = f.future_xy[targets], f.future_valid[targets]
         pair_q, pair_t = np.nonzero(queries[:, None] != targets[None, :])  # indices into queries, targets
-        cond = gmm[1:][pair_q, pair_t]
+        cond = gmm[1 : 1 + nq][pair_q, pair_t]
+        shuf = gmm[1 + nq : 1 + 2 * nq][pair_q, pair_t]
         marg = gmm[0][pair_t]
         cv = metrics.constant_velocity_gmm(
             f.agent_xy[targets][pair_t].astype(np.float64),
@@ -134,30 +228,80 @@ def score_pairs(model: CBPModel, scenes: Iterable[Scene], max_queries: int = 8, 
             cfg.future_steps,
             cfg.dt_s,
         )
-        for name, g in (("conditional", cond), ("marginal", marg), ("constant_velocity", cv)):
+        no_donor = np.isnan(shuffled[pair_q, 0, 0])
+        for name, g in (
+            ("conditional", cond),
+            ("conditional_shuffled", shuf),
+            ("marginal", marg),
+            ("constant_velocity", cv),
+        ):
             for metric, v in _score(g, truth[pair_t], valid[pair_t]).items():
+                if name == "conditional_shuffled":
+                    v = np.where(no_donor, np.nan, v)
                 out.setdefault(f"{name}/{metric}", []).append(v)
         scene_of.append(np.full(pair_t.shape[0], s_idx))
+        type_of.append(types[queries[pair_q], targets[pair_t]])
+        if brake_rows:
+            ends = mean_endpoint(gmm)  # (Q, N, 2)
+            col = {int(t): j for j, t in enumerate(targets)}
+            qrow = {int(q): 1 + i for i, q in enumerate(queries)}
+            for r, (q, followers, plan) in enumerate(brake_rows):
+                path = np.concatenate([xy[q][None], fut[q]])
+                stop_s = _arc_length_at(path, plan[-1])
+                for t in followers:
+                    j = col[int(t)]
+                    moved = ends[1 + 2 * nq + r, j] - ends[qrow[q], j]
+                    shifts["predicted_shift_m"].append(float(np.linalg.norm(moved)))
+                    end_s = _arc_length_at(path, fut[t, -1])
+                    shifts["required_shift_m"].append(max(0.0, end_s - (stop_s - bcfg.standstill_gap_m)))
     if not scene_of:
         raise ValueError("no scene with at least one query vehicle and another target vehicle")
-    return PairScores({k: np.concatenate(v) for k, v in out.items()}, np.concatenate(scene_of))
+    return PairScores(
+        {k: np.concatenate(v) for k, v in out.items()},
+        np.concatenate(scene_of),
+        np.concatenate(type_of),
+        {k: np.asarray(v, np.float64) for k, v in shifts.items()},
+    )
 
 
 def _velocity(f: SceneFeatures, velocity_scale_mps: float) -> np.ndarray:
     return f.agent_history[:, -1, 2:4].astype(np.float64) * velocity_scale_mps
 
 
+def _brake_summary(brake: dict[str, np.ndarray]) -> dict[str, float | int]:
+    pred, req = brake["predicted_shift_m"], brake["required_shift_m"]
+    if pred.size == 0:
+        return {"pairs": 0}
+    needs = req > 1.0
+    return {
+        "pairs": int(pred.size),
+        "predicted_shift_m_median": float(np.median(pred)),
+        "predicted_shift_m_mean": float(pred.mean()),
+        "required_shift_m_median": float(np.median(req)),
+        "required_shift_m_mean": float(req.mean()),
+        "pairs_needing_shift": int(needs.sum()),
+        "share_predicted_ge_half_required": float((pred[needs] >= 0.5 * req[needs]).mean())
+        if needs.any()
+        else math.nan,
+        "predicted_over_required_median": float(np.median(pred[needs] / req[needs])) if needs.any() else math.nan,
+    }
+
+
 def summarise(scores: PairScores) -> dict[str, Any]:
-    """The JSON of ``cbp-prio evaluate``: per predictor wade6, minade6, minfde6, miss_rate, SEs, pairs.
+    """The JSON of ``cbp-prio evaluate``: per predictor wade6, minade6, minfde6, miss_rate, SEs, pairs; controls.
 
     Args:
         scores: per-pair scores.
 
     Returns:
-        ``{"marginal": {...}, "conditional": {...}, "constant_velocity": {...}, "conditional_vs_marginal_wade6": r}``.
+        ``{"marginal": {...}, "conditional": {...}, "conditional_shuffled": {...},
+        "constant_velocity": {...}, "conditional_wade6_reduction": r,
+        "conditional_shuffled_wade6_reduction": r, "wrong_query_gain_ratio": r,
+        "by_pair_type": {type: {"pairs", "marginal_wade6", "conditional_wade6",
+        "conditional_shuffled_wade6", "conditional_wade6_reduction"}}, "brake_test": {...}, ...}``.
     """
     out: dict[str, Any] = {}
-    for name in ("marginal", "conditional", "constant_velocity"):
+    for name in ("marginal", "conditional", "conditional_shuffled", "constant_velocity"):
         row: dict[str, float | int] = {}
         for metric in METRIC_NAMES:
             mean, se = metrics.mean_and_se(scores.values[f"{name}/{metric}"])
@@ -167,9 +311,65 @@ def summarise(scores: PairScores) -> dict[str, Any]:
         row["pairs"] = int(np.isfinite(scores.values[f"{name}/wade6"]).sum())
         out[name] = row
     out["conditional_wade6_reduction"] = 1.0 - out["conditional"]["wade6"] / out["marginal"]["wade6"]
+    # the control compared on the same pairs (those with a donor)
+    has = np.isfinite(scores.values["conditional_shuffled/wade6"])
+    m_has = float(np.nanmean(scores.values["marginal/wade6"][has])) if has.any() else math.nan
+    true_gain = m_has - float(np.nanmean(scores.values["conditional/wade6"][has])) if has.any() else math.nan
+    wrong_gain = m_has - float(np.nanmean(scores.values["conditional_shuffled/wade6"][has])) if has.any() else math.nan
+    out["conditional_shuffled_wade6_reduction"] = wrong_gain / m_has if has.any() else math.nan
+    out["wrong_query_gain_ratio"] = wrong_gain / true_gain if has.any() and true_gain != 0 else math.nan
     out["minade6_reduction_vs_cv"] = 1.0 - out["conditional"]["minade6"] / out["constant_velocity"]["minade6"]
+    by_type: dict[str, dict[str, float | int]] = {}
+    groups = {name: scores.pair_type == i for i, name in enumerate(PAIR_TYPES)}
+    groups["leader_follower+crossing"] = scores.pair_type <= 1
+    for name, sel in groups.items():
+        row = {"pairs": int(sel.sum())}
+        for pred in ("marginal", "conditional", "conditional_shuffled", "constant_velocity"):
+            row[f"{pred}_wade6"] = metrics.mean_and_se(scores.values[f"{pred}/wade6"][sel])[0]
+        row["conditional_wade6_reduction"] = (
+            1.0 - row["conditional_wade6"] / row["marginal_wade6"] if sel.any() else math.nan
+        )
+        by_type[name] = row
+    out["by_pair_type"] = by_type
+    out["brake_test"] = _brake_summary(scores.brake)
     out["scenes"] = int(np.unique(scores.scene).size)
     return out
+
+
+def iter_stratified(data_dir: str | os.PathLike[str]) -> Iterator[Scene]:
+    """Scenes of a data folder interleaved across network kinds, so any prefix is stratified.
+
+    Shards are grouped by the ``network_kind`` of their index entry (one group if absent); the
+    groups are read in parallel and one scene is taken from each in turn (round robin) until all
+    are exhausted.
+
+    Args:
+        data_dir: a folder written by ``cbp-prio generate``.
+
+    Yields:
+        Scenes: kind 1's first, kind 2's first, ..., kind 1's second, ...
+    """
+    from cbp_prio.sources.shards import list_shards, load_index, read_shard
+
+    index = load_index(data_dir)
+    paths = list_shards(data_dir)
+    kinds: dict[str, list[Path]] = {}
+    for rec, path in zip(index["shards"], paths, strict=True):
+        kinds.setdefault(str(rec.get("network_kind", "all")), []).append(path)
+
+    def chain(group: list[Path]) -> Iterator[Scene]:
+        for p in group:
+            yield from read_shard(p)
+
+    streams = [chain(g) for _, g in sorted(kinds.items())]
+    while streams:
+        alive = []
+        for st in streams:
+            scene = next(st, None)
+            if scene is not None:
+                yield scene
+                alive.append(st)
+        streams = alive
 
 
 def evaluate(
@@ -194,10 +394,9 @@ def evaluate(
     from itertools import islice
 
     from cbp_prio.model.train import data_summary, load_model
-    from cbp_prio.sources.shards import iter_scenes
 
     model, _, _ = load_model(model_path)
-    scenes = iter_scenes(data_dir)
+    scenes: Iterator[Scene] = iter_stratified(data_dir)
     if max_scenes is not None:
         scenes = islice(scenes, max_scenes)
     summary = summarise(score_pairs(model, scenes, max_queries=max_queries, progress=progress))

@@ -1,0 +1,37 @@
+"""Evaluation controls: a query-blind model shows no gain, no wrong-query gap and no brake shift."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from model_helpers import following_scene, tiny_config
+
+from cbp_prio.model.config import Fusion
+from cbp_prio.model.evaluate import score_pairs, summarise
+from cbp_prio.model.train import build_model
+
+
+@pytest.mark.parametrize("fusion", [Fusion.NONE, Fusion.EARLY], ids=["query_blind", "early"])
+def test_controls(fusion: Fusion) -> None:
+    cfg = tiny_config()
+    model = build_model(replace(cfg, model=replace(cfg.model, fusion=fusion))).eval()
+    rng = np.random.default_rng(3)
+    scenes = [following_scene(rng, 8) for _ in range(4)]
+    s = summarise(score_pairs(model, scenes, progress=False))
+    for key in ("marginal", "conditional", "conditional_shuffled", "constant_velocity"):
+        assert set(s[key]) >= {"wade6", "minade6", "minfde6", "miss_rate", "pairs"}
+    assert s["conditional_shuffled"]["pairs"] == s["conditional"]["pairs"] > 0
+    assert set(s["by_pair_type"]) == {"leader_follower", "crossing", "other", "leader_follower+crossing"}
+    assert (
+        sum(s["by_pair_type"][k]["pairs"] for k in ("leader_follower", "crossing", "other"))
+        == s["conditional"]["pairs"]
+    )
+    assert s["brake_test"]["pairs"] > 0
+    if fusion == Fusion.NONE:
+        assert s["conditional"]["wade6"] == pytest.approx(s["marginal"]["wade6"], rel=1e-9)
+        assert s["conditional_shuffled"]["wade6"] == pytest.approx(s["conditional"]["wade6"], rel=1e-9)
+        assert s["brake_test"]["predicted_shift_m_median"] == pytest.approx(0.0, abs=1e-6)
+    else:  # an untrained network still reads the query: the brake plan moves its output
+        assert s["brake_test"]["predicted_shift_m_median"] > 1e-4
