@@ -31,9 +31,11 @@ _HASH_BLOCK_BYTES: Final = 1 << 20
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """A temp path beside ``path`` that becomes ``path`` when the block exits without error.
 
-    The temp file exists (empty) and has ``path``'s suffix, so writers that pick a format from the
-    suffix (``np.savez``, ``fig.savefig``, SUMO tools) behave as for the final name. On an
-    exception the temp file is removed and ``path`` is left untouched.
+    The temp path has a unique name in ``path``'s folder and ``path``'s suffix, so writers that
+    pick a format from the suffix (``np.savez``, ``fig.savefig``, SUMO tools) behave as for the
+    final name; it does not exist when the block starts, so a tool that fails to write is noticed
+    (``FileNotFoundError`` naming both paths). On an exception the temp file is removed and
+    ``path`` is left untouched.
 
     Args:
         path: destination (parent folders are created).
@@ -46,8 +48,11 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     fd, tmp_str = tempfile.mkstemp(dir=out.parent, prefix=TEMP_PREFIX, suffix=out.suffix)
     os.close(fd)
     tmp = Path(tmp_str)
+    tmp.unlink()  # the name is reserved only to be unique; the writer creates the file
     try:
         yield tmp
+        if not tmp.exists():
+            raise FileNotFoundError(f"{out}: the writer produced no file (temp file {tmp.name} missing)")
         os.chmod(tmp, _SHARED_FILE_MODE)
         os.replace(tmp, out)
     except BaseException:

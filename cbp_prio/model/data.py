@@ -10,10 +10,8 @@ N targets per sample.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -23,6 +21,7 @@ import numpy as np
 
 from cbp_prio.config import AgentType, FeatureConfig
 from cbp_prio.features import build_features, stack_features
+from cbp_prio.io_utils import atomic_directory, open_atomic, sha256_bytes
 
 _COMPACT = {
     "agent_history": np.float16,
@@ -38,7 +37,7 @@ TRAIN_MAX_LANES = 64
 
 
 def _cache_dir(data_dir: Path, features: FeatureConfig) -> Path:
-    key = hashlib.sha256(json.dumps(asdict(features), sort_keys=True).encode()).hexdigest()[:10]
+    key = sha256_bytes(json.dumps(asdict(features), sort_keys=True).encode())[:10]
     return data_dir / f"features-{key}"
 
 
@@ -50,10 +49,8 @@ def _build_one(args: tuple[str, str, FeatureConfig]) -> str:
     feats = [build_features(s, features) for s in scenes]
     arrays = stack_features(feats, num_agents=TRAIN_MAX_AGENTS, num_lanes=TRAIN_MAX_LANES)
     compact = {k: v.astype(_COMPACT.get(k, v.dtype)) for k, v in arrays.items()}
-    fd, tmp = tempfile.mkstemp(dir=Path(out).parent, prefix=".tmp-", suffix=".npz")
-    with os.fdopen(fd, "wb") as fh:
+    with open_atomic(out) as fh:
         np.savez(fh, **compact)  # type: ignore[arg-type]
-    os.replace(tmp, out)
     return out
 
 
@@ -63,10 +60,7 @@ def _merge(parts: Sequence[Path], merged: Path) -> None:
     Written key by key into a temp folder that is renamed at the end, so a reader never sees a
     partial merge; several training processes then share one copy in the page cache.
     """
-    import shutil
-
-    tmp = Path(tempfile.mkdtemp(dir=merged.parent, prefix=".tmp-merge-"))
-    try:
+    with atomic_directory(merged) as tmp:
         with np.load(parts[0]) as first:
             keys = list(first.files)
         for key in keys:
@@ -77,12 +71,6 @@ def _merge(parts: Sequence[Path], merged: Path) -> None:
             np.save(tmp / f"{key}.npy", np.concatenate(chunks))
             del chunks
         (tmp / "complete").write_text("ok\n")
-        if merged.exists():
-            shutil.rmtree(merged)
-        os.replace(tmp, merged)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 from torch import Tensor
 
 from cbp_prio.features import ENCODER_INPUTS
+from cbp_prio.io_utils import atomic_path
 from cbp_prio.model.config import ExperimentConfig
 from cbp_prio.model.data import FeatureArrays, sample_batch
 from cbp_prio.model.losses import closest_mode_nll, overlap_loss
@@ -107,14 +107,8 @@ def compute_loss(
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".pt")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _lr(step: int, config: ExperimentConfig) -> float:

@@ -12,7 +12,6 @@ directly (no pyplot, no global backend switch), so this module is safe in headle
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
@@ -22,6 +21,7 @@ import numpy as np
 from cbp_prio.array_types import NDArrayFloat, NDArrayFloat64
 from cbp_prio.config import AgentType, TrafficLightState
 from cbp_prio.features import EgoFrame
+from cbp_prio.io_utils import open_atomic
 from cbp_prio.scene import Scene
 
 if TYPE_CHECKING:
@@ -277,15 +277,8 @@ def save_scene_plot(
     plot_scene(scene, ax, **plot_kwargs)
     fig.tight_layout()
     fmt = out.suffix.lstrip(".").lower() or "png"
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-", suffix=out.suffix)
-    try:
-        os.fchmod(fd, 0o644)
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format=fmt, dpi=dpi)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with open_atomic(out) as fh:
+        fig.savefig(fh, format=fmt, dpi=dpi)
     return out
 
 

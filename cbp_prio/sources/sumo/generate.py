@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 import multiprocessing
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -25,6 +24,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from cbp_prio.io_utils import atomic_path
 from cbp_prio.scene import Scene
 from cbp_prio.sources.shards import (
     ShardError,
@@ -181,9 +181,8 @@ def simulate_unit(
         end_s = (cut_frames[-1] + f + 2) * FRAME_S
         trips = cache_dir / f"unit-{unit.seed}.a{attempt}.trips.xml"
         if not trips.exists():
-            tmp = trips.with_name(f".tmp-{os.getpid()}-{trips.name}")
-            demand.write_trips(net_file, tmp, unit.seed, dspec, end_s)
-            os.replace(tmp, trips)
+            with atomic_path(trips) as tmp:
+                demand.write_trips(net_file, tmp, unit.seed, dspec, end_s)
         cmd = sumo_command(net_file, trips, add_file, unit.seed, end_s)
         rng = np.random.default_rng([unit.seed, 2, attempt])
         out: list[tuple[Scene, SceneStats]] = []

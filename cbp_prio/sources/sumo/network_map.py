@@ -5,8 +5,6 @@ Shapes: N lanes of the network (internal junction lanes included), Lp lane piece
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -15,6 +13,7 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
 from cbp_prio.geometry import resample_polyline
+from cbp_prio.io_utils import open_atomic
 
 LANE_PIECE_M: Final = 30.0
 """Lanes are cut into pieces of at most this length [m]."""
@@ -125,15 +124,9 @@ def load_network_map(net_file: Path) -> NetworkMap:
                 piece_lane=d["piece_lane"], total_lane_km=float(d["total_lane_km"]),
             )
     nm = _build(net_file)
-    fd, tmp = tempfile.mkstemp(dir=cache.parent, prefix=".tmp-", suffix=".npz")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, lane_ids=nm.lane_ids, lane_length_m=nm.lane_length_m,
-                     lane_is_internal=nm.lane_is_internal, lane_junction=nm.lane_junction,
-                     lane_edge=nm.lane_edge, lane_index=nm.lane_index, piece_xy=nm.piece_xy,
-                     piece_lane=nm.piece_lane, total_lane_km=np.asarray(nm.total_lane_km))
-        os.replace(tmp, cache)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with open_atomic(cache) as fh:
+        np.savez(fh, lane_ids=nm.lane_ids, lane_length_m=nm.lane_length_m,
+                 lane_is_internal=nm.lane_is_internal, lane_junction=nm.lane_junction,
+                 lane_edge=nm.lane_edge, lane_index=nm.lane_index, piece_xy=nm.piece_xy,
+                 piece_lane=nm.piece_lane, total_lane_km=np.asarray(nm.total_lane_km))
     return nm

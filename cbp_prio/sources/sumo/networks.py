@@ -28,6 +28,8 @@ from typing import Final
 
 import numpy as np
 
+from cbp_prio.io_utils import atomic_path
+
 NETWORK_KINDS: Final = ("random", "grid", "roundabout", "highway")
 _KIND_WEIGHTS: Final = (0.3, 0.35, 0.15, 0.2)
 _BIN_DIR: Final = Path(__file__).resolve().parents[3] / ".venv" / "bin"
@@ -125,9 +127,8 @@ def build_network(seed: int, cache_dir: Path) -> tuple[Path, NetworkSpec]:
     if out.exists():
         return out, spec
     rng = np.random.default_rng([seed, 12])
-    with tempfile.TemporaryDirectory(dir=cache_dir, prefix=".build-") as tmp_str:
+    with tempfile.TemporaryDirectory(dir=cache_dir, prefix=".build-") as tmp_str, atomic_path(out) as tmp_net:
         tmp = Path(tmp_str)
-        tmp_net = tmp / "net.net.xml"
         if spec.kind == "random":
             _build_random(seed, rng, tmp, tmp_net)
         elif spec.kind == "grid":
@@ -136,7 +137,6 @@ def build_network(seed: int, cache_dir: Path) -> tuple[Path, NetworkSpec]:
             _build_roundabout(rng, tmp, tmp_net)
         else:
             _build_highway(rng, tmp, tmp_net)
-        os.replace(tmp_net, out)
     return out, spec
 
 
