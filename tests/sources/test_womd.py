@@ -1,0 +1,199 @@
+"""WOMD loader: records built with the schema here, written as TFRecord, read back through `load_scenarios`."""
+
+from __future__ import annotations
+
+import struct
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip("google.protobuf")
+pytest.importorskip("google_crc32c")
+
+from cbp_prio.config import AgentType, FeatureConfig, TrafficLightState  # noqa: E402
+from cbp_prio.scene import SceneError  # noqa: E402
+from cbp_prio.sources.womd import (  # noqa: E402
+    RecordError,
+    iter_scenarios,
+    load_scenarios,
+    read_records,
+    write_records,
+)
+from cbp_prio.sources.womd.schema import LaneType, SignalState, message_classes  # noqa: E402
+from cbp_prio.sources.womd.tfrecord import masked_crc32c  # noqa: E402
+
+CURRENT = 10  # WOMD: 1 s of history at 10 Hz before the current step
+
+
+def make_scenario(scenario_id: str = "s0", num_steps: int = 91) -> Any:
+    """A small ``Scenario``: SDC + vehicle + pedestrian + a track seen only in the future; 3 lanes; a signal.
+
+    Track 0 (id 17, SDC) drives +x at 10 m/s from x=0 at the current step; track 1 (id 5, vehicle)
+    drives +y at 4 m/s and is missing at 10 Hz step 2; track 2 (id 9, pedestrian) stands still;
+    track 3 (id 30) appears only after the current step (not an agent). Lanes: 100 (surface
+    street with boundaries), 101 (undefined type, no boundaries = intersection), 102 (bike lane,
+    not read). Lane 100's signal is GO except STOP at the current step.
+    """
+    M = message_classes()
+    sc = M["Scenario"](scenario_id=scenario_id, current_time_index=CURRENT, sdc_track_index=0)
+    sc.timestamps_seconds.extend((np.arange(num_steps) * 0.1).tolist())
+    t = (np.arange(num_steps) - CURRENT) * 0.1
+    specs = [(17, 1, lambda k: (10.0 * t[k], 0.0, 0.0, 10.0, 0.0), (4.8, 2.1), lambda k: True),
+             (5, 1, lambda k: (20.0, -30.0 + 4.0 * t[k], np.pi / 2, 0.0, 4.0), (4.5, 1.9), lambda k: k != 2),
+             (9, 2, lambda k: (3.0, 8.0, 1.0, 0.0, 0.0), (0.6, 0.6), lambda k: True),
+             (30, 1, lambda k: (50.0, 50.0, 0.0, 0.0, 0.0), (4.0, 2.0), lambda k: k > CURRENT + 5)]
+    for tid, kind, pose, (length, width), ok in specs:
+        track = sc.tracks.add(id=tid, object_type=kind)
+        for k in range(num_steps):
+            x, y, h, vx, vy = pose(k)
+            track.states.add(center_x=x, center_y=y, heading=h, velocity_x=vx, velocity_y=vy,
+                             length=length, width=width, valid=bool(ok(k)))
+    lanes = [(100, LaneType.SURFACE_STREET, [(-20.0, 0.0), (40.0, 0.0)], True),
+             (101, LaneType.UNDEFINED, [(20.0, -30.0), (20.0, 10.0)], False),
+             (102, LaneType.BIKE_LANE, [(0.0, 3.0), (10.0, 3.0)], True)]
+    for fid, kind, pts, bounded in lanes:
+        feat = sc.map_features.add(id=fid)
+        feat.lane.type = int(kind)
+        for x, y in pts:
+            feat.lane.polyline.add(x=x, y=y)
+        if bounded:
+            feat.lane.left_boundaries.add(boundary_feature_id=900)
+            feat.lane.right_boundaries.add(boundary_feature_id=901)
+    for k in range(num_steps):
+        dyn = sc.dynamic_map_states.add()
+        dyn.lane_states.add(lane=100, state=int(SignalState.STOP if k == CURRENT else SignalState.GO))
+    sc.tracks_to_predict.add(track_index=1, difficulty=2)
+    sc.tracks_to_predict.add(track_index=2, difficulty=1)
+    sc.objects_of_interest.extend([17, 5])
+    return sc
+
+
+def write_womd(path: Path, scenarios: list[Any]) -> Path:
+    """Serialise scenarios into one TFRecord file."""
+    return write_records(path, [s.SerializeToString() for s in scenarios])
+
+
+@pytest.fixture()
+def womd_file(tmp_path: Path) -> Path:
+    """A file of three records: full 9.1 s, truncated after 6 s of future, full."""
+    return write_womd(
+        tmp_path / "validation.tfrecord-00000-of-00001",
+        [make_scenario("a"), make_scenario("b", num_steps=CURRENT + 61), make_scenario("c")],
+    )
+
+
+def test_masked_crc_known_value() -> None:
+    # CRC-32C("123456789") = 0xE3069283 (RFC 3720 check value), then masked by hand
+    crc = 0xE3069283
+    assert masked_crc32c(b"123456789") == (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def test_round_trip_scene_contents(womd_file: Path) -> None:
+    items = list(iter_scenarios(womd_file))
+    assert [i.scenario_id for i in items] == ["a", "b", "c"]
+    s = items[0].scene
+    H, F = s.history_steps, s.future_xy.shape[1]  # type: ignore[union-attr]
+    assert (H, F, s.dt_s) == (6, 40, 0.2)
+    assert s.ids.tolist() == [17, 5, 9]  # track 3 is not seen in the history
+    assert s.types.tolist() == [AgentType.VEHICLE, AgentType.VEHICLE, AgentType.PEDESTRIAN]
+    assert s.ego_id == 17
+    # 5 Hz, current step last: history times -1.0, -0.8, ..., 0 s
+    np.testing.assert_allclose(s.history_xy[0, :, 0], 10.0 * np.arange(-5, 1) * 0.2)
+    np.testing.assert_allclose(s.future_xy[0, :, 0], 10.0 * np.arange(1, 41) * 0.2)  # type: ignore[index]
+    # track 1 is missing at 10 Hz step 2 = history slot 1 (steps 0, 2, 4, ...)
+    assert s.history_valid[1].tolist() == [True, False, True, True, True, True]
+    assert s.history_xy[1, 1].tolist() == [0.0, 0.0]
+    np.testing.assert_allclose(s.history_heading[1, s.history_valid[1]], np.pi / 2, rtol=1e-6)
+    np.testing.assert_allclose(s.history_velocity[0, -1], [10.0, 0.0])
+    np.testing.assert_allclose(s.size_lw, [[4.8, 2.1], [4.5, 1.9], [0.6, 0.6]], rtol=1e-6)
+    # lanes: 60 m lane 100 -> 2 pieces of 30 m, 40 m lane 101 -> 2 pieces; bike lane dropped
+    assert s.lane_xy.shape == (4, 16, 2)
+    assert s.lane_is_intersection.tolist() == [False, False, True, True]  # type: ignore[union-attr]
+    red = int(TrafficLightState.RED)
+    assert s.lane_tl_state.tolist() == [red, red, 0, 0]  # type: ignore[union-attr]
+    meta = items[0].metadata()
+    assert meta["tracks_to_predict"] == [5, 9] and meta["difficulty"] == [2, 1]
+    assert meta["objects_of_interest"] == [17, 5] and meta["record_steps"] == 91
+    assert meta["record_index"] == 0
+
+
+def test_truncated_record_leaves_missing_future_invalid(womd_file: Path) -> None:
+    s = list(load_scenarios(womd_file))[1]
+    assert s.future_valid is not None and s.future_xy is not None
+    assert s.future_valid.shape == (3, 40)
+    assert s.future_valid[0, :30].all() and not s.future_valid[:, 30:].any()  # 6 s of 8 s
+    assert (s.future_xy[:, 30:] == 0.0).all()
+
+
+def test_other_rate_and_history_before_record_start(tmp_path: Path) -> None:
+    path = write_womd(tmp_path / "f.tfrecord", [make_scenario()])
+    s = next(load_scenarios(path, config=FeatureConfig(dt_s=0.1, history_steps=15, future_steps=80)))
+    assert s.history_valid[0].tolist() == [False] * 4 + [True] * 11  # 1.4 s asked, 1.0 s recorded
+    assert s.future_valid is not None and s.future_valid[0].all()
+    with pytest.raises(SceneError, match="not a multiple"):
+        next(load_scenarios(path, config=FeatureConfig(dt_s=0.25)))
+
+
+def _corrupt_data_of_record(path: Path, record: int) -> None:
+    buf = bytearray(path.read_bytes())
+    pos = 0
+    for _ in range(record):
+        (length,) = struct.unpack_from("<Q", buf, pos)
+        pos += 12 + length + 4
+    buf[pos + 12 + 5] ^= 0xFF  # flip a payload byte: the data CRC no longer matches
+    path.write_bytes(bytes(buf))
+
+
+def test_bad_crc_names_file_and_record_and_skip_reads_the_rest(womd_file: Path) -> None:
+    _corrupt_data_of_record(womd_file, 1)
+    with pytest.raises(SceneError, match=rf"{womd_file.name}: record 1 \(byte \d+\): data CRC mismatch"):
+        list(load_scenarios(womd_file))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ids = [i.scenario_id for i in iter_scenarios(womd_file, errors="skip")]
+    assert ids == ["a", "c"]
+    assert any("record 1" in str(w.message) for w in caught)
+
+
+def test_bad_length_header_resynchronises(womd_file: Path) -> None:
+    buf = bytearray(womd_file.read_bytes())
+    buf[0] ^= 0x01  # record 0's length no longer matches its CRC
+    womd_file.write_bytes(bytes(buf))
+    out = list(read_records(womd_file))
+    assert isinstance(out[0], RecordError) and "bad length header" in out[0].problem
+    assert [isinstance(r, bytes) for r in out[1:]] == [True, True]
+
+
+def test_truncated_file_tail_is_reported(womd_file: Path) -> None:
+    womd_file.write_bytes(womd_file.read_bytes()[:-7])
+    with pytest.raises(SceneError, match="record 2"):
+        list(load_scenarios(womd_file))
+
+
+def test_malformed_scenario_is_named(tmp_path: Path) -> None:
+    sc = make_scenario()
+    sc.tracks[0].states[CURRENT].valid = False  # the SDC must be seen at the current step
+    bad_type = make_scenario()
+    bad_type.tracks[2].object_type = 0
+    path = write_womd(tmp_path / "m.tfrecord", [sc, bad_type, make_scenario("ok")])
+    with pytest.raises(SceneError, match=r"m.tfrecord: record 0: sdc_track_index"):
+        next(load_scenarios(path))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ok = [i.scenario_id for i in iter_scenarios(path, errors="skip")]
+    assert ok == ["ok"]
+    assert any("record 1: tracks[2]: object_type UNSET" in str(w.message) for w in caught)
+
+
+def test_not_a_scenario_message(tmp_path: Path) -> None:
+    path = write_records(tmp_path / "x.tfrecord", [b"\xff\xff\xff"])
+    with pytest.raises(SceneError, match="record 0: not a Scenario message"):
+        next(load_scenarios(path))
+
+
+def test_bad_errors_argument(womd_file: Path) -> None:
+    with pytest.raises(ValueError, match="errors"):
+        next(load_scenarios(womd_file, errors="ignore"))  # type: ignore[arg-type]
