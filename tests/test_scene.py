@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import io
 import re
+import zipfile
 from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path
@@ -12,6 +14,7 @@ import numpy as np
 import pytest
 
 import cbp_prio
+import cbp_prio.scene as scene_mod
 from cbp_prio.scene import (
     SCENE_FORMAT_VERSION,
     Scene,
@@ -238,12 +241,7 @@ VALID_CASES: list[tuple[str, Mutation]] = [
     ),
     (
         "no-optional-fields",
-        _chain(
-            *(
-                _drop(n)
-                for n in ("future_xy", "future_valid", "lane_tl_state", "lane_is_intersection", "id_names")
-            )
-        ),
+        _chain(*(_drop(n) for n in ("future_xy", "future_valid", "lane_tl_state", "lane_is_intersection", "id_names"))),
     ),
     (
         "no-lanes",
@@ -320,9 +318,7 @@ def _assert_scenes_equal(a: Scene, b: Scene) -> None:
     "drop",
     [
         pytest.param((), id="all-optional-fields"),
-        pytest.param(
-            ("future_xy", "future_valid", "lane_tl_state", "lane_is_intersection", "id_names"), id="none"
-        ),
+        pytest.param(("future_xy", "future_valid", "lane_tl_state", "lane_is_intersection", "id_names"), id="none"),
         pytest.param(("id_names",), id="no-id-names"),
         pytest.param(("future_xy", "future_valid"), id="no-future"),
     ],
@@ -387,9 +383,7 @@ def test_npz_dict_with_prefix_round_trip(small_scene: Scene) -> None:
     ("edit", "pattern"),
     [
         pytest.param(lambda d: d.pop("format_version"), r"^format_version: missing", id="no-version"),
-        pytest.param(
-            lambda d: d.update(format_version=np.asarray(99)), r"^format_version: file has 99", id="newer"
-        ),
+        pytest.param(lambda d: d.update(format_version=np.asarray(99)), r"^format_version: file has 99", id="newer"),
         pytest.param(lambda d: d.pop("dt_s"), r"^dt_s: missing", id="no-dt"),
         pytest.param(lambda d: d.pop("ego_index"), r"^ego_index: missing", id="no-ego-index"),
     ],
@@ -407,5 +401,203 @@ def test_loading_a_corrupt_scene_file_validates(tmp_path: Path, small_scene: Sce
     arrays = scene_to_npz_dict(small_scene)
     arrays["types"] = np.array([1, 1, 9], np.int64)
     np.savez(tmp_path / "bad.npz", **arrays)  # type: ignore[arg-type]
-    with pytest.raises(SceneError, match=r"^types: unknown agent type 9 at agent 2"):
+    with pytest.raises(SceneError, match=r"bad\.npz: types: unknown agent type 9 at agent 2"):
         load_scene(tmp_path / "bad.npz")
+
+
+# --- issue 12 input hardening -------------------------------------------------------------------------------
+
+
+def _lane(length_m: float) -> Mutation:
+    def apply(kw: dict[str, Any]) -> None:
+        kw["lane_xy"] = np.array([[[0.0, 0.0], [length_m, 0.0]]])
+        kw["lane_valid"] = np.ones((1, 2), bool)
+        kw["lane_tl_state"] = np.zeros(1, np.int64)
+        kw["lane_is_intersection"] = np.zeros(1, bool)
+
+    return apply
+
+
+def _lanes_shape(num_lanes: int, num_points: int) -> Mutation:
+    def apply(kw: dict[str, Any]) -> None:
+        kw["lane_xy"] = np.zeros((num_lanes, num_points, 2))
+        kw["lane_valid"] = np.ones((num_lanes, num_points), bool)
+        kw["lane_tl_state"] = np.zeros(num_lanes, np.int64)
+        kw["lane_is_intersection"] = np.zeros(num_lanes, bool)
+
+    return apply
+
+
+def _masked(name: str) -> Mutation:
+    def apply(kw: dict[str, Any]) -> None:
+        data = kw[name].copy()
+        data[0, -1] = np.nan
+        mask = np.zeros(data.shape, bool)
+        mask[0, -1] = True
+        kw[name] = np.ma.masked_array(data, mask=mask)
+
+    return apply
+
+
+# (id, mutation, message pattern): defects 1 (scene side), 2, 3, 4 and 5 of issue 12
+HARDENING_CASES: list[tuple[str, Mutation, str]] = [
+    ("lane-zero-points", _lanes_shape(1, 0), r"^lane_xy: 1 lanes of 0 points"),
+    ("nan-under-numpy-ma-mask", _masked("history_xy"), r"^history_xy: masked arrays are not accepted"),
+    (
+        "masked-valid",
+        lambda kw: kw.update(history_valid=np.ma.masked_array(kw["history_valid"])),
+        r"^history_valid: masked",
+    ),
+    (
+        "ids-uint64-above-int64",
+        _set("ids", np.array([2**63, 7, 55], np.uint64)),
+        r"^ids: value 9223372036854775808 at index 0 does not fit int64",
+    ),
+    (
+        "types-uint64-above-int64",
+        _set("types", np.array([2**64 - 1, 1, 1], np.uint64)),
+        r"^types: value 18446744073709551615",
+    ),
+    (
+        "position-1e8-m",
+        _put("history_xy", (0, -1, 0), 1e8),
+        r"^history_xy: \|value\| 1e\+08 > 2e\+07 at agent 0, step \(5,\)",
+    ),
+    (
+        "velocity-x1e30",
+        lambda kw: kw.update(history_velocity=kw["history_velocity"] * 1e30),
+        r"^history_velocity: \|value\| 5e\+30 > 1e\+03 at agent 0",
+    ),
+    ("future-1e300-m", _put("future_xy", (2, 0, 1), 1e300), r"^future_xy: \|value\| 1e\+300 > 2e\+07 at agent 2"),
+    ("lane-point-1e8-m", _lane(1e8), r"^lane_xy: \|value\| 1e\+08 > 2e\+07 at lane 0, step \(1,\)"),
+    ("size-2km", _put("size_lw", (0, 0), 2e3), r"^size_lw: agent 0 needs finite positive length/width <= MAX_SIZE_M"),
+    ("lanes-over-cap", _lanes_shape(scene_mod.MAX_LANES + 1, 1), r"^lane_xy: 50001 lanes exceed the cap MAX_LANES"),
+    (
+        "points-per-lane-over-cap",
+        _lanes_shape(1, scene_mod.MAX_POINTS_PER_LANE + 1),
+        r"^lane_xy: 10001 points per lane exceed",
+    ),
+    (
+        "lane-points-over-cap",
+        _lanes_shape(1_000, 2_001),
+        r"^lane_xy: 1000 x 2001 lane points exceed the cap MAX_LANE_POINTS",
+    ),
+    ("id-names-object", _set("id_names", np.array(["a", "b", "c"], dtype=object)), r"^id_names: expected a str array"),
+]
+
+
+@pytest.mark.parametrize(("mutation", "pattern"), [c[1:] for c in HARDENING_CASES], ids=[c[0] for c in HARDENING_CASES])
+def test_hostile_input_raises_a_named_scene_error(
+    scene_kwargs: dict[str, Any], mutation: Mutation, pattern: str
+) -> None:
+    kw = scene_kwargs
+    mutation(kw)
+    with pytest.raises(SceneError, match=pattern):
+        Scene(**kw)
+
+
+def test_values_at_the_caps_and_invalid_huge_values_are_accepted(scene_kwargs: dict[str, Any]) -> None:
+    kw = scene_kwargs
+    kw["history_xy"] = kw["history_xy"].copy()
+    kw["history_xy"][0, -1] = [scene_mod.MAX_ABS_POSITION_M, -scene_mod.MAX_ABS_POSITION_M]
+    kw["history_velocity"] = kw["history_velocity"].copy()
+    kw["history_velocity"][2, 0] = 1e30  # agent 2 is invalid at step 0: never read
+    kw["ids"] = np.array([2**63 - 1, 7, 55], np.uint64)
+    scene = Scene(**kw)
+    assert scene.ids.dtype == np.int64
+    assert scene.ids[0] == 2**63 - 1
+
+
+def test_scene_owns_read_only_copies_of_its_arrays(scene_kwargs: dict[str, Any]) -> None:
+    kw = scene_kwargs
+    before = kw["history_xy"][1, -1].copy()
+    scene = Scene(**kw)
+    # defect 3: the caller mutating its arrays after construction must not change the scene
+    kw["history_valid"][0, -1] = False
+    kw["history_xy"][1, -1] = [1e9, 1e9]
+    assert scene.history_valid[0, -1]
+    np.testing.assert_array_equal(scene.history_xy[1, -1], before)
+    for f in fields(Scene):
+        value = getattr(scene, f.name)
+        if isinstance(value, np.ndarray):
+            assert not value.flags.writeable, f.name
+            assert not np.shares_memory(value, kw[f.name]), f.name
+    with pytest.raises(ValueError, match="read-only"):
+        scene.history_valid[0, -1] = False
+
+
+def test_read_only_scene_round_trips_through_to_arrays(small_scene: Scene) -> None:
+    scene = small_scene
+    again = Scene(**scene.to_arrays())
+    _assert_scenes_equal(scene, again)
+    assert isinstance(again.ego_index, int) and isinstance(again.dt_s, float)
+
+
+def test_empty_lane_axis_is_still_valid(scene_kwargs: dict[str, Any]) -> None:
+    kw = scene_kwargs
+    _lanes_shape(0, 0)(kw)
+    assert Scene(**kw).num_lanes == 0
+
+
+def _truncate(keep: float) -> Callable[[bytes], bytes]:
+    return lambda data: data[: int(len(data) * keep)]
+
+
+def _npz_without(name: str) -> Callable[[bytes], bytes]:
+    def edit(data: bytes) -> bytes:
+        out = io.BytesIO()
+        with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w") as dst:
+            for info in src.infolist():
+                if info.filename != name + ".npy":
+                    dst.writestr(info, src.read(info))
+        return out.getvalue()
+
+    return edit
+
+
+# defect 8: (id, edit of the file bytes, message pattern after the file name)
+BAD_FILE_CASES: list[tuple[str, Callable[[bytes], bytes], str]] = [
+    ("empty", lambda data: b"", r"unreadable \(BadZipFile"),
+    ("truncated-half", _truncate(0.5), r"unreadable \(BadZipFile"),
+    ("truncated-tail", _truncate(0.995), r"unreadable"),
+    ("not-a-zip", lambda data: b"\x93NUMPY" + data[:100], r"unreadable \(BadZipFile"),
+    ("incomplete-no-history_xy", _npz_without("history_xy"), r"history_xy: missing from file"),
+    ("incomplete-no-format", _npz_without("format_version"), r"format_version: missing"),
+]
+
+
+@pytest.mark.parametrize(("edit", "pattern"), [c[1:] for c in BAD_FILE_CASES], ids=[c[0] for c in BAD_FILE_CASES])
+def test_unreadable_scene_file_raises_scene_error_naming_it(
+    tmp_path: Path, small_scene: Scene, edit: Callable[[bytes], bytes], pattern: str
+) -> None:
+    good = save_scene(small_scene, tmp_path / "good.npz")
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(edit(good.read_bytes()))
+    with pytest.raises(SceneError, match=re.escape(str(bad)) + r":.*" + pattern):
+        load_scene(bad)
+
+
+def test_a_header_claiming_a_huge_array_is_refused_before_allocating(tmp_path: Path, small_scene: Scene) -> None:
+    good = save_scene(small_scene, tmp_path / "good.npz")
+    out = io.BytesIO()
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(out, "w") as dst:
+        for info in src.infolist():
+            raw = src.read(info)
+            if info.filename == "lane_xy.npy":
+                header = np.lib.format.header_data_from_array_1_0(np.zeros((2, 5, 2)))
+                header["shape"] = (10**12, 5, 2)
+                buf = io.BytesIO()
+                np.lib.format.write_array_header_1_0(buf, header)
+                raw = buf.getvalue() + raw[len(buf.getvalue()) :]
+            dst.writestr(info, raw)
+    bad = tmp_path / "huge.npz"
+    bad.write_bytes(out.getvalue())
+    with pytest.raises(
+        SceneError, match=r"huge\.npz: member 'lane_xy\.npy' unreadable .*header declares 80000000000000 B"
+    ):
+        load_scene(bad)
+
+
+def test_missing_scene_file_is_file_not_found(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="nope.npz"):
+        load_scene(tmp_path / "nope.npz")

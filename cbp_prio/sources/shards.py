@@ -12,20 +12,19 @@ with ``"file"`` (name inside the folder) and ``"num_scenes"``; generators add th
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
 import re
-import tempfile
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
 
-from cbp_prio.scene import Scene, SceneError, scene_from_npz_dict, scene_to_npz_dict
+from cbp_prio.io_utils import sha256_bytes, sha256_file, write_bytes_atomic
+from cbp_prio.scene import Scene, SceneError, read_npz_arrays, scene_from_npz_dict, scene_to_npz_dict
 
 INDEX_NAME: Final = "index.json"
 SHARD_PATTERN: Final = "shard-{:05d}.npz"
@@ -49,21 +48,6 @@ def shard_name(index: int) -> str:
     return SHARD_PATTERN.format(index)
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}.", suffix=".part")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def shard_bytes(scenes: Sequence[Scene]) -> bytes:
     """Serialise scenes to the shard zip format (deterministic bytes).
 
@@ -75,17 +59,34 @@ def shard_bytes(scenes: Sequence[Scene]) -> bytes:
     """
     if len(scenes) > 10_000:
         raise ValueError(f"a shard holds at most 10000 scenes, got {len(scenes)}")
+    members: dict[str, np.ndarray[Any, Any]] = {}
+    for i, scene in enumerate(scenes):
+        members.update(scene_to_npz_dict(scene, prefix=f"s{i:04d}/"))
+    return arrays_zip_bytes(members)
+
+
+def arrays_zip_bytes(members: Mapping[str, np.ndarray[Any, Any]]) -> bytes:
+    """Serialise named arrays to an uncompressed ``.npz`` zip with deterministic bytes.
+
+    Members are written in the mapping's order with fixed dates and modes, so the same arrays give
+    the same bytes (``np.load`` reads the result). Used for scene shards and their extensions.
+
+    Args:
+        members: member name (without ``.npy``) -> array.
+
+    Returns:
+        The zip file content.
+    """
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
-        for i, scene in enumerate(scenes):
-            for key, arr in scene_to_npz_dict(scene, prefix=f"s{i:04d}/").items():
-                member = io.BytesIO()
-                # np.asarray (not ascontiguousarray) keeps 0-d arrays 0-d
-                np.lib.format.write_array(member, np.asarray(arr, order="C"), allow_pickle=False)
-                info = zipfile.ZipInfo(key + ".npy", date_time=_ZIP_DATE)
-                info.compress_type = zipfile.ZIP_STORED
-                info.external_attr = 0o644 << 16
-                zf.writestr(info, member.getvalue())
+        for key, arr in members.items():
+            member = io.BytesIO()
+            # np.asarray (not ascontiguousarray) keeps 0-d arrays 0-d
+            np.lib.format.write_array(member, np.asarray(arr, order="C"), allow_pickle=False)
+            info = zipfile.ZipInfo(key + ".npy", date_time=_ZIP_DATE)
+            info.compress_type = zipfile.ZIP_STORED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, member.getvalue())
     return buf.getvalue()
 
 
@@ -100,8 +101,8 @@ def write_shard(path: str | os.PathLike[str], scenes: Sequence[Scene]) -> str:
         sha256 hex digest of the bytes written.
     """
     data = shard_bytes(scenes)
-    _atomic_write_bytes(Path(path), data)
-    return hashlib.sha256(data).hexdigest()
+    write_bytes_atomic(path, data)
+    return sha256_bytes(data)
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:
@@ -116,14 +117,10 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
     Raises:
         ShardError: the file is missing.
     """
-    h = hashlib.sha256()
     try:
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        return sha256_file(path)
     except FileNotFoundError as e:
         raise ShardError(f"{path}: shard file is missing") from e
-    return h.hexdigest()
 
 
 def read_shard(path: str | os.PathLike[str]) -> list[Scene]:
@@ -140,28 +137,24 @@ def read_shard(path: str | os.PathLike[str]) -> list[Scene]:
     """
     p = Path(path)
     try:
-        with zipfile.ZipFile(p) as zf:
-            groups: dict[str, dict[str, np.ndarray[Any, Any]]] = {}
-            for name in zf.namelist():
-                m = _PREFIX_RE.match(name)
-                if m is None or not name.endswith(".npy"):
-                    raise ShardError(f"{p}: unexpected member {name!r}; not a cbp-prio shard")
-                with zf.open(name) as fh:
-                    arr = np.lib.format.read_array(fh, allow_pickle=False)
-                groups.setdefault(m.group(1), {})[name[:-4]] = arr
-            scenes = []
-            for prefix in sorted(groups):
-                try:
-                    scenes.append(scene_from_npz_dict(groups[prefix], prefix=prefix + "/"))
-                except SceneError as e:
-                    raise ShardError(f"{p}: scene {prefix}: {e}") from e
-            return scenes
+        arrays = read_npz_arrays(p)
     except FileNotFoundError as e:
         raise ShardError(f"{p}: shard file is missing") from e
-    except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as e:
-        if isinstance(e, ShardError):
-            raise
-        raise ShardError(f"{p}: corrupt shard ({type(e).__name__}: {e})") from e
+    except SceneError as e:
+        raise ShardError(f"corrupt shard: {e}") from e
+    groups: dict[str, dict[str, np.ndarray[Any, Any]]] = {}
+    for name, arr in arrays.items():
+        m = _PREFIX_RE.match(name)
+        if m is None:
+            raise ShardError(f"{p}: unexpected member {name + '.npy'!r}; not a cbp-prio shard")
+        groups.setdefault(m.group(1), {})[name] = arr
+    scenes = []
+    for prefix in sorted(groups):
+        try:
+            scenes.append(scene_from_npz_dict(groups[prefix], prefix=prefix + "/"))
+        except SceneError as e:
+            raise ShardError(f"{p}: scene {prefix}: {e}") from e
+    return scenes
 
 
 def write_index(data_dir: str | os.PathLike[str], index: dict[str, Any]) -> Path:
@@ -175,7 +168,7 @@ def write_index(data_dir: str | os.PathLike[str], index: dict[str, Any]) -> Path
         The index path.
     """
     path = Path(data_dir) / INDEX_NAME
-    _atomic_write_bytes(path, (json.dumps(index, indent=1, sort_keys=True) + "\n").encode())
+    write_bytes_atomic(path, (json.dumps(index, indent=1, sort_keys=True) + "\n").encode())
     return path
 
 
