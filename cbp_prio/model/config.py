@@ -35,6 +35,10 @@ class ModelConfig:
         query_stride: subsampling of the query trajectory before its encoder (steps).
         log_sigma_min: lower bound of per-step log standard deviations [log m].
         log_sigma_max: upper bound of per-step log standard deviations [log m].
+        query_relative: the query encoder also sees, per query step, the query's position relative
+            to the target's constant-velocity position at the same time (time-aligned gap) and the
+            query's deviation from its own constant velocity, both in the target's frame
+            (issue 15; False is the shipped model's encoding).
     """
 
     hidden: int = 96
@@ -48,6 +52,7 @@ class ModelConfig:
     query_stride: int = 2
     log_sigma_min: float = -2.0
     log_sigma_max: float = 4.0
+    query_relative: bool = True
 
 
 @dataclass(frozen=True)
@@ -59,12 +64,16 @@ class LossConfig:
         overlap_alpha_m2: alpha of the overlap loss [m²].
         overlap_stride: time subsampling of the overlap loss (steps).
         first_decoding_weight: weight of the NLL of the decoding before GNN refinement.
+        step_mean: the closest mode's trajectory NLL is averaged over valid steps instead of
+            summed, so the mode-probability term is not outweighed 40:1 (issue 15; False is the
+            shipped model's loss).
     """
 
-    overlap_weight: float = 0.1
+    overlap_weight: float = 0.0
     overlap_alpha_m2: float = 2.0
     overlap_stride: int = 4
     first_decoding_weight: float = 0.5
+    step_mean: bool = True
 
 
 @dataclass(frozen=True)
@@ -77,9 +86,16 @@ class TrainConfig:
         learning_rate: peak Adam learning rate.
         weight_decay: AdamW weight decay.
         warmup_steps: linear warm-up steps; cosine decay afterwards.
-        grad_clip: gradient-norm clip.
+        grad_clip: gradient-norm clip (set at the measured scale: issue 15 measured norms of the
+            step-mean loss; see docs/model.md).
         max_targets: predicted vehicles per sample (nearest the ego), per the paper 20.
-        conditional_fraction: share of samples with a ground-truth query (95% per the paper).
+        conditional_fraction: with one query per scene, the share of samples with a ground-truth
+            query (95% per the paper).
+        queries_per_scene: query-head rows per encoded scene; above 1, row 0 is the marginal query
+            and the others conditional ones.
+        ego_query_fraction: share of conditional rows whose query is the ego (the deployment query).
+        interacting_query_fraction: share of the other conditional rows whose query is drawn among
+            vehicles that lead, follow or cross a target (`cbp_prio.model.pairs`); the rest uniform.
         checkpoint_every: steps between atomic checkpoints.
         log_every: steps between metrics-log lines.
         seed: seed of parameters and sampling.
@@ -91,9 +107,12 @@ class TrainConfig:
     learning_rate: float = 1e-3
     weight_decay: float = 1e-4
     warmup_steps: int = 200
-    grad_clip: float = 5.0
+    grad_clip: float = 50.0
     max_targets: int = 20
     conditional_fraction: float = 0.95
+    queries_per_scene: int = 4
+    ego_query_fraction: float = 0.5
+    interacting_query_fraction: float = 0.5
     checkpoint_every: int = 250
     log_every: int = 25
     seed: int = 0
@@ -117,12 +136,20 @@ class ExperimentConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> ExperimentConfig:
-        """Inverse of `to_dict` (unknown keys are an error)."""
-        model = dict(d["model"])
+        """Inverse of `to_dict` (unknown keys are an error; keys a checkpoint predates take `LEGACY` values)."""
+        model = {**LEGACY["model"], **d["model"]}
         model["fusion"] = Fusion(model["fusion"])
         return ExperimentConfig(
             model=ModelConfig(**model),
-            loss=LossConfig(**d["loss"]),
-            train=TrainConfig(**d["train"]),
+            loss=LossConfig(**{**LEGACY["loss"], **d["loss"]}),
+            train=TrainConfig(**{**LEGACY["train"], **d["train"]}),
             features=FeatureConfig(**d["features"]),
         )
+
+
+LEGACY: dict[str, dict[str, Any]] = {
+    "model": {"query_relative": False},
+    "loss": {"step_mean": False},
+    "train": {"queries_per_scene": 1, "ego_query_fraction": 0.0, "interacting_query_fraction": 0.0},
+}
+"""Values of the fields added by issue 15 that reproduce checkpoints written before them."""

@@ -128,32 +128,56 @@ class FeatureArrays:
         return FeatureArrays(arrays)
 
 
+def _interacting(
+    xy: np.ndarray, heading: np.ndarray, fut: np.ndarray, fut_valid: np.ndarray, targets: np.ndarray
+) -> np.ndarray:
+    """(A,) bool: agents that lead, follow or cross one of ``targets`` (`cbp_prio.model.pairs`)."""
+    from cbp_prio.model.pairs import PairConfig, crossing_matrix, leader_matrix
+
+    cfg = PairConfig(path_stride=4)
+    leads = leader_matrix(xy, heading, fut, fut_valid, cfg)
+    related = leads | leads.T | crossing_matrix(xy, fut, fut_valid, leads, cfg)
+    return np.asarray(related[targets].any(axis=0), bool)
+
+
 def sample_batch(
     data: FeatureArrays,
     scene_index: Sequence[int] | np.ndarray,
     rng: np.random.Generator,
     max_targets: int,
     conditional_fraction: float,
+    queries_per_scene: int = 1,
+    ego_query_fraction: float = 0.0,
+    interacting_query_fraction: float = 0.0,
 ) -> dict[str, np.ndarray]:
-    """One training batch: per scene a query agent (or none) and up to ``max_targets`` targets.
+    """One training batch: per scene Q query rows (marginal or a query agent) and up to ``max_targets`` targets.
 
-    The query agent is drawn uniformly among vehicles whose whole future is known; with
-    probability ``conditional_fraction`` its ground-truth future is the query, otherwise the sample
-    is marginal (``query_agent = -1``). Targets are the vehicles nearest the ego (features are
-    sorted by distance, ego first) with at least one valid future step, the query agent excluded.
+    With ``queries_per_scene`` Q = 1 the row is conditional with probability
+    ``conditional_fraction``; with Q > 1 row 0 is the marginal query and rows 1.. are conditional,
+    all decoded from one encoding of the scene. A conditional row's query agent is a vehicle whose
+    whole future is known: the ego with probability ``ego_query_fraction`` (when its future is
+    known), otherwise with probability ``interacting_query_fraction`` one that leads, follows or
+    crosses a target (when there is one), otherwise a uniform one; its ground-truth future is the
+    query. Targets are the vehicles nearest the ego (features are sorted by distance, ego first)
+    with at least one valid future step; a row's own query agent is masked out of its targets.
 
     Args:
         data: cached features.
         scene_index: (B,) scenes to use.
         rng: random generator (seeded per step for exact resume).
         max_targets: N.
-        conditional_fraction: share of conditional samples.
+        conditional_fraction: share of conditional samples when Q = 1.
+        queries_per_scene: Q.
+        ego_query_fraction: share of conditional rows querying the ego.
+        interacting_query_fraction: share of the non-ego conditional rows querying an interacting agent.
 
     Returns:
         float32 model inputs trimmed to the batch's largest A and L, plus ``agent_speed``,
-        ``query_xy`` (B, 1, F, 2), ``query_agent`` (B, 1), ``predict_index`` (B, N),
-        ``predict_valid`` (B, N), ``target_xy`` (B, N, F, 2), ``target_valid`` (B, N, F).
+        ``query_xy`` (B, Q, F, 2), ``query_agent`` (B, Q), ``predict_index`` (B, N),
+        ``predict_valid`` (B, N), ``target_xy`` (B, N, F, 2), ``target_valid`` (B, Q, N, F).
     """
+    if queries_per_scene < 1:
+        raise ValueError(f"queries_per_scene must be >= 1, got {queries_per_scene}")
     idx = np.asarray(scene_index)
     arr = data.arrays
     agent_valid = arr["agent_valid"][idx]
@@ -168,28 +192,47 @@ def sample_batch(
     fut = arr["future_xy"][idx][:, :A]
     fut_valid = arr["future_valid"][idx][:, :A]
     types = arr["agent_type"][idx][:, :A]
-    B, F = idx.shape[0], fut.shape[2]
+    B, F, Q = idx.shape[0], fut.shape[2], queries_per_scene
 
     vehicle = (types == AgentType.VEHICLE) & agent_valid[:, :A]
-    query_xy = np.zeros((B, 1, F, 2), np.float32)
-    query_agent = np.full((B, 1), -1, np.int64)
+    query_xy = np.zeros((B, Q, F, 2), np.float32)
+    query_agent = np.full((B, Q), -1, np.int64)
     predict_index = np.zeros((B, max_targets), np.int64)
     predict_valid = np.zeros((B, max_targets), np.float32)
     for b in range(B):
-        full = np.flatnonzero(vehicle[b] & fut_valid[b].all(axis=1))
-        if full.size and rng.random() < conditional_fraction:
-            q = int(rng.choice(full))
-            query_agent[b, 0] = q
-            query_xy[b, 0] = fut[b, q]
-        cand = np.flatnonzero(vehicle[b] & fut_valid[b].any(axis=1))
-        cand = cand[cand != query_agent[b, 0]][:max_targets]
+        cand = np.flatnonzero(vehicle[b] & fut_valid[b].any(axis=1))[:max_targets]
         predict_index[b, : cand.size] = cand
         predict_valid[b, : cand.size] = 1.0
+        full = np.flatnonzero(vehicle[b] & fut_valid[b].all(axis=1))
+        if not full.size:
+            continue
+        related: np.ndarray | None = None
+        for r in range(Q):
+            if Q == 1:
+                if rng.random() >= conditional_fraction:
+                    continue
+            elif r == 0:
+                continue
+            u = rng.random()
+            if u < ego_query_fraction and full[0] == 0:
+                q = 0
+            else:
+                pool = full
+                if rng.random() < interacting_query_fraction and cand.size:
+                    if related is None:
+                        related = _interacting(out["agent_xy"][b], out["agent_heading"][b], fut[b], fut_valid[b], cand)
+                    inter = full[related[full]]
+                    pool = inter if inter.size else full
+                q = int(rng.choice(pool))
+            query_agent[b, r] = q
+            query_xy[b, r] = fut[b, q]
     rows = np.arange(B)[:, None]
     out["query_xy"] = query_xy
     out["query_agent"] = query_agent
     out["predict_index"] = predict_index
     out["predict_valid"] = predict_valid
     out["target_xy"] = fut[rows, predict_index].astype(np.float32)
-    out["target_valid"] = (fut_valid[rows, predict_index] & (predict_valid[..., None] > 0)).astype(np.float32)
+    tv = fut_valid[rows, predict_index] & (predict_valid[..., None] > 0)  # (B, N, F)
+    not_query = predict_index[:, None, :] != query_agent[:, :, None]  # (B, Q, N)
+    out["target_valid"] = (tv[:, None] & not_query[..., None]).astype(np.float32)
     return out

@@ -33,12 +33,20 @@ def bivariate_normal_logpdf(d: Tensor, log_sigmas: Tensor, rho: Tensor) -> Tenso
 
 
 def closest_mode_nll(
-    logits: Tensor, means: Tensor, log_sigmas: Tensor, rho: Tensor, truth: Tensor, truth_valid: Tensor
+    logits: Tensor,
+    means: Tensor,
+    log_sigmas: Tensor,
+    rho: Tensor,
+    truth: Tensor,
+    truth_valid: Tensor,
+    step_mean: bool = False,
 ) -> tuple[Tensor, Tensor]:
     """The paper's Eq. (loss): NLL under the mode whose mean is closest to the ground truth.
 
     ``k* = argmin_k sum_t ||s_t - mu_kt||`` over valid steps; the loss is
-    ``-log pi_k* - sum_t log N(s_t | mu_k*t, Sigma_k*t)`` over valid steps.
+    ``-log pi_k* - sum_t log N(s_t | mu_k*t, Sigma_k*t)`` over valid steps, or with ``step_mean``
+    ``-log pi_k* - mean_t log N(...)`` (the trajectory term per step, so the mode-probability term
+    is not outweighed by the number of steps).
 
     Args:
         logits: (R, K).
@@ -47,6 +55,7 @@ def closest_mode_nll(
         rho: (R, K, F).
         truth: (R, F, 2) ground-truth future.
         truth_valid: (R, F) float mask.
+        step_mean: average the trajectory term over valid steps instead of summing it.
 
     Returns:
         (R,) losses (0 where a row has no valid step) and (R,) int64 chosen modes.
@@ -60,8 +69,10 @@ def closest_mode_nll(
     r = torch.gather(rho, 1, best[:, None, None].expand(-1, 1, rho.shape[2]))[:, 0]
     step_lp = bivariate_normal_logpdf(truth - mu, ls, r) * truth_valid
     log_pi = torch.log_softmax(logits, dim=-1).gather(1, best[:, None])[:, 0]
-    any_valid = (truth_valid.sum(-1) > 0).to(logits.dtype)
-    return -(log_pi + step_lp.sum(-1)) * any_valid, best
+    n_valid = truth_valid.sum(-1)
+    any_valid = (n_valid > 0).to(logits.dtype)
+    traj = step_lp.sum(-1) / n_valid.clamp(min=1.0) if step_mean else step_lp.sum(-1)
+    return -(log_pi + traj) * any_valid, best
 
 
 def overlap_loss(logits: Tensor, means: Tensor, valid: Tensor, alpha_m2: float, stride: int) -> Tensor:

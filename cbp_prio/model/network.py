@@ -11,7 +11,9 @@ polyline, twice), a 64-d LSTM over each agent's history states (ego-frame and ag
 velocity, heading cos/sin, type, size), then blocks of agent→lane and agent→agent attention.
 
 Query head (batched over queries): per target agent, the query trajectory expressed in the target's
-frame plus the query agent's embedding is encoded and added to the target's embedding (early
+frame (with ``query_relative``, also per step the gap to the target's constant-velocity position and
+the query's own deviation from constant velocity, both in the target's frame) plus the query agent's
+embedding is encoded and added to the target's embedding (early
 fusion; switched off when ``query_agent = -1``, the marginal query). A decoder emits K modes: mean
 offsets in the target's frame as a constant-velocity prior plus a degree-10 polynomial (orthonormal
 basis over the horizon), per-step log-sigmas and correlation as a low-degree polynomial, and one
@@ -187,7 +189,8 @@ class CBPModel(nn.Module):
         # query encoder
         q_steps = len(range(config.query_stride - 1, F, config.query_stride))
         if config.fusion != Fusion.NONE:
-            self.query_encoder = _mlp(2 * q_steps + 4 + D, 2 * D, D)
+            q_dim = (6 if config.query_relative else 2) * q_steps + 4 + D
+            self.query_encoder = _mlp(q_dim, 2 * D, D)
         if config.fusion in (Fusion.EARLY, Fusion.EARLY_LATE):
             self.fuse = nn.Sequential(nn.LayerNorm(D), _mlp(D, 2 * D, D))
         # decoder
@@ -351,9 +354,30 @@ class CBPModel(nn.Module):
             q_now = _to_local(q_xy[:, :, None, :], tgt_xy[:, None], cos[:, None], sin[:, None])  # (B, Q, N, 2)
             is_self = (q_idx[:, :, None] == predict_index[:, None, :]).to(agent_emb.dtype)
             dist = torch.linalg.vector_norm(q_now, dim=-1, keepdim=True)
+            parts = [rel.reshape(B, Q, N, -1) / self.pos_scale]
+            if self.config.query_relative:
+                t_q = self.time_s[stride - 1 :: stride]  # (F',)
+                # time-aligned gap: query minus the target's constant-velocity position, target frame
+                tgt_cv = tgt_speed[:, None, :, None] * t_q  # (B, 1, N, F')
+                gap = rel - torch.stack([tgt_cv.expand_as(rel[..., 0]), torch.zeros_like(rel[..., 0])], dim=-1)
+                # the query's deviation from its own constant velocity, rotated into the target frame
+                q_heading = torch.gather(agent_heading, 1, q_idx)
+                q_speed = torch.gather(agent_speed, 1, q_idx)
+                q_cv = (
+                    q_xy[:, :, None, :]
+                    + (q_speed[..., None] * t_q)[..., None]
+                    * torch.stack([torch.cos(q_heading), torch.sin(q_heading)], dim=-1)[:, :, None, :]
+                )  # (B, Q, F', 2)
+                dev = q_pts - q_cv
+                dev_x = dev[:, :, None, :, 0] * cos[:, None, :, None] + dev[:, :, None, :, 1] * sin[:, None, :, None]
+                dev_y = -dev[:, :, None, :, 0] * sin[:, None, :, None] + dev[:, :, None, :, 1] * cos[:, None, :, None]
+                parts += [
+                    gap.reshape(B, Q, N, -1) / self.pos_scale,
+                    torch.stack([dev_x, dev_y], -1).reshape(B, Q, N, -1) / 10.0,
+                ]
             q_in = torch.cat(
                 [
-                    rel.reshape(B, Q, N, -1) / self.pos_scale,
+                    *parts,
                     q_now / self.pos_scale,
                     dist / self.pos_scale,
                     is_self[..., None],

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from cbp_prio.model.config import ExperimentConfig
 from cbp_prio.model.data import FeatureArrays, sample_batch
 from cbp_prio.model.losses import closest_mode_nll, overlap_loss
 from cbp_prio.model.network import CBPModel, GMMTensors
+from cbp_prio.scene import Scene
 
 CHECKPOINT_NAME = "checkpoint.pt"
 MODEL_NAME = "model.pt"
@@ -45,18 +47,20 @@ def to_tensors(batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
 
 
-def _gmm_nll(gmm: GMMTensors, target_xy: Tensor, target_valid: Tensor) -> tuple[Tensor, Tensor]:
+def _gmm_nll(gmm: GMMTensors, target_xy: Tensor, target_valid: Tensor, step_mean: bool) -> Tensor:
+    """Mean closest-mode NLL over rows with a valid step; target tensors broadcast to (B, Q, N, ...)."""
     B, Q, N, K, F, _ = gmm.means.shape
     nll, _ = closest_mode_nll(
         gmm.logits.reshape(-1, K),
         gmm.means.reshape(-1, K, F, 2),
         gmm.log_sigmas.reshape(-1, K, F, 2),
         gmm.rho.reshape(-1, K, F),
-        target_xy.reshape(-1, F, 2),
-        target_valid.reshape(-1, F),
+        target_xy.expand(B, Q, N, F, 2).reshape(-1, F, 2),
+        target_valid.expand(B, Q, N, F).reshape(-1, F),
+        step_mean=step_mean,
     )
-    rows = (target_valid.reshape(-1, F).sum(-1) > 0).to(nll.dtype)
-    return nll.sum() / rows.sum().clamp(min=1.0), rows.sum()
+    rows = (target_valid.expand(B, Q, N, F).reshape(-1, F).sum(-1) > 0).to(nll.dtype)
+    return nll.sum() / rows.sum().clamp(min=1.0)
 
 
 def compute_loss(
@@ -66,49 +70,131 @@ def compute_loss(
 
     Args:
         model: a `CBPModel` (or a DDP wrapper of one).
-        batch: tensors from `sample_batch`.
+        batch: tensors from `sample_batch` (``target_valid`` (B, Q, N, F) or (B, N, F)).
         config: the experiment (loss weights).
 
     Returns:
-        Scalar loss and a dict of logged floats.
+        Scalar loss and a dict of logged floats: ``loss``, ``nll``, ``nll_first``, ``overlap``,
+        ``wade``, ``minade`` over all rows, ``wade_marginal`` / ``wade_conditional`` over the
+        marginal / conditional rows (NaN where the batch has none).
     """
     refined, first = model(*(batch[k] for k in MODEL_INPUT_NAMES))
     assert first is not None
     tgt_xy = batch["target_xy"][:, None]
-    tgt_valid = batch["target_valid"][:, None]
-    nll2, _ = _gmm_nll(refined, tgt_xy, tgt_valid)
-    nll1, _ = _gmm_nll(first, tgt_xy, tgt_valid)
+    tgt_valid = batch["target_valid"]
+    if tgt_valid.dim() == 3:
+        tgt_valid = tgt_valid[:, None]
     lc = config.loss
+    nll2 = _gmm_nll(refined, tgt_xy, tgt_valid, lc.step_mean)
+    nll1 = _gmm_nll(first, tgt_xy, tgt_valid, lc.step_mean)
     B, Q, N, K, F, _ = refined.means.shape
-    ov = overlap_loss(
-        refined.logits.reshape(B * Q, N, K),
-        refined.means.reshape(B * Q, N, K, F, 2),
-        batch["predict_valid"][:, None].expand(B, Q, N).reshape(B * Q, N),
-        lc.overlap_alpha_m2,
-        lc.overlap_stride,
-    )
-    loss = nll2 + lc.first_decoding_weight * nll1 + lc.overlap_weight * ov
+    loss = nll2 + lc.first_decoding_weight * nll1
+    ov = torch.zeros(())
+    if lc.overlap_weight > 0:
+        ov = overlap_loss(
+            refined.logits.reshape(B * Q, N, K),
+            refined.means.reshape(B * Q, N, K, F, 2),
+            batch["predict_valid"][:, None].expand(B, Q, N).reshape(B * Q, N),
+            lc.overlap_alpha_m2,
+            lc.overlap_stride,
+        )
+        loss = loss + lc.overlap_weight * ov
     with torch.no_grad():
         probs = torch.softmax(refined.logits, -1)
         err = torch.linalg.vector_norm(refined.means - tgt_xy[..., None, :, :], dim=-1)  # (B,Q,N,K,F)
         valid = tgt_valid[..., None, :]
         ade = (err * valid).sum(-1) / valid.sum(-1).clamp(min=1.0)
-        rows = (tgt_valid.sum(-1) > 0).to(ade.dtype)
-        wade = ((probs * ade).sum(-1) * rows).sum() / rows.sum().clamp(min=1.0)
-        minade = (ade.min(-1).values * rows).sum() / rows.sum().clamp(min=1.0)
+        rows = (tgt_valid.sum(-1) > 0).to(ade.dtype).expand(B, Q, N)
+        wade_rows = (probs * ade).sum(-1)
+        cond = (batch["query_agent"] >= 0).to(ade.dtype)[:, :, None].expand(B, Q, N)
+
+        def masked_mean(v: Tensor, m: Tensor) -> float:
+            n = float(m.sum())
+            return float((v * m).sum()) / n if n > 0 else math.nan
+
+        wade = masked_mean(wade_rows, rows)
+        minade = masked_mean(ade.min(-1).values, rows)
     return loss, {
         "loss": float(loss.detach()),
         "nll": float(nll2.detach()),
         "nll_first": float(nll1.detach()),
         "overlap": float(ov.detach()),
-        "wade": float(wade),
-        "minade": float(minade),
+        "wade": wade,
+        "minade": minade,
+        "wade_marginal": masked_mean(wade_rows, rows * (1 - cond)),
+        "wade_conditional": masked_mean(wade_rows, rows * cond),
     }
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
+
+
+def _batch(
+    data: FeatureArrays, scenes: np.ndarray, rng: np.random.Generator, config: ExperimentConfig
+) -> dict[str, np.ndarray]:
+    tc = config.train
+    return sample_batch(
+        data,
+        scenes,
+        rng,
+        tc.max_targets,
+        tc.conditional_fraction,
+        tc.queries_per_scene,
+        tc.ego_query_fraction,
+        tc.interacting_query_fraction,
+    )
+
+
+class _Means:
+    """Weighted running means of logged floats, NaN entries skipped."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.weights: dict[str, float] = {}
+
+    def add(self, values: dict[str, float], weight: float = 1.0) -> None:
+        for k, v in values.items():
+            if math.isfinite(v):
+                self.sums[k] = self.sums.get(k, 0.0) + v * weight
+                self.weights[k] = self.weights.get(k, 0.0) + weight
+
+    def means(self) -> dict[str, float]:
+        return {k: v / self.weights[k] for k, v in self.sums.items()}
+
+
+def control_metrics(model: CBPModel, scenes: Sequence[Scene], max_queries: int = 8) -> dict[str, float]:
+    """The evaluation controls on a few scenes, as flat floats for the metrics log.
+
+    Args:
+        model: the network (evaluated in eval mode; the caller restores train mode).
+        scenes: scenes with ground truth (held out, or training scenes for a learnability check).
+        max_queries: query vehicles per scene.
+
+    Returns:
+        ``ctrl_marginal_wade6``, ``ctrl_conditional_wade6``, ``ctrl_minade6`` (conditional),
+        ``ctrl_cv_ade``, ``ctrl_conditional_gain`` and ``ctrl_wrong_query_gain`` (relative wADE^6
+        reductions of the true and the shuffled query), ``ctrl_lf_cross_gain`` (the true query's on
+        leader/follower + crossing pairs), ``ctrl_brake_shift_m`` / ``ctrl_brake_required_m``
+        (medians of the brake test).
+    """
+    from cbp_prio.model.evaluate import score_pairs, summarise
+
+    model.eval()
+    s = summarise(score_pairs(model, scenes, max_queries=max_queries, progress=False))
+    bt = s["brake_test"]
+    return {
+        "ctrl_marginal_wade6": s["marginal"]["wade6"],
+        "ctrl_conditional_wade6": s["conditional"]["wade6"],
+        "ctrl_minade6": s["conditional"]["minade6"],
+        "ctrl_cv_ade": s["constant_velocity"]["wade6"],
+        "ctrl_conditional_gain": s["conditional_wade6_reduction"],
+        "ctrl_wrong_query_gain": s["conditional_shuffled_wade6_reduction"],
+        "ctrl_lf_cross_gain": s["by_pair_type"]["leader_follower+crossing"]["conditional_wade6_reduction"],
+        "ctrl_brake_shift_m": bt.get("predicted_shift_m_median", math.nan),
+        "ctrl_brake_required_m": bt.get("required_shift_m_median", math.nan),
+    }
 
 
 def _lr(step: int, config: ExperimentConfig) -> float:
@@ -176,6 +262,8 @@ def train(
     init_from: str | os.PathLike[str] | None = None,
     max_scenes: int | None = None,
     progress: bool = True,
+    control_data: str | os.PathLike[str] | None = None,
+    control_scenes: int = 64,
 ) -> Path:
     """Train a CBP model.
 
@@ -190,6 +278,10 @@ def train(
             steps and time of that model added to this run's).
         max_scenes: use only the first scenes of the data.
         progress: show a progress bar (rank 0).
+        control_data: a data folder whose first ``control_scenes`` scenes (stratified across network
+            kinds) are scored with `control_metrics` at every checkpoint (the ``ctrl_*`` keys of the
+            metrics log): held-out scenes for learning curves, training scenes for a learnability check.
+        control_scenes: how many scenes of ``control_data``.
 
     Returns:
         Path of ``model.pt``.
@@ -252,18 +344,25 @@ def train(
         model.eval()
         rng = np.random.default_rng([tc.seed, 999_999])
         idx = np.arange(train_scenes, data.num_scenes)
-        sums: dict[str, float] = {}
+        sums = _Means()
         with torch.no_grad():
             for i in range(0, idx.size, tc.batch_size):
-                b = to_tensors(
-                    sample_batch(data, idx[i : i + tc.batch_size], rng, tc.max_targets, tc.conditional_fraction)
-                )
+                b = to_tensors(_batch(data, idx[i : i + tc.batch_size], rng, config))
                 _, m = compute_loss(model, b, config)
-                for k, v in m.items():
-                    sums[k] = sums.get(k, 0.0) + v * len(idx[i : i + tc.batch_size])
+                sums.add(m, len(idx[i : i + tc.batch_size]))
+            out = {f"val_{k}": v for k, v in sums.means().items()}
+            if control_set:
+                out.update(control_metrics(model, control_set))
         model.train()
-        return {f"val_{k}": v / idx.size for k, v in sums.items()}
+        return out
 
+    control_set: list[Scene] = []
+    if control_data is not None and rank == 0:
+        from itertools import islice
+
+        from cbp_prio.model.evaluate import iter_stratified
+
+        control_set = list(islice(iter_stratified(control_data), control_scenes))
     trained_on = data_summary(data_dir)
 
     def save(step: int) -> None:
@@ -291,32 +390,26 @@ def train(
 
     model.train()
     bar = tqdm(total=tc.steps, initial=start, desc="train", disable=not progress or rank != 0, smoothing=0.05)
-    running: dict[str, float] = {}
+    running = _Means()
     for step in range(start, tc.steps):
         t0 = time.perf_counter()
         rng = np.random.default_rng([tc.seed, rank, step])
-        batch = to_tensors(
-            sample_batch(
-                data, rng.integers(0, train_scenes, tc.batch_size), rng, tc.max_targets, tc.conditional_fraction
-            )
-        )
+        batch = to_tensors(_batch(data, rng.integers(0, train_scenes, tc.batch_size), rng, config))
         for group in optim.param_groups:
             group["lr"] = _lr(step, config)
         loss, m = compute_loss(net, batch, config)
         optim.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        m["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
         optim.step()
         elapsed += time.perf_counter() - t0
-        for k, v in m.items():
-            running[k] = running.get(k, 0.0) + v
+        running.add(m)
         done = step + 1
         if rank == 0:
             bar.update(1)
             if done % tc.log_every == 0 or done == tc.steps:
-                n = tc.log_every if done % tc.log_every == 0 else done % tc.log_every
                 row: dict[str, float] = {"step": done, "lr": _lr(step, config), "time_s": round(elapsed, 2)}
-                row.update({k: round(v / n, 4) for k, v in running.items()})
+                row.update({k: round(v, 4) for k, v in running.means().items()})
                 if done % tc.checkpoint_every == 0 or done == tc.steps:
                     row.update({k: round(v, 4) for k, v in val_loss().items()})
                 bar.set_postfix(loss=row["loss"], wade=row["wade"])
@@ -325,7 +418,7 @@ def train(
             if done % tc.checkpoint_every == 0 or done == tc.steps:
                 save(done)
         if done % tc.log_every == 0:
-            running = {}
+            running = _Means()
     bar.close()
     if world > 1:
         torch.distributed.barrier()

@@ -6,7 +6,7 @@ import argparse
 import json
 from dataclasses import replace
 
-from cbp_prio.model.config import ExperimentConfig, Fusion
+from cbp_prio.model.config import LEGACY, ExperimentConfig, Fusion
 
 HELP = "train the CBP model on generated scenes (resumable; runs under torchrun --nproc_per_node N)"
 
@@ -34,6 +34,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--modes", type=int, default=d.model.num_modes)
     parser.add_argument("--overlap-weight", type=float, default=d.loss.overlap_weight)
     parser.add_argument("--overlap-alpha", type=float, default=d.loss.overlap_alpha_m2, help="overlap alpha [m^2]")
+    parser.add_argument("--grad-clip", type=float, default=d.train.grad_clip)
+    parser.add_argument("--warmup-steps", type=int, default=d.train.warmup_steps)
+    parser.add_argument("--queries-per-scene", type=int, default=d.train.queries_per_scene)
+    parser.add_argument("--ego-query-fraction", type=float, default=d.train.ego_query_fraction)
+    parser.add_argument("--interacting-query-fraction", type=float, default=d.train.interacting_query_fraction)
+    parser.add_argument(
+        "--legacy-recipe",
+        action="store_true",
+        help="the shipped model's recipe (sum-over-steps NLL, absolute query encoding, one uniform query per "
+        "scene, overlap 0.1, clip 5): the control for the issue-15 recipe",
+    )
+    parser.add_argument("--control-data", default=None, help="score the evaluation controls on this folder's scenes")
+    parser.add_argument("--control-scenes", type=int, default=64, help="scenes of --control-data")
     parser.add_argument("--max-scenes", type=int, default=None, help="use only the first scenes of the data")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -48,11 +61,26 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
         The config.
     """
     d = ExperimentConfig()
+    model, loss, train = d.model, d.loss, d.train
+    if args.legacy_recipe:
+        model = replace(model, **LEGACY["model"])
+        loss = replace(loss, overlap_weight=0.1, **LEGACY["loss"])
+        train = replace(train, grad_clip=5.0, **LEGACY["train"])
+    else:
+        loss = replace(loss, overlap_weight=args.overlap_weight)
+        train = replace(
+            train,
+            grad_clip=args.grad_clip,
+            queries_per_scene=args.queries_per_scene,
+            ego_query_fraction=args.ego_query_fraction,
+            interacting_query_fraction=args.interacting_query_fraction,
+        )
     return ExperimentConfig(
-        model=replace(d.model, fusion=Fusion(args.fusion), hidden=args.hidden, num_modes=args.modes),
-        loss=replace(d.loss, overlap_weight=args.overlap_weight, overlap_alpha_m2=args.overlap_alpha),
+        model=replace(model, fusion=Fusion(args.fusion), hidden=args.hidden, num_modes=args.modes),
+        loss=replace(loss, overlap_alpha_m2=args.overlap_alpha),
         train=replace(
-            d.train,
+            train,
+            warmup_steps=args.warmup_steps,
             steps=args.steps,
             batch_size=args.batch_size,
             learning_rate=args.lr,
@@ -84,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
         init_from=args.init_from,
         max_scenes=args.max_scenes,
         progress=not args.no_progress,
+        control_data=args.control_data,
+        control_scenes=args.control_scenes,
     )
     print(json.dumps({"model": str(path)}))
     return 0
