@@ -8,11 +8,25 @@ value per row, shape (...). A row with no valid step returns NaN; `mean_and_se` 
 - ``minADE^6 = min_k (1/T_valid) sum_t ||s_t - mu_kt||`` (`min_ade`).
 - ``minFDE^6 = min_k ||s_T - mu_kT||`` at the last valid step T (`min_fde`).
 - miss (Argoverse): ``minFDE^6 > threshold_m`` (`miss_rate`; 1.0 miss, 0.0 hit; its mean is the rate).
+
+Beside the paper's definitions, the leaderboards' own conventions (see docs/real_data.md for where
+our numbers can and cannot be compared with published ones):
+
+- `av2_metrics` (Argoverse 2 motion forecasting): over the first 6 s; the best of the top-6 modes
+  is the one with the smallest displacement at the *last* step (not the last valid one; rows whose
+  truth is missing there are not scored); minADE^6, minFDE^6, miss @ 2 m and brier-minFDE^6 =
+  minFDE^6 + (1 - p_best)^2 are all taken for that mode.
+- `womd_metrics` (Waymo Open Motion): at 3, 5 and 8 s, minADE (each mode's mean error over the
+  valid steps up to the horizon, minimum over modes), minFDE (at the horizon step; not scored where
+  the truth is missing there) and miss rate with lateral / longitudinal thresholds in the
+  ground-truth heading frame scaled by the current speed (`WOMD_MISS_THRESHOLDS`,
+  `womd_speed_scale`).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
@@ -179,3 +193,224 @@ def constant_velocity_gmm(
         np.ascontiguousarray(log_sigmas),
         np.zeros(batch + (1, future_steps)),
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Leaderboard conventions
+
+AV2_HORIZON_S: Final = 6.0
+"""Argoverse 2 forecast horizon (60 steps at 10 Hz = 30 at 5 Hz)."""
+AV2_MISS_THRESHOLD_M: Final = 2.0
+"""Argoverse 2 miss radius on the endpoint of the best (min-FDE) mode."""
+
+
+def _horizon_steps(horizon_s: float, dt_s: float, num_steps: int) -> int:
+    """Number of model steps that end exactly at ``horizon_s``; raises if it is not on the grid or too long."""
+    steps = int(round(horizon_s / dt_s))
+    if steps < 1 or abs(steps * dt_s - horizon_s) > 1e-6:
+        raise ValueError(f"horizon {horizon_s} s is not a whole number of {dt_s} s steps")
+    if steps > num_steps:
+        raise ValueError(f"horizon {horizon_s} s needs {steps} steps; the predictions have {num_steps}")
+    return steps
+
+
+def av2_metrics(
+    gmm: TrajectoryGMM,
+    truth: NDArrayFloat,
+    valid: NDArrayBool,
+    dt_s: float = DT_S,
+    horizon_s: float = AV2_HORIZON_S,
+    miss_threshold_m: float = AV2_MISS_THRESHOLD_M,
+    top_k: int = TOP_MODES,
+) -> dict[str, NDArrayFloat]:
+    """Argoverse 2 metrics per row: the best of the top-k modes chosen by endpoint error at the horizon.
+
+    For the top-k modes (probabilities renormalised over them, as AV2 requires probabilities that
+    sum to one), ``FDE_k = ||s_T - mu_kT||`` at the horizon step T, ``best = argmin_k FDE_k``, then
+    ``minFDE = FDE_best``, ``minADE = mean_t ||s_t - mu_best,t||`` over the valid steps t <= T,
+    ``miss = minFDE > miss_threshold_m`` and ``brier-minFDE = minFDE + (1 - p_best)^2``.
+
+    Args:
+        gmm: predictions, batch shape (...), F >= the horizon's steps.
+        truth: (..., F, 2) ground-truth positions.
+        valid: (..., F) validity of ``truth``.
+        dt_s: step length of the predictions.
+        horizon_s: evaluation horizon (6 s).
+        miss_threshold_m: miss radius (2 m).
+        top_k: modes considered (6).
+
+    Returns:
+        ``{"minade6", "minfde6", "miss_rate", "brier_minfde6"}``, each (...) per-row values (miss:
+        1.0 / 0.0); NaN where the truth is not valid at the horizon step.
+
+    Raises:
+        ValueError: the horizon is not on the step grid or beyond the predictions.
+    """
+    T = _horizon_steps(horizon_s, dt_s, gmm.num_steps)
+    top = gmm.top_k(top_k)
+    v = np.asarray(valid, dtype=bool)[..., :T]
+    x = np.where(v[..., None], np.asarray(truth, dtype=np.float64)[..., :T, :], 0.0)
+    d = np.linalg.norm(x[..., None, :, :] - top.means[..., :T, :], axis=-1)  # (..., K, T)
+    scored = v[..., -1]
+    best = np.argmin(d[..., -1], axis=-1)  # (...)
+    d_best = np.take_along_axis(d, best[..., None, None], axis=-2)[..., 0, :]  # (..., T)
+    p_best = np.take_along_axis(top.mode_probs(), best[..., None], axis=-1)[..., 0]
+    fde = d_best[..., -1]
+    ade = np.where(v, d_best, 0.0).sum(axis=-1) / np.maximum(v.sum(axis=-1), 1)
+    nan = np.full(fde.shape, np.nan)
+    return {
+        "minade6": np.where(scored, ade, nan),
+        "minfde6": np.where(scored, fde, nan),
+        "miss_rate": np.where(scored, (fde > miss_threshold_m).astype(np.float64), nan),
+        "brier_minfde6": np.where(scored, fde + (1.0 - p_best) ** 2, nan),
+    }
+
+
+@dataclass(frozen=True)
+class WomdMissThreshold:
+    """One WOMD measurement step: its time and the miss thresholds before speed scaling.
+
+    Attributes:
+        horizon_s: time after the current step [s].
+        lateral_m: threshold on the lateral error (ground-truth heading frame) [m].
+        longitudinal_m: threshold on the longitudinal error [m].
+    """
+
+    horizon_s: float
+    lateral_m: float
+    longitudinal_m: float
+
+
+WOMD_MISS_THRESHOLDS: Final = (
+    WomdMissThreshold(3.0, 1.0, 2.0),
+    WomdMissThreshold(5.0, 1.8, 3.6),
+    WomdMissThreshold(8.0, 3.0, 6.0),
+)
+"""WOMD's default motion-metrics config (tutorial ``default_metrics_config``): measurement steps 5, 9
+and 15 of the 2 Hz prediction = 3, 5 and 8 s."""
+WOMD_SPEED_LOWER_MPS: Final = 1.4
+"""Below this current speed the thresholds are scaled by `WOMD_SCALE_LOWER`."""
+WOMD_SPEED_UPPER_MPS: Final = 11.0
+"""Above this current speed the thresholds are scaled by `WOMD_SCALE_UPPER` (linear in between)."""
+WOMD_SCALE_LOWER: Final = 0.5
+"""Threshold scale at low speed."""
+WOMD_SCALE_UPPER: Final = 1.0
+"""Threshold scale at high speed."""
+
+
+def womd_speed_scale(speed_mps: NDArrayFloat) -> NDArrayFloat:
+    """WOMD's miss-threshold scale from the agent's speed at the current step.
+
+    ``0.5`` below 1.4 m/s, ``1.0`` above 11 m/s, linear in between (motion_metrics_utils
+    ``SpeedScaleFactor``).
+
+    Args:
+        speed_mps: (...) current speeds [m/s].
+
+    Returns:
+        (...) scale factors in [0.5, 1].
+    """
+    v = np.asarray(speed_mps, dtype=np.float64)
+    frac = np.clip((v - WOMD_SPEED_LOWER_MPS) / (WOMD_SPEED_UPPER_MPS - WOMD_SPEED_LOWER_MPS), 0.0, 1.0)
+    return WOMD_SCALE_LOWER + (WOMD_SCALE_UPPER - WOMD_SCALE_LOWER) * frac
+
+
+def womd_metrics(
+    gmm: TrajectoryGMM,
+    truth: NDArrayFloat,
+    valid: NDArrayBool,
+    truth_heading: NDArrayFloat,
+    current_speed_mps: NDArrayFloat,
+    dt_s: float = DT_S,
+    thresholds: tuple[WomdMissThreshold, ...] = WOMD_MISS_THRESHOLDS,
+    top_k: int = TOP_MODES,
+) -> dict[str, NDArrayFloat]:
+    """Waymo Open Motion metrics per row at each measurement time of ``thresholds``.
+
+    At horizon T (step index of ``horizon_s``): ``minADE@T = min_k mean_{t<=T, valid} ||s_t - mu_kt||``
+    (NaN without a valid step up to T); ``minFDE@T = min_k ||s_T - mu_kT||`` and the miss
+    indicator are scored only where the truth is valid at T. A mode hits when its error at T,
+    rotated into the ground-truth heading frame at T, has ``|lateral| <= lateral_m * scale`` and
+    ``|longitudinal| <= longitudinal_m * scale`` with ``scale = womd_speed_scale(current speed)``;
+    a row is a miss when none of the top-k modes hits.
+
+    Args:
+        gmm: predictions, batch shape (...), F >= the last horizon's steps.
+        truth: (..., F, 2) ground-truth positions.
+        valid: (..., F) validity of ``truth``.
+        truth_heading: (..., F) ground-truth headings [rad] (read at the horizon steps only).
+        current_speed_mps: (...) speed of each agent at the current step [m/s].
+        dt_s: step length of the predictions.
+        thresholds: measurement times and thresholds (WOMD's default).
+        top_k: modes considered (6).
+
+    Returns:
+        For each horizon of ``h`` seconds, ``"minade@{h:g}s"``, ``"minfde@{h:g}s"`` and
+        ``"miss_rate@{h:g}s"`` (...) per-row values (miss: 1.0 / 0.0, NaN where not scored).
+
+    Raises:
+        ValueError: a horizon is not on the step grid or beyond the predictions.
+    """
+    top = gmm.top_k(top_k)
+    v_all = np.asarray(valid, dtype=bool)
+    x_all = np.where(v_all[..., None], np.asarray(truth, dtype=np.float64), 0.0)
+    heading = np.where(v_all, np.asarray(truth_heading, dtype=np.float64), 0.0)
+    scale = womd_speed_scale(current_speed_mps)
+    out: dict[str, NDArrayFloat] = {}
+    for th in thresholds:
+        T = _horizon_steps(th.horizon_s, dt_s, gmm.num_steps)
+        v = v_all[..., :T]
+        err = top.means[..., :T, :] - x_all[..., None, :T, :]  # (..., K, T, 2)
+        d = np.where(v[..., None, :], np.linalg.norm(err, axis=-1), 0.0)
+        count = v.sum(axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ade = np.where(count > 0, d.sum(axis=-1).min(axis=-1) / np.maximum(count, 1), np.nan)
+        at_t = v[..., -1]
+        c, s_ = np.cos(heading[..., T - 1]), np.sin(heading[..., T - 1])
+        e = err[..., -1, :]  # (..., K, 2)
+        lon = e[..., 0] * c[..., None] + e[..., 1] * s_[..., None]
+        lat = -e[..., 0] * s_[..., None] + e[..., 1] * c[..., None]
+        hit = (np.abs(lat) <= th.lateral_m * scale[..., None]) & (np.abs(lon) <= th.longitudinal_m * scale[..., None])
+        key = f"{th.horizon_s:g}s"
+        out[f"minade@{key}"] = ade
+        out[f"minfde@{key}"] = np.where(at_t, d[..., -1].min(axis=-1), np.nan)
+        out[f"miss_rate@{key}"] = np.where(at_t, (~hit.any(axis=-1)).astype(np.float64), np.nan)
+    return out
+
+
+def heading_from_path(
+    xy: NDArrayFloat, valid: NDArrayBool, fallback_rad: NDArrayFloat, min_step_m: float = 0.5
+) -> NDArrayFloat:
+    """Headings of a ground-truth path from its positions (for `womd_metrics` where no heading is stored).
+
+    At step t the heading is the direction from the previous to the next valid position (central
+    difference; one-sided at the ends); where those are closer than ``min_step_m`` (a standing
+    agent) the previous step's heading is kept, starting from ``fallback_rad`` (the current heading).
+
+    Args:
+        xy: (..., F, 2) positions [m].
+        valid: (..., F) validity.
+        fallback_rad: (...) heading at the current step [rad].
+        min_step_m: smallest displacement trusted as a direction [m].
+
+    Returns:
+        (..., F) headings [rad] (meaningless where ``valid`` is false).
+    """
+    p = np.asarray(xy, dtype=np.float64)
+    v = np.asarray(valid, dtype=bool)
+    F = p.shape[-2]
+    out = np.empty(p.shape[:-1])
+    prev = np.broadcast_to(np.asarray(fallback_rad, dtype=np.float64), p.shape[:-2]).copy()
+    for t in range(F):
+        lo = p[..., max(t - 1, 0), :]
+        lo_ok = v[..., max(t - 1, 0)]
+        hi = p[..., min(t + 1, F - 1), :]
+        hi_ok = v[..., min(t + 1, F - 1)]
+        here, here_ok = p[..., t, :], v[..., t]
+        a = np.where((lo_ok & here_ok)[..., None], lo, here)
+        b = np.where((hi_ok & here_ok)[..., None], hi, here)
+        delta = b - a
+        moving = here_ok & (np.linalg.norm(delta, axis=-1) >= min_step_m)
+        prev = np.where(moving, np.arctan2(delta[..., 1], delta[..., 0]), prev)
+        out[..., t] = prev
+    return out
