@@ -2,8 +2,10 @@
 
 Everything the network sees is built here, in numpy: agents and lanes translated and rotated to
 the ego's current pose, the nearest agents kept up to ``max_agents`` (ego always at index 0), lane
-polylines cut into pieces of at most ``lane_segment_m`` and resampled to ``lane_points`` points,
-the nearest ``max_lanes`` pieces kept.
+polylines with a valid point within ``lane_radius_m`` of the ego cut into pieces of at most
+``lane_segment_m`` and resampled to ``lane_points`` points, the nearest ``max_lanes`` pieces within
+``lane_radius_m`` kept. Pieces far from the ego are never built, so the work is bounded by the
+scene's caps (`cbp_prio.scene`), not by how long a lane is.
 
 Shapes: A agents kept, H history steps, F future steps, L lane pieces kept, P points per piece.
 """
@@ -194,7 +196,7 @@ def _lane_features(scene: Scene, frame: EgoFrame, config: FeatureConfig) -> tupl
     owner: list[int] = []
     for lane in candidates:
         pts = lanes_ego[lane][scene.lane_valid[lane]]
-        for piece in resample_polyline(pts, config.lane_segment_m, P):
+        for piece in resample_polyline(pts, config.lane_segment_m, P, within_m=config.lane_radius_m):
             pieces.append(piece)
             owner.append(int(lane))
     if not pieces:

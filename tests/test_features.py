@@ -154,9 +154,7 @@ def test_rotated_translated_scene_gives_identical_features(
     np.testing.assert_array_equal(moved.agent_index, base.agent_index)
     np.testing.assert_allclose(moved.agent_history, base.agent_history, atol=2e-5)
     np.testing.assert_allclose(moved.agent_xy, base.agent_xy, atol=2e-4)
-    np.testing.assert_allclose(
-        np.angle(np.exp(1j * (moved.agent_heading - base.agent_heading))), 0.0, atol=1e-5
-    )
+    np.testing.assert_allclose(np.angle(np.exp(1j * (moved.agent_heading - base.agent_heading))), 0.0, atol=1e-5)
     np.testing.assert_allclose(moved.lane_points, base.lane_points, atol=2e-5)
     np.testing.assert_array_equal(moved.lane_valid, base.lane_valid)
     assert moved.future_xy is not None and base.future_xy is not None
@@ -194,9 +192,7 @@ def test_ego_stays_first_even_when_another_agent_shares_its_position() -> None:
 
 
 def test_agents_absent_now_are_reported_and_excluded() -> None:
-    scene = _line_agents(
-        [(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0)], valid_now=[True, False, True, False]
-    )
+    scene = _line_agents([(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0)], valid_now=[True, False, True, False])
     f = build_features(scene, FeatureConfig(max_agents=2))
     np.testing.assert_array_equal(f.agent_index, [0, 2])
     np.testing.assert_array_equal(np.sort(f.invalid_ids), [101, 103])
@@ -332,3 +328,21 @@ def test_all_agent_types_one_hot() -> None:
     kwargs["types"] = np.array([int(t) for t in AgentType], np.int64)
     f = build_features(Scene(**kwargs))
     np.testing.assert_array_equal(f.agent_history[:, -1, 7:11], np.eye(4, dtype=np.float32))
+
+
+def test_a_lane_of_20000_km_is_cropped_cheaply() -> None:
+    # issue 12 defect 4: one 2-point lane 2e7 m long (the position cap) took seconds and GBs (6.7e5 pieces built)
+    import time
+
+    long_lane = np.array([[-5.0, 0.0], [2e7, 0.0]])
+    short = np.array([[-5.0, 0.0], [200.0, 0.0]])
+    t0 = time.perf_counter()
+    f_long = build_features(_lane_scene([long_lane]))
+    elapsed_s = time.perf_counter() - t0
+    f_short = build_features(_lane_scene([short]))
+    assert elapsed_s < 0.5
+    near = f_long.lane_points.shape[0]
+    assert 1 <= near <= 4
+    # the pieces near the ego lie on the same line as those of a short lane through the same points
+    np.testing.assert_allclose(f_long.lane_points[..., 1], 0.0, atol=1e-6)
+    np.testing.assert_allclose(f_long.lane_points[..., 2:4], f_short.lane_points[:1, :, 2:4].repeat(near, 0))

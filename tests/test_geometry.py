@@ -59,13 +59,9 @@ def test_wrap_angle_keeps_float32_and_shape() -> None:
         pytest.param([[0.0, 0.0], [75.0, 0.0]], 30.0, 3, True, id="75m-in-3"),
         pytest.param([[0.0, 0.0], [60.0, 0.0]], 30.0, 2, True, id="exactly-2-segments"),
         pytest.param([[0.0, 0.0], [10.0, 0.0]], 30.0, 1, True, id="shorter-than-segment"),
-        pytest.param(
-            [[0.0, 0.0], [20.0, 0.0], [20.0, 0.0], [20.0, 25.0]], 10.0, 5, False, id="corner-with-duplicate"
-        ),
+        pytest.param([[0.0, 0.0], [20.0, 0.0], [20.0, 0.0], [20.0, 25.0]], 10.0, 5, False, id="corner-with-duplicate"),
         pytest.param([[5.0, 5.0], [5.0, -95.0]], 30.0, 4, True, id="downwards-100m"),
-        pytest.param(
-            [[0.0, 0.0], [3.0, 4.0], [6.0, 8.0], [9.0, 12.0]], 7.0, 3, True, id="diagonal-multi-point"
-        ),
+        pytest.param([[0.0, 0.0], [3.0, 4.0], [6.0, 8.0], [9.0, 12.0]], 7.0, 3, True, id="diagonal-multi-point"),
     ],
 )
 def test_resample_polyline_piece_length_and_equal_spacing(
@@ -119,9 +115,7 @@ def test_resample_polyline_degenerate_inputs(points: np.ndarray, expected_pieces
     steps=st.lists(st.tuples(st.floats(-20, 20), st.floats(-20, 20)), min_size=1, max_size=12),
     segment_m=st.floats(1.0, 50.0),
 )
-def test_resample_polyline_never_exceeds_segment_length(
-    steps: list[tuple[float, float]], segment_m: float
-) -> None:
+def test_resample_polyline_never_exceeds_segment_length(steps: list[tuple[float, float]], segment_m: float) -> None:
     pts = np.concatenate([[[0.0, 0.0]], np.cumsum(np.asarray(steps), axis=0)])
     total = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
     pieces = resample_polyline(pts, segment_m, 16)
@@ -131,3 +125,33 @@ def test_resample_polyline_never_exceeds_segment_length(
         assert float(np.linalg.norm(np.diff(piece, axis=0), axis=1).sum()) <= segment_m + 1e-6
     if total > 1e-6:
         assert len(pieces) == max(1, int(np.ceil(total / segment_m - 1e-9)))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    points=st.lists(st.tuples(st.floats(-400, 400), st.floats(-400, 400)), min_size=1, max_size=10),
+    segment_m=st.sampled_from([5.0, 30.0, 100.0]),
+    radius_m=st.sampled_from([10.0, 80.0]),
+)
+def test_resample_polyline_within_keeps_every_near_piece(
+    points: list[tuple[float, float]], segment_m: float, radius_m: float
+) -> None:
+    def near(pieces: list[np.ndarray]) -> list[np.ndarray]:
+        return [p for p in pieces if float(np.linalg.norm(p, axis=1).min()) <= radius_m]
+
+    pts = np.asarray(points, dtype=np.float64)
+    full = resample_polyline(pts, segment_m, 16)
+    lazy = resample_polyline(pts, segment_m, 16, within_m=radius_m)
+    assert len(lazy) <= len(full)
+    assert len(near(lazy)) == len(near(full))
+    for a, b in zip(near(lazy), near(full), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_resample_polyline_within_bounds_the_work_of_a_very_long_polyline() -> None:
+    # issue 12 defect 4: 4e7 m would be 1.3e6 pieces; only those near the origin are built
+    pts = np.array([[10.0, 0.0], [4e7, 0.0]])
+    pieces = resample_polyline(pts, 30.0, 16, within_m=80.0)
+    assert 1 <= len(pieces) <= 6
+    np.testing.assert_array_equal(pieces[0][0], [10.0, 0.0])
+    assert float(np.linalg.norm(pieces[-1], axis=1).min()) > 80.0 - 30.0
