@@ -7,8 +7,10 @@ and 10 Hz timestep: 110 steps, timestep 49 is the current one, 5 s history and 6
 - the autonomous vehicle (track ``"AV"``) is the ego;
 - 10 Hz is subsampled to the model rate (every 2nd step at 5 Hz) aligned so that timestep 49 is
   the current step: history = timesteps 39, 41, ..., 49; future = 51, 53, ..., 109 (30 steps);
-- an agent is kept when it has a row at one of the sampled history steps; validity of a step is
-  the presence of a row; invalid entries are zero;
+- an agent is kept when it has a usable row at one of the sampled history steps; validity of a
+  step is the presence of a usable row, one whose position, heading and velocity are finite and
+  within the `cbp_prio.scene` caps (a bad row invalidates that agent's step only, history or
+  future); invalid entries are zero; a bad row of the AV at the current step is a `SceneError`;
 - string track ids become int64 ids by their sorted order among all tracks of the file (the
   originals are kept in ``Scene.id_names``);
 - object types follow the Waymo enum (`AV2_TYPE_TO_AGENT_TYPE`); AV2 has no object sizes, so
@@ -16,7 +18,12 @@ and 10 Hz timestep: 110 steps, timestep 49 is the current one, 5 s history and 6
 - lane centrelines are the mean of the left and right boundaries after interpolating both by arc
   length to the same number of points (as ``av2.geometry.interpolate.compute_midpoint_line``),
   cut into pieces of at most ``lane_segment_m`` with ``lane_points`` points each
-  (`cbp_prio.geometry.resample_polyline`); AV2 has no traffic-light states (all NONE).
+  (`cbp_prio.geometry.resample_polyline`); AV2 has no traffic-light states (all NONE);
+- a map is refused (`SceneError` naming the file and the lane segment) when a boundary point is
+  not a finite number within `MAX_ABS_POSITION_M`, or a boundary is longer than
+  `AV2_MAX_BOUNDARY_M` (published AV2 lane segments are a few to ~200 m long);
+- unreadable files (truncated parquet or JSON, wrong column types) raise a `SceneError` naming
+  the file.
 
 pyarrow is imported only when a scenario is read, so ``import cbp_prio`` stays light.
 """
@@ -34,7 +41,7 @@ import numpy as np
 from cbp_prio.array_types import NDArrayFloat, NDArrayFloat64
 from cbp_prio.config import AgentType, FeatureConfig, TrafficLightState
 from cbp_prio.geometry import resample_polyline
-from cbp_prio.scene import Scene, SceneError
+from cbp_prio.scene import MAX_ABS_POSITION_M, MAX_SPEED_MPS, Scene, SceneError
 
 AV2_SCENARIO_STEP_HZ: Final = 10
 """Sampling rate of Argoverse 2 scenarios."""
@@ -68,6 +75,8 @@ AV2_TYPE_SIZE_LW_M: Final[Mapping[str, tuple[float, float]]] = {
 """Default length and width [m] per AV2 ``object_type``; others get `DEFAULT_SIZE_LW_M`."""
 DEFAULT_SIZE_LW_M: Final = (1.0, 1.0)
 """Length and width [m] of object types without a default size."""
+AV2_MAX_BOUNDARY_M: Final = 2_000.0
+"""Longest lane boundary accepted [m]; a longer one is corrupt (it would become ~1 point per metre)."""
 _BOUNDARY_SPACING_M: Final = 1.0
 """Spacing of the common boundary interpolation before averaging to the centreline."""
 
@@ -92,9 +101,7 @@ def scenario_files(scenario_dir: str | os.PathLike[str]) -> tuple[Path, Path]:
     if not parquets:
         raise FileNotFoundError(f"AV2 scenario folder {folder} has no scenario_<id>.parquet")
     if len(parquets) > 1:
-        raise SceneError(
-            f"AV2 scenario folder {folder} has {len(parquets)} scenario parquet files; expected one"
-        )
+        raise SceneError(f"AV2 scenario folder {folder} has {len(parquets)} scenario parquet files; expected one")
     scenario_id = parquets[0].stem.removeprefix("scenario_")
     map_path = folder / f"log_map_archive_{scenario_id}.json"
     if not map_path.is_file():
@@ -125,8 +132,7 @@ def load_scenario(scenario_dir: str | os.PathLike[str], config: FeatureConfig | 
     config = FeatureConfig() if config is None else config
     parquet_path, map_path = scenario_files(scenario_dir)
     tracks = _read_tracks(parquet_path)
-    with map_path.open() as fh:
-        log_map = json.load(fh)
+    log_map = _read_map(map_path)
     lane_xy, lane_is_intersection = lanes_from_map(
         log_map, segment_m=config.lane_segment_m, num_points=config.lane_points, source=map_path
     )
@@ -145,14 +151,43 @@ _COLUMNS: Final = (
 )
 
 
+_FLOAT_COLUMNS: Final = ("timestep", "position_x", "position_y", "heading", "velocity_x", "velocity_y")
+
+
 def _read_tracks(parquet_path: Path) -> dict[str, np.ndarray[Any, Any]]:
+    """The needed columns: ``track_id``/``object_type`` as str, the others float64 (nulls as NaN)."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pq.read_table(parquet_path)
+    try:
+        table = pq.read_table(parquet_path)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise SceneError(f"{parquet_path}: unreadable parquet ({type(e).__name__}: {e})") from e
     missing = [c for c in _COLUMNS if c not in table.column_names]
     if missing:
         raise SceneError(f"{parquet_path.name}: missing columns {missing}")
-    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in _COLUMNS}
+    out: dict[str, np.ndarray[Any, Any]] = {}
+    for name in _COLUMNS:
+        column = table.column(name)
+        try:
+            if name in _FLOAT_COLUMNS:
+                out[name] = column.cast(pa.float64()).to_numpy(zero_copy_only=False)
+            else:
+                out[name] = np.asarray(column.cast(pa.string()).fill_null("").to_numpy(zero_copy_only=False), str)
+        except (pa.ArrowException, ValueError) as e:
+            raise SceneError(f"{parquet_path.name}: column {name!r} of type {column.type} is unusable ({e})") from e
+    return out
+
+
+def _read_map(map_path: Path) -> Mapping[str, Any]:
+    try:
+        with map_path.open("rb") as fh:
+            log_map = json.load(fh)
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise SceneError(f"{map_path}: unreadable map JSON ({type(e).__name__}: {e})") from e
+    if not isinstance(log_map, Mapping):
+        raise SceneError(f"{map_path}: the map JSON is a {type(log_map).__name__}, not an object")
+    return log_map
 
 
 def _build_scene(
@@ -165,9 +200,7 @@ def _build_scene(
     stride_f = config.dt_s * AV2_SCENARIO_STEP_HZ
     stride = round(stride_f)
     if stride < 1 or abs(stride - stride_f) > 1e-6:
-        raise SceneError(
-            f"dt_s: {config.dt_s} s is not a multiple of the AV2 step {1 / AV2_SCENARIO_STEP_HZ} s"
-        )
+        raise SceneError(f"dt_s: {config.dt_s} s is not a multiple of the AV2 step {1 / AV2_SCENARIO_STEP_HZ} s")
     H = config.history_steps
     first = AV2_CURRENT_TIMESTEP - (H - 1) * stride
     if first < 0:
@@ -180,9 +213,15 @@ def _build_scene(
     if AV2_EGO_TRACK_ID not in names_all:
         raise SceneError(f"{source.name}: no track with id {AV2_EGO_TRACK_ID!r} (the ego)")
     int_id = {name: i for i, name in enumerate(names_all)}
-    timestep = tracks["timestep"].astype(np.int64)
+    usable = _usable_rows(tracks)
+    if not usable[(track_id == AV2_EGO_TRACK_ID) & (tracks["timestep"] == AV2_CURRENT_TIMESTEP)].all():
+        raise SceneError(
+            f"{source.name}: the {AV2_EGO_TRACK_ID!r} row at timestep {AV2_CURRENT_TIMESTEP} (the ego now) has a "
+            f"non-finite or out-of-range position, heading or velocity"
+        )
+    timestep = np.where(usable, tracks["timestep"], -1).astype(np.int64)
 
-    # Agent = track with a row at a sampled history step, in sorted-id order.
+    # Agent = track with a usable row at a sampled history step, in sorted-id order.
     in_hist = np.isin(timestep, hist_steps)
     seen = set(track_id[in_hist].tolist())
     names = [n for n in names_all if n in seen]
@@ -238,6 +277,19 @@ def _build_scene(
     )
 
 
+def _usable_rows(tracks: Mapping[str, np.ndarray[Any, Any]]) -> np.ndarray[Any, np.dtype[np.bool_]]:
+    """(R,) rows with an integral timestep in range and finite, in-cap position, heading and velocity."""
+    t = tracks["timestep"]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(t) & (t == np.round(t)) & (t >= 0) & (t < AV2_NUM_TIMESTEPS)
+        for name in ("position_x", "position_y"):
+            ok &= np.isfinite(tracks[name]) & (np.abs(tracks[name]) <= MAX_ABS_POSITION_M)
+        for name in ("velocity_x", "velocity_y"):
+            ok &= np.isfinite(tracks[name]) & (np.abs(tracks[name]) <= MAX_SPEED_MPS)
+        ok &= np.isfinite(tracks["heading"])
+    return np.asarray(ok, dtype=bool)
+
+
 def lane_centerline(left_xy: NDArrayFloat, right_xy: NDArrayFloat) -> NDArrayFloat64:
     """Centreline of a lane segment as the mean of its boundaries (AV2 ``compute_midpoint_line``).
 
@@ -277,7 +329,8 @@ def lanes_from_map(
         ``(lane_xy, lane_is_intersection)``: (L, P, 2) centreline pieces [m] and (L,) bool.
 
     Raises:
-        SceneError: the map has no ``lane_segments`` or a segment lacks a boundary.
+        SceneError: the map has no ``lane_segments``, or a segment lacks a boundary, has a
+            non-finite or out-of-range point, or a boundary longer than `AV2_MAX_BOUNDARY_M`.
     """
     segments = log_map.get("lane_segments")
     if not isinstance(segments, Mapping):
@@ -289,10 +342,8 @@ def lanes_from_map(
         try:
             left = _xy(seg["left_lane_boundary"])
             right = _xy(seg["right_lane_boundary"])
-        except (KeyError, TypeError, ValueError) as err:
-            raise SceneError(
-                f"{Path(source).name}: lane segment {seg_id} has a malformed boundary ({err})"
-            ) from err
+        except (KeyError, TypeError, ValueError, OverflowError) as err:
+            raise SceneError(f"{Path(source).name}: lane segment {seg_id} has a malformed boundary ({err})") from err
         for piece in resample_polyline(lane_centerline(left, right), segment_m, num_points):
             pieces.append(piece)
             junction.append(bool(seg.get("is_intersection", False)))
@@ -306,9 +357,21 @@ def _sort_key(seg_id: str) -> tuple[int, int, str]:
 
 
 def _xy(points: Sequence[Mapping[str, float]]) -> NDArrayFloat64:
+    """(M, 2) boundary points; ValueError naming the problem (empty, non-finite, too far, too long)."""
     arr = np.array([[float(p["x"]), float(p["y"])] for p in points], dtype=np.float64)
     if arr.ndim != 2 or arr.shape[0] < 1:
         raise ValueError("empty boundary")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise ValueError(f"point {int(np.flatnonzero(bad)[0])} is not finite")
+    far = (np.abs(arr) > MAX_ABS_POSITION_M).any(axis=1)
+    if far.any():
+        raise ValueError(
+            f"point {int(np.flatnonzero(far)[0])} lies beyond MAX_ABS_POSITION_M = {MAX_ABS_POSITION_M:g} m"
+        )
+    length = _polyline_length(arr)
+    if length > AV2_MAX_BOUNDARY_M:
+        raise ValueError(f"boundary is {length:.4g} m long, over AV2_MAX_BOUNDARY_M = {AV2_MAX_BOUNDARY_M:g} m")
     return arr
 
 

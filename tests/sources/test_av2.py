@@ -106,9 +106,7 @@ def test_resampling_takes_every_second_step_ending_at_49(av2_scene: Scene, av2_s
         for k, t in enumerate(range(51, 110, 2)):
             assert s.future_valid[i, k] == (t in track.index)
             if t in track.index:
-                np.testing.assert_allclose(
-                    s.future_xy[i, k], [track.loc[t].position_x, track.loc[t].position_y]
-                )
+                np.testing.assert_allclose(s.future_xy[i, k], [track.loc[t].position_x, track.loc[t].position_y])
 
 
 def test_heading_consistent_with_motion_for_moving_vehicles(av2_scene: Scene) -> None:
@@ -272,9 +270,7 @@ def _write_scenario(folder: Path, tracks: dict[str, tuple[str, list[int]]], lane
     return folder
 
 
-def _segment(
-    left: list[tuple[float, float]], right: list[tuple[float, float]], junction: bool
-) -> dict[str, Any]:
+def _segment(left: list[tuple[float, float]], right: list[tuple[float, float]], junction: bool) -> dict[str, Any]:
     def pts(xy: list[tuple[float, float]]) -> list[dict[str, float]]:
         return [{"x": x, "y": y, "z": 0.0} for x, y in xy]
 
@@ -352,9 +348,7 @@ def test_synthetic_type_mapping_sizes_and_alignment(tmp_path: Path) -> None:
     np.testing.assert_array_equal(scene.lane_is_intersection, [True, False, False, False, False])
     np.testing.assert_allclose(scene.lane_xy[0, :, 1], 9.0)
     np.testing.assert_allclose(scene.lane_xy[1:, :, 1], 0.0, atol=1e-12)
-    np.testing.assert_allclose(
-        scene.lane_xy[1:, [0, -1], 0], [[0, 25], [25, 50], [50, 75], [75, 100]], atol=1e-9
-    )
+    np.testing.assert_allclose(scene.lane_xy[1:, [0, -1], 0], [[0, 25], [25, 50], [50, 75], [75, 100]], atol=1e-9)
 
 
 def test_synthetic_without_av_raises(tmp_path: Path) -> None:
@@ -400,9 +394,7 @@ def _png(path: Path) -> None:
 
 
 @pytest.mark.usefixtures("_matplotlib")
-def test_show_renders_av2_folder_npz_and_shard(
-    av2_scenario_dir: Path, av2_scene: Scene, tmp_path: Path
-) -> None:
+def test_show_renders_av2_folder_npz_and_shard(av2_scenario_dir: Path, av2_scene: Scene, tmp_path: Path) -> None:
     from cbp_prio.cli import main
 
     assert main(["show", str(av2_scenario_dir), "-o", str(tmp_path / "folder.png")]) == 0
@@ -470,3 +462,158 @@ def test_plot_scene_accepts_a_batched_trajectory_gmm(av2_scene: Scene) -> None:
     means, probs = prediction_modes(gmm[0])
     assert means.shape == (K, F, 2)
     np.testing.assert_allclose(probs, gmm.mode_probs()[0], rtol=1e-12)
+
+
+# ---------------------------------------------------------------- issue 12 defects 4 and 9: hostile files
+
+ROAD = {"1": _segment([(0.0, 1.0), (40.0, 1.0)], [(0.0, -1.0), (40.0, -1.0)], False)}
+
+
+def _edit_tracks(folder: Path, edit: Any) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = folder / "scenario_synthetic.parquet"
+    rows = pq.read_table(path).to_pydict()
+    edit(rows)
+    pq.write_table(pa.table(rows), path)
+
+
+def _set_row(track: str, timestep: int, column: str, value: Any) -> Any:
+    def edit(rows: dict[str, list[Any]]) -> None:
+        for i, (tid, t) in enumerate(zip(rows["track_id"], rows["timestep"], strict=True)):
+            if tid == track and t == timestep:
+                rows[column][i] = value
+
+    return edit
+
+
+def _map_text(folder: Path) -> Path:
+    return folder / "log_map_archive_synthetic.json"
+
+
+def _boundary_point(seg: str, side: str, point: int, **xy: Any) -> Any:
+    def edit(folder: Path) -> None:
+        log_map = json.loads(_map_text(folder).read_text())
+        log_map["lane_segments"][seg][f"{side}_lane_boundary"][point].update(xy)
+        _map_text(folder).write_text(json.dumps(log_map))
+
+    return edit
+
+
+def _truncate_file(name: str, keep: float) -> Any:
+    def edit(folder: Path) -> None:
+        path = folder / name
+        data = path.read_bytes()
+        path.write_bytes(data[: int(len(data) * keep)])
+
+    return edit
+
+
+# (id, edit of the scenario folder, SceneError pattern): each names the file and what is wrong
+BAD_FOLDER_CASES: list[tuple[str, Any, str]] = [
+    (
+        "map-json-truncated",
+        _truncate_file("log_map_archive_synthetic.json", 0.6),
+        r"log_map_archive_synthetic\.json: unreadable map JSON \(JSONDecodeError",
+    ),
+    (
+        "map-json-empty",
+        _truncate_file("log_map_archive_synthetic.json", 0.0),
+        r"log_map_archive_synthetic\.json: unreadable map JSON",
+    ),
+    (
+        "map-json-a-list",
+        lambda f: _map_text(f).write_text("[1, 2]"),
+        r"log_map_archive_synthetic\.json: the map JSON is a list",
+    ),
+    (
+        "boundary-x-nan-string",
+        _boundary_point("1", "left", 0, x="nan"),
+        r"lane segment 1 has a malformed boundary \(point 0 is not finite\)",
+    ),
+    (
+        "boundary-x-not-a-number",
+        _boundary_point("1", "right", 1, x="east"),
+        r"lane segment 1 has a malformed boundary \(could not convert",
+    ),
+    ("boundary-x-null", _boundary_point("1", "right", 1, x=None), r"lane segment 1 has a malformed boundary"),
+    (
+        "boundary-point-moved-1e7-m",
+        _boundary_point("1", "right", 1, x=1e7),
+        r"lane segment 1 has a malformed boundary \(boundary is 1e\+07 m long, over AV2_MAX_BOUNDARY_M",
+    ),
+    (
+        "boundary-point-beyond-position-cap",
+        _boundary_point("1", "left", 1, y=-3e7),
+        r"lane segment 1 .*point 1 lies beyond MAX_ABS_POSITION_M",
+    ),
+    (
+        "parquet-truncated",
+        _truncate_file("scenario_synthetic.parquet", 0.5),
+        r"scenario_synthetic\.parquet: unreadable parquet",
+    ),
+    (
+        "parquet-empty",
+        _truncate_file("scenario_synthetic.parquet", 0.0),
+        r"scenario_synthetic\.parquet: unreadable parquet",
+    ),
+    (
+        "ego-now-nan",
+        lambda f: _edit_tracks(f, _set_row("AV", 49, "position_x", float("nan"))),
+        r"scenario_synthetic\.parquet: the 'AV' row at timestep 49 .* non-finite",
+    ),
+    (
+        "ego-now-velocity-1e30",
+        lambda f: _edit_tracks(f, _set_row("AV", 49, "velocity_y", 1e30)),
+        r"the 'AV' row at timestep 49",
+    ),
+]
+
+
+@pytest.mark.parametrize(("edit", "pattern"), [c[1:] for c in BAD_FOLDER_CASES], ids=[c[0] for c in BAD_FOLDER_CASES])
+def test_hostile_scenario_folder_raises_a_scene_error_naming_the_file(tmp_path: Path, edit: Any, pattern: str) -> None:
+    folder = _write_scenario(tmp_path / "bad", {"AV": ("vehicle", ALL), "car": ("vehicle", ALL)}, ROAD)
+    edit(folder)
+    with pytest.raises(SceneError, match=pattern):
+        load_scenario(folder)
+
+
+# (id, track, timestep, column, value, (agent slot) expected invalid): a bad row invalidates that step only
+BAD_ROW_CASES: list[tuple[str, str, int, str, Any, int]] = [
+    ("future-nan-position", "car", 71, "position_y", float("nan"), 6 + (71 - 51) // 2),
+    ("future-inf-velocity", "car", 109, "velocity_x", float("inf"), 6 + 29),
+    ("future-nan-heading", "AV", 51, "heading", float("nan"), 6),
+    ("future-position-1e30", "car", 99, "position_x", 1e30, 6 + 24),
+    ("history-nan-position", "car", 41, "position_x", float("nan"), 1),
+    ("history-null-velocity", "car", 45, "velocity_y", None, 3),
+    ("history-speed-over-cap", "car", 39, "velocity_x", 5e3, 0),
+]
+
+
+@pytest.mark.parametrize(
+    ("track", "timestep", "column", "value", "slot"), [c[1:] for c in BAD_ROW_CASES], ids=[c[0] for c in BAD_ROW_CASES]
+)
+def test_a_bad_row_invalidates_that_step_only(
+    tmp_path: Path, track: str, timestep: int, column: str, value: Any, slot: int
+) -> None:
+    tracks = {"AV": ("vehicle", ALL), "car": ("vehicle", ALL)}
+    good = load_scenario(_write_scenario(tmp_path / "good", tracks, ROAD))
+    folder = _write_scenario(tmp_path / "bad", tracks, ROAD)
+    _edit_tracks(folder, _set_row(track, timestep, column, value))
+    scene = load_scenario(folder)
+    assert scene.future_valid is not None and good.future_valid is not None and good.future_xy is not None
+    a = scene.index_of(good.ids[[str(n) for n in np.asarray(good.id_names)].index(track)])
+    valid = np.concatenate([scene.history_valid, scene.future_valid], axis=1)
+    good_valid = np.concatenate([good.history_valid, good.future_valid], axis=1)
+    expected = good_valid.copy()
+    expected[a, slot] = False
+    np.testing.assert_array_equal(valid, expected)
+    assert scene.future_xy is not None
+    np.testing.assert_array_equal(scene.future_xy[scene.future_valid], good.future_xy[scene.future_valid])
+
+
+def test_a_long_but_plausible_boundary_still_loads(tmp_path: Path) -> None:
+    lanes = {"1": _segment([(0.0, 1.0), (1500.0, 1.0)], [(0.0, -1.0), (1500.0, -1.0)], False)}
+    scene = load_scenario(_write_scenario(tmp_path / "long", {"AV": ("vehicle", ALL)}, lanes))
+    assert scene.num_lanes == 50  # 1500 m in pieces of 30 m
