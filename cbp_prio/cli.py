@@ -24,6 +24,7 @@ COMMANDS: Final[dict[str, str]] = {
     "bench-select": "cbp_prio.runtime_bench",
     "report": "cbp_prio.report.cli",
     "mine": "cbp_prio.report.mine_cli",
+    "convert": "cbp_prio.commands.convert",
 }
 
 
