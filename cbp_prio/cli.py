@@ -1,31 +1,79 @@
 """The ``cbp-prio`` console entry point.
 
-Each subcommand lives in its own module exposing ``HELP`` (one line), ``add_arguments(parser)`` and
-``run(args) -> int``; this registry maps names to modules so that a subcommand's heavy imports
-(torch, SUMO, matplotlib) happen only when that subcommand runs.
+Each subcommand lives in its own module exposing ``HELP`` (a one-line string literal saying what the
+command does), ``add_arguments(parser)`` and ``run(args) -> int``; `COMMANDS` maps names to modules.
+Only the module of the command being run is imported, so that a subcommand's heavy imports (torch,
+SUMO, matplotlib) happen only when it runs; the one-line help of the others is read from their
+source (the ``HELP = "..."`` assignment) without importing them.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import importlib
+import importlib.util
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Final
 
 COMMANDS: Final[dict[str, str]] = {
     "generate": "cbp_prio.sources.sumo.cli",
+    "counterfactuals": "cbp_prio.sources.sumo.counterfactual_cli",
     "show": "cbp_prio.viz.cli",
     "train": "cbp_prio.model.train_cli",
     "evaluate": "cbp_prio.model.evaluate_cli",
-    "fusion-table": "cbp_prio.model.fusion_table_cli",
-    "select": "cbp_prio.select_cli",
-    "bench-mi": "cbp_prio.interactivity_bench",
-    "bench-select": "cbp_prio.runtime_bench",
+    "fusion-table": "cbp_prio.report.fusion_table_cli",
+    "select": "cbp_prio.commands.select",
+    "bench-mi": "cbp_prio.bench.mi",
+    "bench-select": "cbp_prio.bench.select",
     "report": "cbp_prio.report.cli",
     "mine": "cbp_prio.report.mine_cli",
     "convert": "cbp_prio.commands.convert",
 }
+"""Command name -> module (``HELP``, ``add_arguments``, ``run``)."""
+
+DESCRIPTION: Final = (
+    "Conditional Behavior Prediction agent prioritisation: pick the agents an AV planner should "
+    "predict in full (`select`), and the tools that generate data, train, evaluate and report on the model."
+)
+
+
+class CommandModuleError(RuntimeError):
+    """A registered command module is missing or has no ``HELP`` string literal."""
+
+
+def command_help(module_name: str) -> str:
+    """The ``HELP`` line of a command module, read from its source without importing it.
+
+    Args:
+        module_name: dotted module name (a value of `COMMANDS`).
+
+    Returns:
+        The module-level ``HELP`` string.
+
+    Raises:
+        CommandModuleError: the module cannot be found or has no module-level ``HELP = "..."``.
+    """
+    spec = importlib.util.find_spec(module_name)
+    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
+        raise CommandModuleError(f"{module_name}: command module not found")
+    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"), filename=spec.origin)
+    for node in tree.body:
+        target, value = _assignment(node)
+        if target == "HELP" and isinstance(value, ast.Constant) and isinstance(value.value, str):
+            return value.value
+    raise CommandModuleError(f"{spec.origin}: no module-level HELP string literal")
+
+
+def _assignment(node: ast.stmt) -> tuple[str | None, ast.expr | None]:
+    """Name and value of a ``NAME = value`` or ``NAME: T = value`` statement (else ``(None, None)``)."""
+    if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+        return node.targets[0].id, node.value
+    if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+        return node.target.id, node.value
+    return None, None
 
 
 def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
@@ -37,7 +85,11 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
     Returns:
         The parser.
     """
-    parser = argparse.ArgumentParser(prog="cbp-prio", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="cbp-prio",
+        description=DESCRIPTION,
+        epilog="run `cbp-prio COMMAND -h` for a command's options",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     wanted = next((a for a in argv if not a.startswith("-")), None)
     for name, module_name in COMMANDS.items():
@@ -47,7 +99,7 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
             module.add_arguments(p)
             p.set_defaults(_module=module_name)
         else:
-            sub.add_parser(name, help=f"(run `cbp-prio {name} -h`)", add_help=False)
+            sub.add_parser(name, help=command_help(module_name), add_help=False)
     return parser
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from cbp_prio.bench.mi import naive_mutual_information, perturbed, random_marginal
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.interactivity import (
     DEFAULT_ESTIMATOR,
@@ -15,7 +16,6 @@ from cbp_prio.interactivity import (
     mutual_information,
     query_modes,
 )
-from cbp_prio.interactivity_bench import naive_mutual_information, perturbed, random_marginal
 
 ALL = sorted(ESTIMATORS)
 

@@ -27,8 +27,8 @@ from cbp_prio.runtime import (
     default_models_dir,
     rotate_translate,
 )
-from cbp_prio.runtime_bench import synthetic_scene
 from cbp_prio.scene import Scene, SceneError
+from cbp_prio.sources.synthetic import synthetic_scene
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -209,7 +209,7 @@ def test_select_works_without_torch(tiny_models: Path) -> None:
         import sys
         sys.modules["torch"] = None
         import cbp_prio
-        from cbp_prio.runtime_bench import synthetic_scene
+        from cbp_prio.sources.synthetic import synthetic_scene
         scene = synthetic_scene(12, seed=2)
         sel = cbp_prio.select(scene, 4)
         plans = cbp_prio.predict_conditional(scene, sel, sel.marginals.means[:1, 0].repeat(3, 0))
@@ -225,24 +225,3 @@ def test_select_works_without_torch(tiny_models: Path) -> None:
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["4", "(3,", "4)", "(1,", "11)"]
-
-
-def test_bench_select_runs(tiny_models: Path) -> None:
-    from cbp_prio.runtime_bench import bench_plans, bench_select, torch_predictor
-
-    pred = Predictor.load(tiny_models)
-    torch_pred = torch_predictor(tiny_models / "model.pt", pred.manifest)
-    rows = bench_select({"onnxruntime": pred, "torch": torch_pred}, [6], [2], repeats=2, warmup=1)
-    assert rows[0]["onnxruntime_p50_ms"] > 0 and rows[0]["torch_p50_ms"] > 0
-    assert set(rows[0]["onnxruntime_stages_ms"]) >= {"encode", "ego_marginal", "conditionals", "mi", "final"}
-    assert rows[0]["torch_model_p50_ms"] > 0
-    plans = bench_plans(pred, 4, repeats=2, num_agents=6, budget=2)
-    assert plans["cached_ratio"] > 0 and plans["fresh_ratio"] > 0
-    # same weights: torch eager and onnxruntime pick the same agents
-    import cbp_prio
-
-    scene = synthetic_scene(16, seed=9)
-    a = cbp_prio.select(scene, 5, predictor=pred)
-    b = cbp_prio.select(scene, 5, predictor=torch_pred)
-    assert a.selected_ids.tolist() == b.selected_ids.tolist()
-    np.testing.assert_allclose(a.marginals.means, b.marginals.means, atol=1e-4)

@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 import cbp_prio
 from cbp_prio.cli import main as cli_main
 from cbp_prio.runtime import Predictor, Queries
-from cbp_prio.runtime_bench import synthetic_scene
 from cbp_prio.scene import Scene, SceneError, save_scene
 from cbp_prio.selection import STRATEGIES, TIMING_KEYS, Selection, register_strategy
+from cbp_prio.sources.synthetic import synthetic_scene
 
 
 @pytest.fixture(scope="session")

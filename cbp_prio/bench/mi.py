@@ -37,7 +37,7 @@ from cbp_prio.interactivity import (
     mutual_information,
 )
 
-HELP = "Benchmark the mutual-information estimate (speed vs a python loop; estimator bias/std table)"
+HELP = "time the mutual-information estimate against a python loop, or tabulate KL estimator bias/std"
 
 _T = TypeVar("_T")
 

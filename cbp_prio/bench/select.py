@@ -8,179 +8,31 @@ the printed ratios hold even on a busy machine where absolute times drift:
 - ``predict_conditional`` with 32 candidate plans vs one plan;
 - ``--memory``: RSS after 100 and after 10,000 ``select`` calls.
 
-torch is imported only for the torch-eager side (``--no-torch`` skips it); the runtime measured on
-the onnxruntime side never imports it. Scenes come from `synthetic_scene`, a numpy-only generator of
-straight-road scenes also used by the export's verification and the tests.
+The torch-eager side is `export.torch_eager.torch_predictor`, imported only when it runs
+(``--no-torch`` skips it; it needs torch and the repository's ``export/``); this module and the
+runtime it measures never import torch. Scenes come from
+`cbp_prio.sources.synthetic.synthetic_scene`, numpy-only straight-road scenes.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cbp_prio.config import FeatureConfig
 from cbp_prio.scene import Scene
+from cbp_prio.sources.synthetic import synthetic_scene
 
-HELP = "benchmark select(): onnxruntime vs torch eager, stage profile, plan batching, memory"
+HELP = "time select() on synthetic scenes: onnxruntime vs torch eager, stage profile, plan batching, memory"
 
-_LANE_SPACING_M = 3.5
-_LANE_POINTS = 20
-_LANE_LENGTH_M = 180.0
-
-
-def synthetic_scene(
-    num_agents: int,
-    num_lanes: int | None = None,
-    seed: int = 0,
-    config: FeatureConfig | None = None,
-    num_invalid: int = 0,
-    radius_m: float = 70.0,
-) -> Scene:
-    """A random straight-road scene: parallel and crossing lanes, agents driving along them.
-
-    The ego drives along +x at the origin (it is not at index 0, to exercise id mapping); other
-    agents are spread over the lanes within ``radius_m`` with constant-velocity histories, about 10%
-    pedestrians walking off-lane. Some agents miss early history steps.
-
-    Args:
-        num_agents: A, agents including the ego (>= 1).
-        num_lanes: L lane polylines (default: 8); 0 gives a scene without map.
-        seed: random seed.
-        config: supplies H, F and dt (default `FeatureConfig()`).
-        num_invalid: agents (not the ego) that are not observed at the current step.
-        radius_m: agents are placed within this distance of the ego along the lanes.
-
-    Returns:
-        The scene, with a constant-velocity ground-truth future of F steps.
-    """
-    config = FeatureConfig() if config is None else config
-    rng = np.random.default_rng(seed)
-    A = int(num_agents)
-    L = 8 if num_lanes is None else int(num_lanes)
-    H, F, dt = config.history_steps, config.future_steps, config.dt_s
-    half = (L + 1) // 2
-    lanes = []
-    for k in range(L):
-        s = np.linspace(-_LANE_LENGTH_M / 2, _LANE_LENGTH_M / 2, _LANE_POINTS)
-        if k < half:  # parallel to the ego's lane, alternating sides
-            off = _LANE_SPACING_M * ((k + 1) // 2) * (1 if k % 2 else -1)
-            lanes.append(np.stack([s, np.full_like(s, off)], axis=-1))
-        else:  # crossing road ahead of the ego
-            off = 25.0 + _LANE_SPACING_M * (k - half)
-            lanes.append(np.stack([np.full_like(s, off), s], axis=-1))
-    lane_xy = np.stack(lanes) if lanes else np.zeros((0, _LANE_POINTS, 2))
-
-    ego = A // 2
-    pos = np.zeros((A, 2))
-    heading = np.zeros(A)
-    speed = rng.uniform(0.0, 14.0, A)
-    types = np.ones(A, dtype=np.int64)
-    for i in range(A):
-        if i == ego:
-            speed[i] = rng.uniform(6.0, 12.0)
-            continue
-        u = rng.uniform(-radius_m, radius_m)
-        if L and rng.random() < 0.9:
-            lane = lanes[int(rng.integers(L))]
-            horizontal = lane[0, 1] == lane[-1, 1]
-            direction = 1.0 if rng.random() < 0.8 else -1.0
-            if horizontal:
-                pos[i] = (u, lane[0, 1])
-                heading[i] = 0.0 if direction > 0 else np.pi
-            else:
-                pos[i] = (lane[0, 0], u)
-                heading[i] = np.pi / 2 if direction > 0 else -np.pi / 2
-        else:
-            pos[i] = rng.uniform(-radius_m, radius_m, 2)
-            heading[i] = rng.uniform(-np.pi, np.pi)
-            types[i] = 2
-            speed[i] = rng.uniform(0.0, 2.0)
-    vel = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    t_hist = (np.arange(H) - (H - 1)) * dt
-    t_fut = np.arange(1, F + 1) * dt
-    history_xy = pos[:, None] + vel[:, None] * t_hist[None, :, None] + rng.normal(0.0, 0.05, (A, H, 2))
-    history_xy[:, -1] = pos
-    history_valid = np.ones((A, H), dtype=bool)
-    late = rng.random(A) < 0.15
-    late[ego] = False
-    history_valid[late, : max(1, H // 2)] = False
-    others = np.array([i for i in range(A) if i != ego], dtype=np.int64)
-    invalid = rng.choice(others, size=min(int(num_invalid), others.size), replace=False) if others.size else others
-    history_valid[invalid, -1] = False
-    history = {
-        "xy": history_xy,
-        "heading": np.repeat(heading[:, None], H, axis=1),
-        "velocity": np.repeat(vel[:, None], H, axis=1),
-    }
-    for v in history.values():
-        v[~history_valid] = np.nan
-    size = np.where((types == 2)[:, None], [[0.6, 0.6]], [[4.6, 1.9]]) * rng.uniform(0.9, 1.1, (A, 1))
-    future_xy = pos[:, None] + vel[:, None] * t_fut[None, :, None]
-    return Scene(
-        ids=(np.arange(A, dtype=np.int64) * 7 + 3),
-        types=types,
-        history_xy=history["xy"],
-        history_heading=history["heading"],
-        history_velocity=history["velocity"],
-        history_valid=history_valid,
-        size_lw=size,
-        ego_index=ego,
-        lane_xy=lane_xy,
-        lane_valid=np.ones(lane_xy.shape[:2], dtype=bool),
-        dt_s=float(dt),
-        future_xy=future_xy,
-        future_valid=np.ones((A, F), dtype=bool),
-    )
-
-
-# ---------------------------------------------------------------------- torch eager side
-class _TorchGraph:
-    """A torch callable behind the `cbp_prio.runtime.GraphSession` interface."""
-
-    def __init__(self, fn: Callable[..., Any], input_names: Sequence[str]) -> None:
-        self._fn = fn
-        self._inputs = tuple(input_names)
-
-    def run(self, output_names: Sequence[str] | None, input_feed: Mapping[str, Any]) -> list[Any]:
-        import torch
-
-        with torch.inference_mode():
-            out = self._fn(*(torch.from_numpy(np.ascontiguousarray(input_feed[k])) for k in self._inputs))
-        outs = out if isinstance(out, tuple) else (out,)
-        return [o.numpy() for o in outs]
-
-
-def torch_predictor(checkpoint: str | os.PathLike[str], manifest: Mapping[str, Any]) -> Any:
-    """A `cbp_prio.runtime.Predictor` running the checkpoint's weights in torch eager mode.
-
-    Args:
-        checkpoint: ``model.pt`` the graphs were exported from.
-        manifest: the models folder's manifest (feature config, K, D).
-
-    Returns:
-        The predictor (same features, same selection code; only the graphs run in torch).
-    """
-    from cbp_prio.features import ENCODER_INPUTS
-    from cbp_prio.model.train import load_model
-    from cbp_prio.runtime import QUERY_HEAD_INPUTS, Predictor
-
-    model, _, _ = load_model(checkpoint)
-
-    def head(*args: Any) -> tuple[Any, ...]:
-        refined, _ = model.query_head(*args, with_first=False)  # type: ignore[misc]
-        return refined.logits, refined.means, refined.log_sigmas, refined.rho
-
-    return Predictor(
-        dict(manifest, model_version=str(manifest.get("model_version", "")) + "+torch"),
-        _TorchGraph(model.encode, ENCODER_INPUTS),
-        _TorchGraph(head, QUERY_HEAD_INPUTS),
-    )
+TORCH_ADAPTER = "export.torch_eager"
+"""Module of the torch-eager predictor (repository ``export/``; needs torch)."""
 
 
 # ---------------------------------------------------------------------- measurement helpers
@@ -380,6 +232,17 @@ def _table(rows: Sequence[Mapping[str, Any]], names: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def _torch_adapter() -> Any:
+    """The torch-eager adapter module, or a clear exit when torch or ``export/`` is missing."""
+    try:
+        return importlib.import_module(TORCH_ADAPTER)
+    except ImportError as e:
+        raise SystemExit(
+            f"bench-select: the torch-eager side needs torch and the repository's export/ ({e}); "
+            "install the 'train' extra in a checkout, or pass --no-torch"
+        ) from e
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print markdown tables (and optionally write JSON).
 
@@ -411,11 +274,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         predictors: dict[str, Any] = {"onnxruntime": ort_pred}
         if not args.no_torch:
-            import torch
-
-            torch.set_num_threads(max(1, args.threads))
             ckpt = Path(args.checkpoint) if args.checkpoint else models / CHECKPOINT_FILE
-            predictors["torch"] = torch_predictor(ckpt, ort_pred.manifest)
+            predictors["torch"] = _torch_adapter().torch_predictor(ckpt, ort_pred, threads=args.threads)
         rows = bench_select(predictors, args.agents, args.budgets, args.repeats, strategy=args.strategy)
         result["select"] = rows
         print(

@@ -5,11 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-import numpy as np
-
-from cbp_prio.scene import Scene, SceneError
+from cbp_prio.scene import SceneError
+from cbp_prio.sources.loading import load_scene_from_path
 
 HELP = "select the agents to predict in one scene (AV2 scenario folder, .npz scene, or shard + --index)"
 
@@ -22,53 +20,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     from cbp_prio.selection import STRATEGIES
 
-    parser.add_argument("scene", help="AV2 scenario folder, a scene .npz, or a shard .npz (with --index)")
+    parser.add_argument(
+        "scene", help="scene .npz, shard .npz or data folder (+ --index), AV2 folder/parquet, or WOMD TFRecord"
+    )
     parser.add_argument("--budget", type=int, required=True, help="agents to predict at most (ego excluded)")
     parser.add_argument("--strategy", default="mi", choices=sorted(STRATEGIES), help="selection strategy")
-    parser.add_argument("--index", type=int, default=None, help="scene number inside a shard file")
+    parser.add_argument("--index", type=int, default=None, help="scene number in a shard, data folder or TFRecord")
     parser.add_argument("--models", default=None, help="models folder (default: the shipped models/)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the MI estimate")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
     parser.add_argument("--json", action="store_true", help="print the selection as JSON (marginals included)")
-
-
-def load_any_scene(path: str | Path, index: int | None = None) -> Scene:
-    """Read a scene from an AV2 scenario folder, a scene ``.npz`` or one scene of a shard.
-
-    Args:
-        path: the folder or file.
-        index: scene number inside a shard (required for shards holding several scenes).
-
-    Returns:
-        The scene.
-
-    Raises:
-        SceneError: the file is neither a scene nor a shard, or ``index`` is missing/out of range.
-        FileNotFoundError: the path does not exist.
-    """
-    p = Path(path)
-    if p.is_dir():
-        from cbp_prio.sources.av2 import load_scenario
-
-        return load_scenario(p)
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no such scene file or folder")
-    with np.load(p, allow_pickle=False) as data:
-        is_scene_file = "format_version" in data.files
-    if is_scene_file:
-        from cbp_prio.scene import load_scene
-
-        return load_scene(p)
-    from cbp_prio.sources.shards import read_shard
-
-    scenes = read_shard(p)
-    if index is None:
-        if len(scenes) != 1:
-            raise SceneError(f"{p}: shard holds {len(scenes)} scenes; pick one with --index")
-        index = 0
-    if not 0 <= index < len(scenes):
-        raise SceneError(f"{p}: --index {index} out of range (shard holds {len(scenes)} scenes)")
-    return scenes[index]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -84,14 +45,14 @@ def run(args: argparse.Namespace) -> int:
     from cbp_prio.selection import select
 
     try:
-        scene = load_any_scene(args.scene, args.index)
+        scene = load_scene_from_path(args.scene, args.index)
         predictor = (
             Predictor.load(args.models, threads=args.threads)
             if args.models
             else Predictor.default(threads=args.threads)
         )
         sel = select(scene, args.budget, strategy=args.strategy, predictor=predictor, seed=args.seed)
-    except SceneError as e:
+    except (SceneError, OSError) as e:  # OSError: missing path, corrupt shard (ShardError)
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.json:

@@ -1,4 +1,9 @@
-"""``cbp-prio fusion-table``: the paper's Table I on our data (one trained model per fusion variant)."""
+"""``cbp-prio fusion-table``: the paper's Table I on our data (one trained model per fusion variant).
+
+An experiment on top of training: it evaluates each variant's checkpoint with
+`cbp_prio.model.evaluate` (torch, imported when the command runs) and formats the table with the
+report's `cbp_prio.report.page.table1_markdown`, so training never imports the report.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 HELP = "Table I: evaluate non-conditional / early / late / early+late fusion models side by side"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's arguments.

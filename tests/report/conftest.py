@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from cbp_prio.runtime import Predictor
-from cbp_prio.runtime_bench import synthetic_scene
 from cbp_prio.sources.shards import shard_name, write_index, write_shard
+from cbp_prio.sources.synthetic import synthetic_scene
 
 SCENES_PER_SHARD = 3
 

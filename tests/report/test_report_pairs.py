@@ -22,8 +22,8 @@ from cbp_prio.report.pairs import (
 )
 from cbp_prio.report.pruning import PruningConfig, PruningSummary, prune_scene, subset_scene
 from cbp_prio.runtime import Predictor
-from cbp_prio.runtime_bench import synthetic_scene
 from cbp_prio.scene import Scene
+from cbp_prio.sources.synthetic import synthetic_scene
 
 FLOAT_COLUMNS = [k for k, t in COLUMNS.items() if t == "float" and "speed_change" not in k]
 

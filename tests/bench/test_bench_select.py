@@ -1,0 +1,84 @@
+"""``cbp-prio bench-select``: the onnxruntime vs torch-eager benchmark and its torch fence."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cbp_prio
+from cbp_prio.bench.select import bench_memory, bench_plans, bench_select
+from cbp_prio.runtime import Predictor
+from cbp_prio.sources.synthetic import synthetic_scene
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="session")
+def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny untrained model exported once per session (the folder the runtime tests share)."""
+    from export.testing import tiny_models_dir
+
+    return tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_model")
+
+
+def test_bench_select_onnxruntime_vs_torch_eager(tiny_models: Path) -> None:
+    pytest.importorskip("torch")
+    from export.torch_eager import TORCH_VERSION_TAG, torch_predictor
+
+    pred = Predictor.load(tiny_models)
+    torch_pred = torch_predictor(tiny_models / "model.pt", pred)
+    assert torch_pred.model_version == pred.model_version + TORCH_VERSION_TAG
+    rows = bench_select({"onnxruntime": pred, "torch": torch_pred}, [6], [2], repeats=2, warmup=1)
+    assert rows[0]["onnxruntime_p50_ms"] > 0 and rows[0]["torch_p50_ms"] > 0
+    assert set(rows[0]["onnxruntime_stages_ms"]) >= {"encode", "ego_marginal", "conditionals", "mi", "final"}
+    assert rows[0]["torch_model_p50_ms"] > 0
+    plans = bench_plans(pred, 4, repeats=2, num_agents=6, budget=2)
+    assert plans["cached_ratio"] > 0 and plans["fresh_ratio"] > 0
+    # same weights: torch eager and onnxruntime pick the same agents
+    scene = synthetic_scene(16, seed=9)
+    a = cbp_prio.select(scene, 5, predictor=pred)
+    b = cbp_prio.select(scene, 5, predictor=torch_pred)
+    assert a.selected_ids.tolist() == b.selected_ids.tolist()
+    np.testing.assert_allclose(a.marginals.means, b.marginals.means, atol=1e-4)
+
+
+def test_bench_memory_counts_calls(tiny_models: Path) -> None:
+    m = bench_memory(Predictor.load(tiny_models), 100, num_agents=6, budget=2)
+    assert m["calls"] == 100 and m["rss_100_mb"] > 0 and m["rss_end_mb"] > 0
+
+
+def test_bench_select_no_torch_never_imports_torch(tiny_models: Path) -> None:
+    code = textwrap.dedent(
+        f"""
+        import sys
+        sys.modules["torch"] = None
+        from cbp_prio.cli import main
+        rc = main(["bench-select", "--models", {str(tiny_models)!r}, "--no-torch", "--agents", "6",
+                   "--budgets", "2", "--repeats", "2", "--plans", "2"])
+        assert rc == 0
+        assert not any(m.startswith(("cbp_prio.model", "export")) for m in sys.modules), "torch side imported"
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "| A | budget | onnxruntime p50 ms" in out.stdout
+
+
+def test_bench_select_without_torch_says_how_to_skip_it(tiny_models: Path) -> None:
+    code = textwrap.dedent(
+        f"""
+        import sys
+        sys.modules["torch"] = None
+        from cbp_prio.cli import main
+        main(["bench-select", "--models", {str(tiny_models)!r}, "--agents", "6", "--budgets", "2",
+              "--repeats", "1"])
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=300)
+    assert out.returncode != 0
+    assert "--no-torch" in out.stderr
