@@ -1,21 +1,19 @@
 """``cbp-prio show SCENE -o scene.png``: render a scene to an image.
 
-SCENE is a scene ``.npz`` (`cbp_prio.load_scene`), an Argoverse 2 scenario folder
-(`cbp_prio.sources.av2.load_scenario`), or a shard file of many scenes with ``--index I``.
+SCENE is anything `cbp_prio.sources.load_scene_from_path` reads: a scene ``.npz``, a shard or
+data folder with ``--index I``, an Argoverse 2 scenario folder or parquet, or a WOMD TFRecord.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 from pathlib import Path
-from typing import Any, Final
+from typing import Final
 
-import numpy as np
+from cbp_prio.scene import SceneError
+from cbp_prio.sources.loading import load_scene_from_path
 
-from cbp_prio.scene import Scene, SceneError, scene_from_npz_dict
-
-HELP: Final = "render a scene (.npz, AV2 scenario folder, or shard file + --index) to an image"
+HELP: Final = "render a scene (.npz, shard or data folder + --index, AV2 folder, WOMD TFRecord) to an image"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,57 +38,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dpi", type=int, default=150, help="resolution (default 150)")
 
 
-def load_any_scene(path: Path, index: int | None = None) -> Scene:
-    """Load a scene from a scene ``.npz``, an AV2 scenario folder, or a shard file.
-
-    Args:
-        path: scene file, AV2 scenario folder, or shard file.
-        index: scene index inside a shard; must be None for single-scene inputs.
-
-    Returns:
-        The scene.
-
-    Raises:
-        FileNotFoundError: ``path`` does not exist.
-        OSError: a shard file is corrupt (``cbp_prio.sources.shards.ShardError``).
-        SceneError: the file is not a scene, or ``--index`` is missing / out of range for a shard.
-    """
-    if path.is_dir():
-        from cbp_prio.sources.av2 import load_scenario
-
-        return load_scenario(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such scene file or folder")
-    with np.load(path, allow_pickle=False) as data:
-        keys = set(data.files)
-        if "format_version" in keys:
-            if index not in (None, 0):
-                raise SceneError(f"{path}: a single scene file has no scene {index}")
-            return scene_from_npz_dict(data)
-    if index is None:
-        raise SceneError(f"{path}: looks like a shard of several scenes; pass --index I")
-    return _shard_scene(path, index)
-
-
-def _shard_scene(path: Path, index: int) -> Scene:
-    shards: Any
-    try:  # the shard API; fall back to its documented layout (scene i under prefix s{i:04d}/)
-        shards = importlib.import_module("cbp_prio.sources.shards")
-    except ImportError:
-        shards = None
-    if shards is not None:
-        scenes = shards.read_shard(path)
-        if not 0 <= index < len(scenes):
-            raise SceneError(f"{path}: --index {index} out of range for {len(scenes)} scenes")
-        scene: Scene = scenes[index]
-        return scene
-    prefix = f"s{index:04d}/"
-    with np.load(path, allow_pickle=False) as data:
-        if f"{prefix}format_version" not in data.files:
-            raise SceneError(f"{path}: no scene with --index {index} (no keys with prefix {prefix!r})")
-        return scene_from_npz_dict(data, prefix=prefix)
-
-
 def run(args: argparse.Namespace) -> int:
     """Render the scene named in ``args``.
 
@@ -103,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from cbp_prio.viz.scene_plot import save_scene_plot
 
     try:
-        scene = load_any_scene(args.scene, args.index)
+        scene = load_scene_from_path(args.scene, args.index)
     except (OSError, SceneError) as err:  # FileNotFoundError, shards.ShardError
         print(f"cbp-prio show: {err}")
         return 2
