@@ -13,6 +13,12 @@ other (`cbp_prio.model.pairs`); ``brake_test`` replaces an in-lane leader's futu
 stop and measures how far its follower's predicted endpoint moves, next to the least shift that
 keeps the follower behind the stopped leader. Scenes are read interleaved across network kinds
 (`iter_stratified`), so ``--max-scenes`` takes a stratified subset.
+
+Conventions (``convention``): ``paper`` scores as above; ``av2`` and ``womd`` add, per predictor,
+the leaderboards' own definitions (`cbp_prio.metrics.av2_metrics`, `cbp_prio.metrics.womd_metrics`)
+under ``"av2"`` / ``"womd"``. Real data whose futures end before the model's horizon (Argoverse 2:
+6 s of 8 s) takes as queries the vehicles known over the data's whole horizon; their query
+trajectories are extended past it at constant velocity (`extend_constant_velocity`).
 """
 
 from __future__ import annotations
@@ -36,6 +42,65 @@ from cbp_prio.model.pairs import PAIR_TYPES, braking_plan, leader_matrix, pair_t
 from cbp_prio.scene import Scene
 
 METRIC_NAMES = ("wade6", "minade6", "minfde6", "miss")
+CONVENTIONS = ("paper", "av2", "womd")
+"""Metric conventions of ``cbp-prio evaluate --convention``."""
+
+
+def extend_constant_velocity(xy: np.ndarray, horizon: int, dt_s: float) -> np.ndarray:
+    """Trajectories known for ``horizon`` steps, continued at their last velocity to all F steps.
+
+    Args:
+        xy: (..., F, 2) positions; steps ``>= horizon`` are ignored.
+        horizon: known steps (>= 2 to estimate a velocity; 1 holds the position).
+        dt_s: step length [s].
+
+    Returns:
+        (..., F, 2) positions: unchanged up to ``horizon``, then extrapolated.
+    """
+    out = np.array(xy, dtype=np.float64)
+    F = out.shape[-2]
+    if horizon >= F:
+        return out
+    last = out[..., horizon - 1, :]
+    vel = (last - out[..., horizon - 2, :]) / dt_s if horizon >= 2 else np.zeros_like(last)
+    t = dt_s * np.arange(1, F - horizon + 1)[:, None]
+    out[..., horizon:, :] = last[..., None, :] + vel[..., None, :] * t
+    return out
+
+
+def convention_scores(
+    convention: str,
+    gmm: TrajectoryGMM,
+    truth: np.ndarray,
+    valid: np.ndarray,
+    heading_now: np.ndarray,
+    speed_now_mps: np.ndarray,
+    dt_s: float,
+) -> dict[str, np.ndarray]:
+    """Per-row metrics of a leaderboard convention, keyed ``"<convention>/<metric>"`` (empty for ``paper``).
+
+    Args:
+        convention: one of `CONVENTIONS`.
+        gmm: predictions, batch shape (M,).
+        truth: (M, F, 2) ground truth; ``valid`` (M, F) its mask.
+        valid: (M, F) validity of ``truth``.
+        heading_now: (M,) current headings (start of the ground-truth heading estimate).
+        speed_now_mps: (M,) current speeds (WOMD threshold scaling).
+        dt_s: step length.
+
+    Returns:
+        Mapping of metric name to (M,) values.
+    """
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
+    if convention == "paper":
+        return {}
+    if convention == "av2":
+        found = metrics.av2_metrics(gmm, truth, valid, dt_s=dt_s)
+    else:
+        heading = metrics.heading_from_path(truth, valid, heading_now)
+        found = metrics.womd_metrics(gmm, truth, valid, heading, speed_now_mps, dt_s=dt_s)
+    return {f"{convention}/{k}": v for k, v in found.items()}
 
 
 def gmm_to_numpy(g: GMMTensors, batch: int = 0) -> TrajectoryGMM:
@@ -148,6 +213,7 @@ def score_pairs(
     max_queries: int = 8,
     progress: bool = True,
     brake: BrakeTestConfig | None = None,
+    convention: str = "paper",
 ) -> PairScores:
     """Score every (query, target) vehicle pair of the scenes, with the wrong-query control and the brake test.
 
@@ -162,6 +228,7 @@ def score_pairs(
         max_queries: query agents per scene (nearest the ego first).
         progress: show a progress bar.
         brake: brake-test settings (default `BrakeTestConfig()`).
+        convention: also score in this leaderboard convention (`convention_scores`).
 
     Returns:
         Per-pair scores.
@@ -181,11 +248,12 @@ def score_pairs(
         assert f.future_xy is not None and f.future_valid is not None
         vehicle = f.agent_type == AgentType.VEHICLE
         targets = np.flatnonzero(vehicle & f.future_valid.any(axis=1))
-        full = np.flatnonzero(vehicle & f.future_valid.all(axis=1))
+        horizon = min(scene.future_xy.shape[1], cfg.future_steps)  # AV2 data ends at 6 s
+        full = np.flatnonzero(vehicle & f.future_valid[:, :horizon].all(axis=1))
         queries = full[:max_queries]
         if targets.size < 2 or queries.size == 0:
             continue
-        fut = f.future_xy.astype(np.float64)
+        fut = extend_constant_velocity(f.future_xy, horizon, cfg.dt_s)  # unchanged when horizon = F
         xy = f.agent_xy.astype(np.float64)
         heading = f.agent_heading.astype(np.float64)
         types = pair_types(xy, heading, fut, f.future_valid)
@@ -235,7 +303,16 @@ def score_pairs(
             ("marginal", marg),
             ("constant_velocity", cv),
         ):
-            for metric, v in _score(g, truth[pair_t], valid[pair_t]).items():
+            scored = _score(g, truth[pair_t], valid[pair_t]) | convention_scores(
+                convention,
+                g,
+                truth[pair_t],
+                valid[pair_t],
+                heading[targets][pair_t],
+                f.agent_speed_mps[targets][pair_t].astype(np.float64),
+                cfg.dt_s,
+            )
+            for metric, v in scored.items():
                 if name == "conditional_shuffled":
                     v = np.where(no_donor, np.nan, v)
                 out.setdefault(f"{name}/{metric}", []).append(v)
@@ -310,6 +387,15 @@ def summarise(scores: PairScores) -> dict[str, Any]:
             row[f"{key}_se"] = float(se)
         row["pairs"] = int(np.isfinite(scores.values[f"{name}/wade6"]).sum())
         out[name] = row
+        for conv in CONVENTIONS[1:]:
+            prefix = f"{name}/{conv}/"
+            found = {k.removeprefix(prefix): v for k, v in scores.values.items() if k.startswith(prefix)}
+            if found:
+                out[name][conv] = {
+                    **{k: metrics.mean_and_se(v)[0] for k, v in found.items()},
+                    **{f"{k}_se": metrics.mean_and_se(v)[1] for k, v in found.items()},
+                    **{f"{k}_rows": int(np.isfinite(v).sum()) for k, v in found.items()},
+                }
     out["conditional_wade6_reduction"] = 1.0 - out["conditional"]["wade6"] / out["marginal"]["wade6"]
     # the control compared on the same pairs (those with a donor)
     has = np.isfinite(scores.values["conditional_shuffled/wade6"])
@@ -378,6 +464,7 @@ def evaluate(
     max_scenes: int | None = None,
     max_queries: int = 8,
     progress: bool = True,
+    convention: str = "paper",
 ) -> dict[str, Any]:
     """Evaluate a trained model on a held-out data folder.
 
@@ -387,9 +474,10 @@ def evaluate(
         max_scenes: evaluate only the first scenes.
         max_queries: query agents per scene.
         progress: show a progress bar.
+        convention: also score in this leaderboard convention (``paper``, ``av2``, ``womd``).
 
     Returns:
-        The summary of `summarise`, plus ``model`` and ``data``.
+        The summary of `summarise`, plus ``model``, ``data`` and ``convention``.
     """
     from itertools import islice
 
@@ -399,7 +487,11 @@ def evaluate(
     scenes: Iterator[Scene] = iter_stratified(data_dir)
     if max_scenes is not None:
         scenes = islice(scenes, max_scenes)
-    summary = summarise(score_pairs(model, scenes, max_queries=max_queries, progress=progress))
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
+    scores = score_pairs(model, scenes, max_queries=max_queries, progress=progress, convention=convention)
+    summary = summarise(scores)
+    summary["convention"] = convention
     summary["model"] = str(model_path)
     summary["data"] = data_summary(data_dir)
     return summary

@@ -21,6 +21,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-scenes", type=int, default=None)
     parser.add_argument("--max-queries", type=int, default=8, help="query vehicles per scene")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
+    parser.add_argument(
+        "--convention",
+        default="paper",
+        choices=("paper", "av2", "womd"),
+        help="also report the leaderboard's own metrics (docs/real_data.md)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,7 +45,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    summary = evaluate(args.model, args.data, max_scenes=args.max_scenes, max_queries=args.max_queries)
+    summary = evaluate(
+        args.model, args.data, max_scenes=args.max_scenes, max_queries=args.max_queries, convention=args.convention
+    )
     text = json.dumps(summary, indent=2)
     print(text)
     if args.json_out:

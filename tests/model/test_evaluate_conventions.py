@@ -1,0 +1,42 @@
+"""`cbp-prio evaluate --convention`: the plumbing around `cbp_prio.metrics` conventions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from cbp_prio.gmm import TrajectoryGMM  # noqa: E402
+from cbp_prio.metrics import av2_metrics  # noqa: E402
+from cbp_prio.model.evaluate import convention_scores, extend_constant_velocity  # noqa: E402
+
+
+def test_extend_constant_velocity() -> None:
+    xy = np.zeros((2, 6, 2))
+    xy[0, :3] = [[1.0, 0.0], [2.0, 0.0], [3.0, 0.5]]
+    xy[1, :3] = [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
+    xy[:, 3:] = 99.0  # unknown steps are never read
+    out = extend_constant_velocity(xy, 3, 0.2)
+    np.testing.assert_allclose(out[0, 3:], [[4.0, 1.0], [5.0, 1.5], [6.0, 2.0]])
+    np.testing.assert_allclose(out[1, 3:], 0.0)
+    np.testing.assert_array_equal(extend_constant_velocity(xy, 6, 0.2), xy)
+
+
+def test_convention_scores_keys_and_values() -> None:
+    F = 40
+    truth = np.stack([np.arange(1.0, F + 1), np.zeros(F)], axis=-1)[None]
+    means = (truth + [0.0, 0.5])[:, None]  # (1, K=1, F, 2): 0.5 m to the left all along
+    g = TrajectoryGMM(np.zeros((1, 1)), means, np.zeros((1, 1, F, 2)), np.zeros((1, 1, F)))
+    valid = np.ones((1, F), dtype=bool)
+    args = (g, truth, valid, np.zeros(1), np.array([10.0]), 0.2)
+    assert convention_scores("paper", *args) == {}
+    av2 = convention_scores("av2", *args)
+    assert av2.keys() == {f"av2/{k}" for k in av2_metrics(g, truth, valid)}
+    np.testing.assert_allclose(av2["av2/minfde6"], 0.5)
+    womd = convention_scores("womd", *args)
+    np.testing.assert_allclose(womd["womd/minade@8s"], 0.5)
+    # 0.5 m lateral at ~10 m/s (scale 0.95): inside 1.0 * 0.95 m at 3 s -> hit
+    np.testing.assert_array_equal(womd["womd/miss_rate@3s"], 0.0)
+    with pytest.raises(ValueError, match="convention"):
+        convention_scores("nuplan", *args)
