@@ -10,7 +10,7 @@ the printed ratios hold even on a busy machine where absolute times drift:
 
 The torch-eager side is `export.torch_eager.torch_predictor`, imported only when it runs
 (``--no-torch`` skips it; it needs torch and the repository's ``export/``); this module and the
-runtime it measures never import torch. Scenes come from
+runtime it measures never load torch. Scenes come from
 `cbp_prio.sources.synthetic.synthetic_scene`, numpy-only straight-road scenes.
 """
 

@@ -251,7 +251,7 @@ def pair_figure(
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    from cbp_prio.viz.scene_plot import EGO_COLOR, HIGHLIGHT_COLOR, plot_scene
+    from cbp_prio.viz.scene_plot import EGO_COLOR, HIGHLIGHT_COLOR, PlotOptions, plot_scene
 
     qi, ti = scene.index_of(int(query_id)), scene.index_of(int(target_id))
     target_truth = None
@@ -276,9 +276,7 @@ def pair_figure(
         plot_scene(
             scene,
             ax,
-            highlight_ids=[int(query_id), int(target_id)],
-            show_future=False,
-            legend=False,
+            options=PlotOptions(highlight_ids=(int(query_id), int(target_id)), show_future=False, legend=False),
         )
         ax.set_xlim(*xlim)
         ax.set_ylim(*ylim)
@@ -331,7 +329,7 @@ def selection_figure(
     Returns:
         The path written.
     """
-    from cbp_prio.viz.scene_plot import plot_scene
+    from cbp_prio.viz.scene_plot import PlotOptions, plot_scene
 
     # one view for all panels, fitting the ego and every selected agent
     rows = [scene.ego_index] + [scene.index_of(int(i)) for _, ids, _ in panels for i in ids]
@@ -343,16 +341,14 @@ def selection_figure(
         gmms = None
         if gmm is not None and gmm.batch_shape and gmm.batch_shape[0]:
             gmms = {int(i): gmm[k] for k, i in enumerate(ids)}
-        plot_scene(
-            scene,
-            ax,
-            highlight_ids=[int(i) for i in ids],
-            gmms=gmms,
+        view = PlotOptions(
+            highlight_ids=tuple(int(i) for i in ids),
             show_future=False,
             view_radius_m=radius,
-            center_xy=center,
+            center_xy=(float(center[0]), float(center[1])),
             title=sub,
         )
+        plot_scene(scene, ax, gmms=gmms, options=view)
         for rank, i in enumerate(ids, start=1):
             xy = scene.current_xy[scene.index_of(int(i))]
             ax.annotate(

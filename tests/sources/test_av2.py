@@ -417,7 +417,7 @@ def test_show_renders_av2_folder_npz_and_shard(av2_scenario_dir: Path, av2_scene
 
 @pytest.mark.usefixtures("_matplotlib")
 def test_plot_scene_with_predictions_and_highlights(av2_scene: Scene, tmp_path: Path) -> None:
-    from cbp_prio.viz import plot_scene, save_scene_plot
+    from cbp_prio.viz import PlotOptions, plot_scene, save_scene_plot
     from cbp_prio.viz.scene_plot import prediction_modes
 
     f = build_features(av2_scene)
@@ -426,7 +426,7 @@ def test_plot_scene_with_predictions_and_highlights(av2_scene: Scene, tmp_path: 
     straight = np.stack([np.linspace(1, 30, 30), np.zeros(30)], axis=-1)
     means = np.stack([straight, straight * [1.0, 0.0] + [0.0, 3.0]])  # (K=2, F=30, 2) in the ego frame
     gmms = {ego_id: (means, np.array([0.8, 0.2])), other: means[0]}
-    ax = plot_scene(av2_scene, highlight_ids=[other], gmms=gmms, gmm_frame=f.frame, title="t")
+    ax = plot_scene(av2_scene, gmms=gmms, gmm_frame=f.frame, options=PlotOptions(highlight_ids=(other,), title="t"))
     assert ax.get_title() == "t"
     x0, x1 = ax.get_xlim()
     assert x1 - x0 == pytest.approx(120.0)
