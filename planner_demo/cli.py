@@ -19,7 +19,13 @@ from pathlib import Path
 from typing import Final
 
 from planner_demo.config import LoopConfig
-from planner_demo.predictions import PROVIDERS, ProviderUnavailableError, make_provider
+from planner_demo.predictions import (
+    CHEAP_TIERS,
+    DEFAULT_CHEAP_TIER,
+    PROVIDERS,
+    ProviderUnavailableError,
+    make_provider,
+)
 from planner_demo.scenarios import SCENARIOS
 
 DEMO_SCENARIOS: Final = ("merge", "left_turn", "roundabout", "car_following", "random")
@@ -62,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--budget", type=parse_budget, default=8, help="predicted agents at most, or 'all'")
     p.add_argument("--strategy", choices=sorted(PROVIDERS), default="cv")
+    p.add_argument("--cheap-tier", choices=CHEAP_TIERS, default=DEFAULT_CHEAP_TIER,
+                   help="prediction of the agents outside the budget: the model's marginal or constant velocity")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 per episode)")
     p.add_argument("--duration-s", type=float, default=None,
                    help=f"simulated seconds per episode (default {EPISODE_DURATION_S:.0f}; "
@@ -89,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     from planner_demo.io import format_table, summarize, write_json_atomic
 
     try:
-        provider = make_provider(args.strategy)
+        provider = make_provider(args.strategy, args.cheap_tier)
     except ProviderUnavailableError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -125,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(rows))
     if args.json is not None:
         write_json_atomic(args.json, {
-            "strategy": args.strategy, "budget": budget, "duration_s": duration, "wall_time_s": wall,
+            "strategy": args.strategy, "budget": budget, "cheap_tier": args.cheap_tier, "duration_s": duration,
+            "wall_time_s": wall,
             "episodes": [r.metrics.to_json() for r in results], "summary": summary,
         })
         print(f"figures written to {args.json}")

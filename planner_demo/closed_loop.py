@@ -1,21 +1,35 @@
 """The closed loop: one SUMO process (libsumo), the ego driven by the planner, SUMO drivers around it.
 
-Per SUMO step (``sim_step_s`` = 0.1 s): the ego is placed on its current plan with
-``vehicle.moveToXY(ego, "", -1, x, y, angle, keepRoute=2)`` (SUMO's safety checks and lane changes
-off for the ego: speed mode 0, lane-change mode 0); every ``history_dt_s`` all vehicles are
-recorded into the history ring buffer; every ``replan_every_steps`` steps the planner runs on the
-scene of the vehicles within ``scene_radius_m``. Collisions are SUMO's collision list entries that
-involve the ego plus a geometric overlap test of the ego box against the others.
+An episode is simulated first and measured afterwards (`run_episode` = `simulate` then `measure`):
 
-Metrics of an episode (`EpisodeMetrics`): collision, minimum gap distance and time-to-collision
-to any vehicle, progress along the route and route completion, mean absolute jerk, planner cycle
-time p50/p99, fallback and IPOPT-failure counts.
+- `simulate` runs SUMO. Per SUMO step (``sim_step_s`` = 0.1 s) the ego is placed on its current plan
+  with ``vehicle.moveToXY(ego, "", -1, x, y, angle, keepRoute=2)`` (SUMO's safety checks and lane
+  changes off for the ego: speed mode 0, lane-change mode 0); every ``history_dt_s`` all vehicles
+  are recorded into the history ring buffer; every ``replan_every_steps`` steps the planner runs on
+  the scene of the vehicles within ``scene_radius_m``. Each step leaves a `StepRecord` (ego state,
+  the vehicles within ``metric_radius_m``, SUMO's collisions of the ego, geometric overlaps, the
+  ego's lane), each planner cycle a `CycleRecord` (what each prediction tier covered, query-head
+  rows, agents in range no tier covered). Together: an `EpisodeTrace`.
+- `measure` turns a trace into `EpisodeMetrics` with no SUMO: collision and its classification,
+  minimum gap and time-to-collision, progress, jerk, cycle times, accounting.
+
+Collisions are SUMO's collision list entries that involve the ego plus a geometric overlap test of
+the ego box against the others. The first one is classified (`classify_collision`) after nuPlan's
+``no_ego_at_fault_collisions``: ego stopped (speed <= 0.05 m/s) -> not at fault; other stopped ->
+at fault; other behind the ego (bearing from the ego's rear axle more than 150 deg off its heading)
+-> not at fault; the ego's front bumper (a 0.2 m strip) touches the other -> at fault; otherwise a
+lateral collision, at fault when the ego is in more than one lane (its box crosses its lane's edge,
+or it is inside a junction, where SUMO's internal lanes overlap). The kind names what happened:
+``ego_rear_ends`` (the other is ahead, same direction), ``rear_ended`` (the other is behind, same
+direction: the ego was braking or stopped in front of it), ``side_junction`` (everything else).
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -24,10 +38,12 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat
 from cbp_prio.config import TrafficLightState
+from cbp_prio.geometry import wrap_angle
+from cbp_prio.scene import Scene
 from cbp_prio.sources.sumo.networks import sumo_binary
 from planner_demo.config import LoopConfig, PlannerConfig
 from planner_demo.geometry import box_corners, box_distance, boxes_overlap
-from planner_demo.lanes import LaneGraph, project_on_polyline
+from planner_demo.lanes import LaneGraph, LanePath, project_on_polyline
 from planner_demo.planner import PlannerRunTimeWrapper, PredictivePlanner
 from planner_demo.predictions import PredictionProvider, make_provider
 from planner_demo.scenarios import EGO_ROUTE, EGO_TYPE, ScenarioFiles, build_scenario
@@ -35,9 +51,17 @@ from planner_demo.scene_builder import AgentSnapshot, HistoryBuffer, sumo_angle,
 from planner_demo.state import EgoState, PlannedTrajectory, PlannerInput, PlannerOutput
 
 EGO_ID: Final = "ego"
-_METRIC_RADIUS_M: Final = 60.0
 _STOP_CHARS: Final = frozenset("rRyYu")
 _GRAPHS: dict[Path, LaneGraph] = {}
+STOPPED_SPEED_MPS: Final = 0.05
+"""nuPlan's threshold below which a vehicle counts as stopped."""
+BEHIND_ANGLE_DEG: Final = 150.0
+"""nuPlan's ``is_agent_behind`` tolerance: bearing off the ego's heading beyond this = behind."""
+FRONT_BUMPER_M: Final = 0.2
+"""Depth of the strip at the ego's front that counts as its front bumper."""
+SAME_DIRECTION_DEG: Final = 45.0
+"""Headings closer than this count as driving the same way (collision kinds)."""
+COLLISION_KINDS: Final = ("ego_rear_ends", "rear_ended", "side_junction")
 
 
 @dataclass(frozen=True)
@@ -68,7 +92,17 @@ class EpisodeMetrics:
         sim_time_s: simulated time with the ego.
         wall_time_s: wall time of the episode.
         agents_mean: mean number of agents in the scenes.
-        predicted_mean: mean number of predicted agents.
+        predicted_mean: mean number of top-tier (conditionally predicted) agents.
+        at_fault: the first collision was the ego's fault (nuPlan's convention; False without one).
+        collision_kind: one of `COLLISION_KINDS`, or None without a collision.
+        collision_type: nuPlan's collision type of the first collision, or None.
+        unaccounted_agents: largest number, over the cycles, of agents within ``accounting_radius_m``
+            of the ego that no prediction tier covered (must be 0).
+        conditional_rows_mean: query-head rows spent on conditionals per cycle (P * N), mean.
+        marginal_rows_mean: query-head rows whose marginals the cheap tier used per cycle, mean.
+        in_range_mean: agents within ``accounting_radius_m`` per cycle, mean.
+        top_in_range_mean: of those, covered by the top (conditional) tier, mean.
+        cheap_in_range_mean: of those, covered by the cheap tier, mean.
     """
 
     scenario: str
@@ -95,6 +129,15 @@ class EpisodeMetrics:
     wall_time_s: float = 0.0
     agents_mean: float = 0.0
     predicted_mean: float = 0.0
+    at_fault: bool = False
+    collision_kind: str | None = None
+    collision_type: str | None = None
+    unaccounted_agents: int = 0
+    conditional_rows_mean: float = 0.0
+    marginal_rows_mean: float = 0.0
+    in_range_mean: float = 0.0
+    top_in_range_mean: float = 0.0
+    cheap_in_range_mean: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict (non-finite floats become None).
@@ -108,6 +151,22 @@ class EpisodeMetrics:
                 out[k] = None
         return out
 
+    @staticmethod
+    def from_json(data: dict[str, Any]) -> EpisodeMetrics:
+        """Inverse of `to_json` (None becomes inf for the minima, nan otherwise).
+
+        Args:
+            data: a dict written by `to_json`.
+
+        Returns:
+            The metrics.
+        """
+        m = dict(data)
+        for key in ("first_collision_s", "min_distance_m", "min_ttc_s", "cycle_ms_p50", "cycle_ms_p99"):
+            if m.get(key) is None:
+                m[key] = float("inf") if key in ("min_distance_m", "min_ttc_s") else float("nan")
+        return EpisodeMetrics(**m)
+
 
 @dataclass(frozen=True, eq=False)
 class FrameRecord:
@@ -118,7 +177,7 @@ class FrameRecord:
         ego: the ego state.
         ego_size_lw: (2,) ego length and width.
         others: the other vehicles (snapshot without the ego).
-        selected: SUMO ids of the predicted agents.
+        selected: SUMO ids of the top-tier (conditionally predicted) agents.
         pred_probs: (N, K) predictions (for the chosen candidate).
         pred_means: (N, K, F, 2).
         candidates_xy: (P, F, 2).
@@ -142,6 +201,104 @@ class FrameRecord:
     lane_xy: NDArrayFloat
     scene_agents: int = 0
     label: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class StepRecord:
+    """What one SUMO step left behind (after the step).
+
+    Attributes:
+        time_s: time since the ego's insertion.
+        ego: the ego state.
+        others: vehicles within the metric radius of the ego (the ego excluded).
+        sumo_partners: SUMO ids the ego collided with in SUMO's collision list this step.
+        overlap_ids: SUMO ids whose box overlaps the ego's box.
+        ego_lane_id: SUMO lane the ego is mapped to ("" when unknown).
+        ego_lateral_m: the ego's lateral offset from that lane's centre [m].
+        lane_width_m: that lane's width [m] (nan when unknown).
+        progress_m: arc length reached along the route so far [m].
+    """
+
+    time_s: float
+    ego: EgoState
+    others: AgentSnapshot
+    sumo_partners: tuple[str, ...]
+    overlap_ids: tuple[str, ...]
+    ego_lane_id: str
+    ego_lateral_m: float
+    lane_width_m: float
+    progress_m: float
+
+    @property
+    def collided(self) -> bool:
+        """SUMO or the box test saw a collision of the ego this step."""
+        return bool(self.sumo_partners or self.overlap_ids)
+
+
+@dataclass(frozen=True)
+class CycleRecord:
+    """What one planner cycle predicted for whom.
+
+    Attributes:
+        time_s: time since the ego's insertion.
+        scene_agents: agents in the scene besides the ego.
+        top_agents: N, agents in the top (conditional) tier.
+        cheap_agents: M, agents in the cheap tier.
+        rows_conditional: query-head rows spent on conditionals.
+        rows_marginal: query-head rows whose marginals the cheap tier used.
+        in_range: vehicles within the accounting radius (SUMO's truth, the ego excluded).
+        top_in_range: of those, covered by the top tier.
+        cheap_in_range: of those, covered by the cheap tier.
+        unaccounted: SUMO ids of vehicles in range that no tier covered.
+        fallback: fallback used ("" if none).
+    """
+
+    time_s: float
+    scene_agents: int
+    top_agents: int
+    cheap_agents: int
+    rows_conditional: int
+    rows_marginal: int
+    in_range: int
+    top_in_range: int
+    cheap_in_range: int
+    unaccounted: tuple[str, ...]
+    fallback: str
+
+
+@dataclass(frozen=True, eq=False)
+class EpisodeTrace:
+    """Everything `simulate` recorded; `measure` needs nothing else.
+
+    Attributes:
+        scenario: scenario name.
+        seed: episode seed.
+        strategy: prediction strategy.
+        budget: top-tier agents at most (None: all).
+        dt_s: SUMO step [s].
+        ego_size_lw: (2,) ego length and width [m].
+        route_length_m: length of the ego's route path (nan when it could not be located).
+        steps: one record per simulated step.
+        cycles: one record per planner cycle.
+        cycle_times_ms: wall time of every planner cycle.
+        counters: the planner's counters (fallback reasons, IPOPT failures, ...).
+        wall_time_s: wall time of the simulation.
+        frames: one picture record per cycle when recording, else empty.
+    """
+
+    scenario: str
+    seed: int
+    strategy: str
+    budget: int | None
+    dt_s: float
+    ego_size_lw: tuple[float, float]
+    route_length_m: float
+    steps: tuple[StepRecord, ...]
+    cycles: tuple[CycleRecord, ...]
+    cycle_times_ms: tuple[float, ...]
+    counters: dict[str, int]
+    wall_time_s: float
+    frames: tuple[FrameRecord, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,7 +349,7 @@ def _snapshot(traci: Any, t: float, sizes: dict[str, tuple[float, float]], ego: 
             fx, fy = traci.vehicle.getPosition(vid)
             h = sumo_heading(traci.vehicle.getAngle(vid))
             v = traci.vehicle.getSpeed(vid)
-            c = np.array([fx, fy]) - 0.5 * length * np.array([np.cos(h), np.sin(h)])
+            c = np.array([fx, fy]) - 0.5 * length * np.array([math.cos(h), math.sin(h)])
         xy[i] = c
         heading[i] = h
         vel[i] = v * np.array([np.cos(h), np.sin(h)])
@@ -239,8 +396,230 @@ class _TrafficLights:
         return lane_state, frozenset(stop)
 
 
-def _percentile(x: list[float], q: float) -> float:
-    return float(np.percentile(x, q)) if x else float("nan")
+@dataclass(frozen=True)
+class CollisionClass:
+    """A classified collision.
+
+    Attributes:
+        kind: one of `COLLISION_KINDS`.
+        nuplan_type: nuPlan's collision type (``STOPPED_EGO``, ``STOPPED_TRACK``, ``ACTIVE_REAR``,
+            ``ACTIVE_FRONT``, ``ACTIVE_LATERAL``).
+        at_fault: the ego is at fault under nuPlan's convention.
+    """
+
+    kind: str
+    nuplan_type: str
+    at_fault: bool
+
+
+def classify_collision(
+    ego: EgoState,
+    ego_size_lw: tuple[float, float],
+    other_xy: NDArrayFloat,
+    other_heading_rad: float,
+    other_speed_mps: float,
+    other_size_lw: NDArrayFloat,
+    ego_in_multiple_lanes: bool,
+) -> CollisionClass:
+    """Kind and fault of a collision of the ego with one vehicle (the module docstring's rules).
+
+    Args:
+        ego: the ego at the collision.
+        ego_size_lw: ego length and width [m].
+        other_xy: (2,) the other vehicle's centre [m].
+        other_heading_rad: its heading [rad].
+        other_speed_mps: its speed [m/s].
+        other_size_lw: (2,) its length and width [m].
+        ego_in_multiple_lanes: the ego straddles lanes or is inside a junction.
+
+    Returns:
+        The classification.
+    """
+    length, width = ego_size_lw
+    fwd = np.array([math.cos(ego.heading_rad), math.sin(ego.heading_rad)])
+    rel = np.asarray(other_xy, dtype=np.float64) - ego.xy
+    bearing_deg = abs(math.degrees(wrap_angle(math.atan2(rel[1], rel[0]) - ego.heading_rad)))
+    same_way = abs(math.degrees(wrap_angle(other_heading_rad - ego.heading_rad))) < SAME_DIRECTION_DEG
+    if same_way and bearing_deg > 90.0:
+        kind = "rear_ended"
+    elif same_way and bearing_deg < 60.0:
+        kind = "ego_rear_ends"
+    else:
+        kind = "side_junction"
+    rear_axle = ego.xy - 0.5 * length * fwd
+    rel_axle = np.asarray(other_xy, dtype=np.float64) - rear_axle
+    axle_bearing = abs(math.degrees(wrap_angle(math.atan2(rel_axle[1], rel_axle[0]) - ego.heading_rad)))
+    other_box = box_corners(np.asarray(other_xy, dtype=np.float64)[None], np.array([other_heading_rad]),
+                            np.array([other_size_lw[0]]), np.array([other_size_lw[1]]))
+    bumper = box_corners((ego.xy + (0.5 * length - 0.5 * FRONT_BUMPER_M) * fwd)[None], np.array([ego.heading_rad]),
+                         np.array([FRONT_BUMPER_M]), np.array([width]))[0]
+    if ego.speed_mps <= STOPPED_SPEED_MPS:
+        return CollisionClass(kind, "STOPPED_EGO", False)
+    if other_speed_mps <= STOPPED_SPEED_MPS:
+        return CollisionClass(kind, "STOPPED_TRACK", True)
+    if axle_bearing > BEHIND_ANGLE_DEG:
+        return CollisionClass(kind, "ACTIVE_REAR", False)
+    if bool(boxes_overlap(bumper, other_box)[0]):
+        return CollisionClass(kind, "ACTIVE_FRONT", True)
+    return CollisionClass(kind, "ACTIVE_LATERAL", bool(ego_in_multiple_lanes))
+
+
+def in_multiple_lanes(step: StepRecord, ego_width_m: float) -> bool:
+    """Whether the ego straddles lanes (its box crosses its lane's edge) or is inside a junction.
+
+    Args:
+        step: the step.
+        ego_width_m: ego width [m].
+
+    Returns:
+        True when nuPlan would see the ego in more than one lane (unknown lane: True).
+    """
+    if not step.ego_lane_id or step.ego_lane_id.startswith(":") or not math.isfinite(step.lane_width_m):
+        return True
+    return bool(abs(step.ego_lateral_m) + 0.5 * ego_width_m > 0.5 * step.lane_width_m)
+
+
+def gap_and_ttc(ego: EgoState, ego_size_lw: tuple[float, float], others: AgentSnapshot) -> tuple[float, float]:
+    """Smallest box gap and time-to-collision of the ego to the given vehicles.
+
+    Args:
+        ego: the ego.
+        ego_size_lw: ego length and width [m].
+        others: the vehicles.
+
+    Returns:
+        Gap [m] (inf without vehicles) and TTC [s] (gap over closing speed; inf when none closes in).
+    """
+    if not others.ids:
+        return float("inf"), float("inf")
+    length, width = ego_size_lw
+    ego_box = box_corners(ego.xy[None], np.array([ego.heading_rad]), np.array([length]), np.array([width]))[0]
+    boxes = box_corners(others.xy, others.heading, others.size_lw[:, 0], others.size_lw[:, 1])
+    gap = box_distance(ego_box, boxes)
+    rel_p = others.xy - ego.xy
+    rel_v = others.velocity - ego.speed_mps * np.array([math.cos(ego.heading_rad), math.sin(ego.heading_rad)])
+    closing = -(rel_p * rel_v).sum(1) / np.maximum(np.linalg.norm(rel_p, axis=1), 1e-6)
+    ttc = np.where(closing > 0.1, gap / np.maximum(closing, 1e-6), np.inf)
+    return float(gap.min()), float(ttc.min())
+
+
+def account_cycle(
+    snapshot: AgentSnapshot, ego_xy: NDArrayFloat, radius_m: float, scene: Scene, out: PlannerOutput
+) -> tuple[int, int, int, tuple[str, ...]]:
+    """Which vehicles near the ego each prediction tier covered in one cycle.
+
+    Args:
+        snapshot: SUMO's vehicles at the scene's current time (the ego included, as ``EGO_ID``).
+        ego_xy: (2,) ego position [m].
+        radius_m: the accounting radius.
+        scene: the scene the planner saw (maps its integer ids to SUMO ids via ``id_names``).
+        out: the planner's output.
+
+    Returns:
+        Vehicles in range, of those covered by the top tier, by the cheap tier, and the SUMO ids of
+        the ones no tier covered.
+    """
+    names = scene.id_names if scene.id_names is not None else scene.ids.astype(str)
+    name_of = {int(i): str(n) for i, n in zip(scene.ids, names, strict=True)}
+    top = {name_of.get(int(i), "") for i in out.predictions.top.ids}
+    cheap = {name_of.get(int(i), "") for i in out.predictions.cheap.ids}
+    d = np.linalg.norm(snapshot.xy - np.asarray(ego_xy, dtype=np.float64), axis=1) if snapshot.ids else np.zeros(0)
+    near = [vid for vid, dist in zip(snapshot.ids, d, strict=True) if vid != EGO_ID and dist <= radius_m]
+    missing = tuple(v for v in near if v not in top and v not in cheap)
+    return len(near), sum(v in top for v in near), sum(v in cheap for v in near), missing
+
+
+def _percentile(x: Sequence[float], q: float) -> float:
+    return float(np.percentile(x, q)) if len(x) else float("nan")
+
+
+def _mean(x: Sequence[float]) -> float:
+    return float(np.mean(x)) if len(x) else 0.0
+
+
+def _first_collision(trace: EpisodeTrace) -> tuple[float, CollisionClass | None]:
+    for step in trace.steps:
+        if not step.collided:
+            continue
+        partner = (step.overlap_ids or step.sumo_partners)[0]
+        if partner not in step.others.ids:  # never seen in practice: SUMO partners are adjacent
+            return step.time_s, CollisionClass("side_junction", "UNKNOWN", True)
+        i = step.others.ids.index(partner)
+        cls = classify_collision(
+            step.ego, trace.ego_size_lw, step.others.xy[i], float(step.others.heading[i]),
+            float(np.linalg.norm(step.others.velocity[i])), step.others.size_lw[i],
+            in_multiple_lanes(step, trace.ego_size_lw[1]),
+        )
+        return step.time_s, cls
+    return float("nan"), None
+
+
+def measure(trace: EpisodeTrace) -> EpisodeMetrics:
+    """The figures of a simulated episode (no SUMO needed).
+
+    Args:
+        trace: from `simulate`.
+
+    Returns:
+        The metrics.
+    """
+    gaps = [gap_and_ttc(s.ego, trace.ego_size_lw, s.others) for s in trace.steps]
+    accels = np.array([s.ego.accel_mps2 for s in trace.steps])
+    jerk = np.abs(np.diff(accels)) / trace.dt_s if accels.size > 1 else np.zeros(1)
+    first_s, cls = _first_collision(trace)
+    progress = trace.steps[-1].progress_m if trace.steps else 0.0
+    route_len = trace.route_length_m
+    reasons = {k[len("fallback_reason_"):]: int(v) for k, v in trace.counters.items()
+               if k.startswith("fallback_reason_")}
+    cyc = trace.cycles
+    times = trace.cycle_times_ms
+    return EpisodeMetrics(
+        scenario=trace.scenario,
+        seed=trace.seed,
+        strategy=trace.strategy,
+        budget=-1 if trace.budget is None else int(trace.budget),
+        collided=any(s.collided for s in trace.steps),
+        sumo_collisions=sum(len(s.sumo_partners) for s in trace.steps),
+        overlap_steps=sum(bool(s.overlap_ids) for s in trace.steps),
+        first_collision_s=first_s,
+        min_distance_m=min((g for g, _ in gaps), default=float("inf")),
+        min_ttc_s=min((t for _, t in gaps), default=float("inf")),
+        progress_m=float(progress),
+        route_completion=float(min(1.0, progress / route_len)) if math.isfinite(route_len) and route_len > 0 else 0.0,
+        mean_abs_jerk_mps3=float(jerk.mean()),
+        mean_speed_mps=_mean([s.ego.speed_mps for s in trace.steps]),
+        cycle_ms_p50=_percentile(times, 50),
+        cycle_ms_p99=_percentile(times, 99),
+        cycles=len(times),
+        fallbacks=int(sum(reasons.values())),
+        fallback_reasons=reasons,
+        ipopt_failures=int(trace.counters.get("ipopt_failed", 0)),
+        sim_time_s=float(trace.steps[-1].time_s) if trace.steps else 0.0,
+        wall_time_s=trace.wall_time_s,
+        agents_mean=_mean([c.scene_agents for c in cyc]),
+        predicted_mean=_mean([c.top_agents for c in cyc]),
+        at_fault=bool(cls is not None and cls.at_fault),
+        collision_kind=None if cls is None else cls.kind,
+        collision_type=None if cls is None else cls.nuplan_type,
+        unaccounted_agents=max((len(c.unaccounted) for c in cyc), default=0),
+        conditional_rows_mean=_mean([c.rows_conditional for c in cyc]),
+        marginal_rows_mean=_mean([c.rows_marginal for c in cyc]),
+        in_range_mean=_mean([c.in_range for c in cyc]),
+        top_in_range_mean=_mean([c.top_in_range for c in cyc]),
+        cheap_in_range_mean=_mean([c.cheap_in_range for c in cyc]),
+    )
+
+
+def _sumo_command(files: ScenarioFiles, seed: int, lc: LoopConfig) -> list[str]:
+    return [
+        sumo_binary("sumo"), "-n", str(files.net_file),
+        "-r", ",".join(str(p) for p in files.route_files),
+        "-a", ",".join(str(p) for p in files.additional_files),
+        "--step-length", f"{lc.sim_step_s}", "--seed", str(seed % (2**31 - 1)),
+        "--collision.action", "warn", "--collision.check-junctions", "true",
+        "--collision.mingap-factor", "0", "--no-step-log", "true", "--no-warnings", "true",
+        "--time-to-teleport", "-1", "--ignore-route-errors", "true", "--xml-validation", "never",
+    ]
 
 
 def run_episode(
@@ -254,13 +633,13 @@ def run_episode(
     record: bool = False,
     provider: PredictionProvider | None = None,
 ) -> EpisodeResult:
-    """Run one closed-loop episode.
+    """Run one closed-loop episode: `simulate` in SUMO, then `measure`.
 
     Args:
         scenario: scenario name (built with ``seed``) or prebuilt files.
         seed: episode seed (scenario, SUMO ``--seed``).
         strategy: prediction strategy (a key of ``planner_demo.predictions.PROVIDERS``).
-        budget: predicted agents at most (None: all).
+        budget: top-tier agents at most (None: all).
         workdir: folder for the scenario files.
         loop_cfg: loop settings.
         planner_cfg: planner settings.
@@ -273,39 +652,22 @@ def run_episode(
     import libsumo as traci
 
     lc = loop_cfg or LoopConfig()
-    pc = planner_cfg or PlannerConfig()
     files = scenario if isinstance(scenario, ScenarioFiles) else build_scenario(scenario, seed, Path(workdir))
     graph = lane_graph(files.net_file)
-    prov = provider or make_provider(strategy)
-    inner = PredictivePlanner(graph, prov, pc)
-    planner = PlannerRunTimeWrapper(inner)
-    wall0 = time.perf_counter()
-    cmd = [
-        sumo_binary("sumo"), "-n", str(files.net_file),
-        "-r", ",".join(str(p) for p in files.route_files),
-        "-a", ",".join(str(p) for p in files.additional_files),
-        "--step-length", f"{lc.sim_step_s}", "--seed", str(seed % (2**31 - 1)),
-        "--collision.action", "warn", "--collision.check-junctions", "true",
-        "--collision.mingap-factor", "0", "--no-step-log", "true", "--no-warnings", "true",
-        "--time-to-teleport", "-1", "--ignore-route-errors", "true", "--xml-validation", "never",
-    ]
+    planner = PredictivePlanner(graph, provider or make_provider(strategy), planner_cfg or PlannerConfig())
     with contextlib.suppress(Exception):  # a previous run left one open
         traci.close()
-    traci.start(cmd)
-    frames: list[FrameRecord] = []
+    traci.start(_sumo_command(files, seed, lc))
     try:
-        return _loop(traci, files, seed, strategy, budget, lc, pc, graph, inner, planner, record, frames, wall0)
+        trace = simulate(traci, files, strategy, budget, lc, planner, record)
     finally:
         traci.close()
+    return EpisodeResult(metrics=measure(trace), frames=trace.frames, cycle_times_ms=trace.cycle_times_ms)
 
 
-def _loop(
-    traci: Any, files: ScenarioFiles, seed: int, strategy: str, budget: int | None, lc: LoopConfig,
-    pc: PlannerConfig, graph: LaneGraph, inner: PredictivePlanner, planner: PlannerRunTimeWrapper,
-    record: bool, frames: list[FrameRecord], wall0: float,
-) -> EpisodeResult:
-    dt = lc.sim_step_s
-    for _ in range(int(round(lc.warmup_s / dt))):
+def _insert_ego(traci: Any, files: ScenarioFiles, lc: LoopConfig) -> tuple[EgoState, tuple[float, float]]:
+    """Warm the network up, insert the ego and hand it to the planner; its state and size."""
+    for _ in range(int(round(lc.warmup_s / lc.sim_step_s))):
         traci.simulationStep()
     first_lane = traci.edge.getLaneNumber(files.ego_route[0]) if files.ego_route else 1
     traci.vehicle.add(
@@ -318,147 +680,191 @@ def _loop(
         if EGO_ID in traci.vehicle.getIDList():
             break
     else:
-        raise RuntimeError(f"{files.name} seed {seed}: the ego could not be inserted")
+        raise RuntimeError(f"{files.name} seed {files.seed}: the ego could not be inserted")
     traci.vehicle.setSpeedMode(EGO_ID, 0)
     traci.vehicle.setLaneChangeMode(EGO_ID, 0)
     length, width = traci.vehicle.getLength(EGO_ID), traci.vehicle.getWidth(EGO_ID)
     fx, fy = traci.vehicle.getPosition(EGO_ID)
     h = sumo_heading(traci.vehicle.getAngle(EGO_ID))
-    c = np.array([fx, fy]) - 0.5 * length * np.array([np.cos(h), np.sin(h)])
-    ego = EgoState(float(c[0]), float(c[1]), h, float(traci.vehicle.getSpeed(EGO_ID)))
+    c = np.array([fx, fy]) - 0.5 * length * np.array([math.cos(h), math.sin(h)])
+    return EgoState(float(c[0]), float(c[1]), h, float(traci.vehicle.getSpeed(EGO_ID))), (length, width)
+
+
+class _RouteProgress:
+    """Arc length reached along the ego's route path (monotone; projected on a window around it)."""
+
+    def __init__(self, path: LanePath | None) -> None:
+        self.path = path
+        self.s_m = 0.0
+
+    @property
+    def length_m(self) -> float:
+        return self.path.length_m if self.path is not None else float("nan")
+
+    def update(self, xy: NDArrayFloat) -> float:
+        if self.path is not None:
+            lo = max(int(np.searchsorted(self.path.arc_m, self.s_m - 20.0)) - 1, 0)
+            hi = int(np.searchsorted(self.path.arc_m, self.s_m + 60.0)) + 2
+            if self.path.xy[lo:hi].shape[0] >= 2:
+                s_now, _ = project_on_polyline(self.path.xy[lo:hi], self.path.arc_m[lo:hi], xy)
+                self.s_m = max(self.s_m, s_now)
+        return self.s_m
+
+    def done(self) -> bool:
+        return self.path is not None and self.s_m >= self.path.length_m - 2.0
+
+
+class _LeaderBrake:
+    """The ``car_following`` event: the ego's leader slows to 2 m/s for 6 s, then drives on."""
+
+    def __init__(self, at_s: float | None) -> None:
+        self.at_s = at_s
+        self.vid: str | None = None
+        self.until_s = 0.0
+
+    def update(self, traci: Any, t_s: float) -> None:
+        if self.at_s is None:
+            return
+        if self.vid is None and t_s >= self.at_s:
+            leader = traci.vehicle.getLeader(EGO_ID, 120.0)
+            if leader and leader[0]:
+                self.vid, self.until_s = leader[0], t_s + 6.0
+                traci.vehicle.slowDown(self.vid, 2.0, 2.0)
+        elif self.vid is not None and t_s >= self.until_s and self.vid in traci.vehicle.getIDList():
+            traci.vehicle.setSpeed(self.vid, -1)
+            self.until_s = float("inf")
+
+
+def _advance(plan: PlannedTrajectory, t_plan_s: float, ego: EgoState, dt_s: float, t_s: float) -> EgoState:
+    """The ego state ``t_plan_s`` into its plan (curvature from the heading change over one step)."""
+    x, y, hd, v, a = plan.state_at(t_plan_s)
+    dh = wrap_angle(hd - ego.heading_rad)
+    kappa = dh / max(v * dt_s, 1e-3) if v > 0.5 else 0.0
+    return EgoState(x, y, wrap_angle(hd), max(v, 0.0), a, float(kappa), t_s)
+
+
+def _observe(
+    traci: Any, t_s: float, ego: EgoState, sizes: dict[str, tuple[float, float]], lc: LoopConfig,
+    progress: _RouteProgress,
+) -> StepRecord:
+    """The step's record: SUMO's collisions of the ego, the vehicles near it, overlaps, its lane."""
+    partners = tuple(
+        col.victim if col.collider == EGO_ID else col.collider
+        for col in traci.simulation.getCollisions() if EGO_ID in (col.collider, col.victim)
+    )
+    snap = _snapshot(traci, t_s, sizes, ego)
+    keep = [i for i, vid in enumerate(snap.ids)
+            if vid != EGO_ID and float(np.linalg.norm(snap.xy[i] - ego.xy)) < lc.metric_radius_m]
+    others = AgentSnapshot(time_s=t_s, ids=tuple(snap.ids[i] for i in keep), xy=snap.xy[keep],
+                           heading=snap.heading[keep], velocity=snap.velocity[keep], size_lw=snap.size_lw[keep])
+    overlap: tuple[str, ...] = ()
+    if others.ids:
+        length, width = sizes[EGO_ID]
+        ego_box = box_corners(ego.xy[None], np.array([ego.heading_rad]), np.array([length]), np.array([width]))[0]
+        boxes = box_corners(others.xy, others.heading, others.size_lw[:, 0], others.size_lw[:, 1])
+        overlap = tuple(v for v, hit in zip(others.ids, boxes_overlap(ego_box, boxes), strict=True) if hit)
+    lane = str(traci.vehicle.getLaneID(EGO_ID))
+    lateral = float(traci.vehicle.getLateralLanePosition(EGO_ID)) if lane else float("nan")
+    width_m = float(traci.lane.getWidth(lane)) if lane else float("nan")
+    return StepRecord(time_s=t_s, ego=ego, others=others, sumo_partners=partners, overlap_ids=overlap,
+                      ego_lane_id=lane, ego_lateral_m=lateral, lane_width_m=width_m,
+                      progress_m=progress.update(ego.xy))
+
+
+def simulate(
+    traci: Any,
+    files: ScenarioFiles,
+    strategy: str,
+    budget: int | None,
+    lc: LoopConfig,
+    planner: PredictivePlanner,
+    record: bool = False,
+) -> EpisodeTrace:
+    """Run the loop of the module docstring in a started SUMO and record it.
+
+    Args:
+        traci: the libsumo module, with SUMO started on ``files``.
+        files: the scenario.
+        strategy: the prediction strategy's name (recorded).
+        budget: top-tier agents at most (None: all).
+        lc: loop settings.
+        planner: the planner.
+        record: keep a `FrameRecord` per planner cycle.
+
+    Returns:
+        The trace.
+    """
+    wall0 = time.perf_counter()
+    timed = PlannerRunTimeWrapper(planner)
+    dt = lc.sim_step_s
+    ego, size = _insert_ego(traci, files, lc)
     lights = _TrafficLights(traci)
     buffer = HistoryBuffer(lc.history_steps, lc.history_dt_s)
     buffer.int_id(EGO_ID)
-    sizes: dict[str, tuple[float, float]] = {EGO_ID: (length, width)}
+    sizes: dict[str, tuple[float, float]] = {EGO_ID: size}
+    graph = planner.graph
     start_lane = graph.locate(ego.xy, ego.heading_rad, files.ego_route)
     route_len_guess = sum(traci.lane.getLength(f"{e}_0") for e in files.ego_route) + 50.0
-    route_path = graph.path_ahead(start_lane, ego.xy, files.ego_route, route_len_guess) if start_lane else None
+    progress = _RouteProgress(
+        graph.path_ahead(start_lane, ego.xy, files.ego_route, route_len_guess) if start_lane else None)
+    brake = _LeaderBrake(files.leader_brake_at_s)
     record_every = max(1, int(round(lc.history_dt_s / dt)))
-    steps = int(round(lc.duration_s / dt))
     plan: PlannedTrajectory | None = None
     plan_t0 = 0.0
-    accels: list[float] = []
-    speeds: list[float] = []
-    min_dist, min_ttc = float("inf"), float("inf")
-    sumo_collisions, overlap_steps = 0, 0
-    first_collision = float("nan")
-    progress, s_prev = 0.0, 0.0
-    agents_count: list[int] = []
-    predicted_count: list[int] = []
-    brake_id: str | None = None
-    brake_until = 0.0
-    k = 0
-    for k in range(steps):
+    steps: list[StepRecord] = []
+    cycles: list[CycleRecord] = []
+    frames: list[FrameRecord] = []
+    for k in range(int(round(lc.duration_s / dt))):
         t_rel = k * dt
         if k % record_every == 0:
             buffer.push(_snapshot(traci, t_rel, sizes, ego))
         if k % lc.replan_every_steps == 0 or plan is None:
             lane_tl, stop_lanes = lights.read(traci)
             scene, _ = buffer.build_scene(EGO_ID, lc.scene_radius_m, graph.network_map, lc.lane_radius_m, lane_tl)
-            out: PlannerOutput = planner.compute_planner_trajectory(
+            out: PlannerOutput = timed.compute_planner_trajectory(
                 PlannerInput(ego=ego, scene=scene, route_edges=files.ego_route, budget=budget,
-                             stop_lane_ids=stop_lanes, iteration=len(planner.runtimes_ms))
+                             stop_lane_ids=stop_lanes, iteration=len(timed.runtimes_ms))
             )
             plan, plan_t0 = out.trajectory, t_rel
-            agents_count.append(scene.num_agents - 1)
-            predicted_count.append(out.predictions.num_agents)
+            cycles.append(_cycle_record(t_rel, buffer.latest, ego, lc, scene, out))
             if record:
-                frames.append(_frame(t_rel, ego, (length, width), buffer, scene, out))
-        if files.leader_brake_at_s is not None:
-            if brake_id is None and t_rel >= files.leader_brake_at_s:
-                leader = traci.vehicle.getLeader(EGO_ID, 120.0)
-                if leader and leader[0]:
-                    brake_id, brake_until = leader[0], t_rel + 6.0
-                    traci.vehicle.slowDown(brake_id, 2.0, 2.0)
-            elif brake_id is not None and t_rel >= brake_until and brake_id in traci.vehicle.getIDList():
-                traci.vehicle.setSpeed(brake_id, -1)
-                brake_until = float("inf")
-        x, y, hd, v, a = plan.state_at(t_rel + dt - plan_t0)
-        dh = float(np.arctan2(np.sin(hd - ego.heading_rad), np.cos(hd - ego.heading_rad)))
-        kappa = dh / max(v * dt, 1e-3) if v > 0.5 else 0.0
-        ego = EgoState(x, y, float(np.arctan2(np.sin(hd), np.cos(hd))), v, a, float(kappa), t_rel + dt)
-        front = ego.xy + 0.5 * length * np.array([np.cos(ego.heading_rad), np.sin(ego.heading_rad)])
+                frames.append(_frame(t_rel, ego, size, buffer, scene, out))
+        brake.update(traci, t_rel)
+        ego = _advance(plan, t_rel + dt - plan_t0, ego, dt, t_rel + dt)
+        front = ego.xy + 0.5 * size[0] * np.array([math.cos(ego.heading_rad), math.sin(ego.heading_rad)])
         traci.vehicle.moveToXY(
             EGO_ID, "", -1, float(front[0]), float(front[1]), sumo_angle(ego.heading_rad), keepRoute=2
         )
-        traci.vehicle.setSpeed(EGO_ID, max(v, 0.0))
+        traci.vehicle.setSpeed(EGO_ID, ego.speed_mps)
         traci.simulationStep()
-        accels.append(a)
-        speeds.append(v)
-        collided_now = False
-        for col in traci.simulation.getCollisions():
-            if EGO_ID in (col.collider, col.victim):
-                sumo_collisions += 1
-                collided_now = True
         if EGO_ID not in traci.vehicle.getIDList():
             break
-        snap = _snapshot(traci, t_rel + dt, sizes, ego)
-        mask = np.array([vid != EGO_ID for vid in snap.ids], dtype=bool)
-        near = mask & (np.linalg.norm(snap.xy - ego.xy, axis=1) < _METRIC_RADIUS_M)
-        if near.any():
-            ego_box = box_corners(ego.xy[None], np.array([ego.heading_rad]), np.array([length]), np.array([width]))[0]
-            boxes = box_corners(snap.xy[near], snap.heading[near], snap.size_lw[near, 0], snap.size_lw[near, 1])
-            if boxes_overlap(ego_box, boxes).any():
-                overlap_steps += 1
-                collided_now = True
-            gap = box_distance(ego_box, boxes)
-            min_dist = min(min_dist, float(gap.min()))
-            rel_p = snap.xy[near] - ego.xy
-            rel_v = snap.velocity[near] - ego.speed_mps * np.array([np.cos(ego.heading_rad), np.sin(ego.heading_rad)])
-            closing = -(rel_p * rel_v).sum(1) / np.maximum(np.linalg.norm(rel_p, axis=1), 1e-6)
-            ttc = np.where(closing > 0.1, gap / np.maximum(closing, 1e-6), np.inf)
-            min_ttc = min(min_ttc, float(ttc.min()))
-        if collided_now and not np.isfinite(first_collision):
-            first_collision = t_rel + dt
-        if route_path is not None:
-            lo = np.searchsorted(route_path.arc_m, s_prev - 20.0)
-            hi = np.searchsorted(route_path.arc_m, s_prev + 60.0) + 2
-            seg_xy, seg_arc = route_path.xy[max(lo - 1, 0) : hi], route_path.arc_m[max(lo - 1, 0) : hi]
-            if seg_xy.shape[0] >= 2:
-                s_now, _ = project_on_polyline(seg_xy, seg_arc, ego.xy)
-                s_prev = max(s_prev, s_now)
-                progress = s_prev
-        if collided_now and lc.end_on_collision:
+        steps.append(_observe(traci, t_rel + dt, ego, sizes, lc, progress))
+        if (steps[-1].collided and lc.end_on_collision) or progress.done():
             break
-        if route_path is not None and progress >= route_path.length_m - 2.0:
-            break
-    times = planner.runtimes_ms
-    acc = np.asarray(accels)
-    jerk = np.abs(np.diff(acc)) / dt if acc.size > 1 else np.zeros(1)
-    reasons = {k_[len("fallback_reason_"):]: int(v_) for k_, v_ in inner.counters.items()
-               if k_.startswith("fallback_reason_")}
-    route_len = route_path.length_m if route_path is not None else float("nan")
-    metrics = EpisodeMetrics(
-        scenario=files.name,
-        seed=seed,
-        strategy=strategy,
-        budget=-1 if budget is None else int(budget),
-        collided=bool(sumo_collisions > 0 or overlap_steps > 0),
-        sumo_collisions=sumo_collisions,
-        overlap_steps=overlap_steps,
-        first_collision_s=first_collision,
-        min_distance_m=min_dist,
-        min_ttc_s=min_ttc,
-        progress_m=float(progress),
-        route_completion=float(min(1.0, progress / route_len)) if np.isfinite(route_len) and route_len > 0 else 0.0,
-        mean_abs_jerk_mps3=float(jerk.mean()),
-        mean_speed_mps=float(np.mean(speeds)) if speeds else 0.0,
-        cycle_ms_p50=_percentile(times, 50),
-        cycle_ms_p99=_percentile(times, 99),
-        cycles=len(times),
-        fallbacks=int(sum(reasons.values())),
-        fallback_reasons=reasons,
-        ipopt_failures=int(inner.counters.get("ipopt_failed", 0)),
-        sim_time_s=float((k + 1) * dt),
-        wall_time_s=float(time.perf_counter() - wall0),
-        agents_mean=float(np.mean(agents_count)) if agents_count else 0.0,
-        predicted_mean=float(np.mean(predicted_count)) if predicted_count else 0.0,
+    return EpisodeTrace(
+        scenario=files.name, seed=files.seed, strategy=strategy, budget=budget, dt_s=dt, ego_size_lw=size,
+        route_length_m=progress.length_m, steps=tuple(steps), cycles=tuple(cycles),
+        cycle_times_ms=tuple(timed.runtimes_ms), counters=dict(planner.counters),
+        wall_time_s=float(time.perf_counter() - wall0), frames=tuple(frames),
     )
-    return EpisodeResult(metrics=metrics, frames=tuple(frames), cycle_times_ms=tuple(times))
+
+
+def _cycle_record(
+    t_s: float, snapshot: AgentSnapshot, ego: EgoState, lc: LoopConfig, scene: Scene, out: PlannerOutput
+) -> CycleRecord:
+    in_range, top_in, cheap_in, missing = account_cycle(snapshot, ego.xy, lc.accounting_radius_m, scene, out)
+    preds = out.predictions
+    return CycleRecord(
+        time_s=t_s, scene_agents=int(scene.num_agents - 1), top_agents=preds.top.num_agents,
+        cheap_agents=preds.cheap.num_agents, rows_conditional=preds.rows_conditional,
+        rows_marginal=preds.rows_marginal, in_range=in_range, top_in_range=top_in, cheap_in_range=cheap_in,
+        unaccounted=missing, fallback=out.fallback,
+    )
 
 
 def _frame(
-    t: float, ego: EgoState, size: tuple[float, float], buffer: HistoryBuffer, scene: Any, out: PlannerOutput
+    t: float, ego: EgoState, size: tuple[float, float], buffer: HistoryBuffer, scene: Scene, out: PlannerOutput
 ) -> FrameRecord:
     snap = buffer.latest
     keep = [i for i, vid in enumerate(snap.ids) if vid != EGO_ID]
@@ -467,10 +873,10 @@ def _frame(
         velocity=snap.velocity[keep], size_lw=snap.size_lw[keep],
     )
     names = {v: k for k, v in buffer.int_ids.items()}
-    probs, means, _ = out.predictions.for_plan(max(out.chosen, 0))
+    probs, means, _ = out.predictions.top.for_plan(max(out.chosen, 0))
     return FrameRecord(
         time_s=t, ego=ego, ego_size_lw=np.array(size), others=others,
-        selected=tuple(names.get(int(i), str(i)) for i in out.predictions.ids),
+        selected=tuple(names.get(int(i), str(i)) for i in out.predictions.top.ids),
         pred_probs=probs, pred_means=means, candidates_xy=out.candidates_xy, plan_xy=out.trajectory.xy,
         fallback=out.fallback, lane_xy=np.asarray(scene.lane_xy), scene_agents=int(scene.num_agents - 1),
         label=out.candidate_labels[out.chosen] if out.chosen >= 0 else out.fallback,

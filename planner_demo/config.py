@@ -9,12 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Final
 
-PLAN_DT_S: Final = 0.2
-"""Time step of candidate plans and predictions (the model's 5 Hz)."""
-PLAN_STEPS: Final = 40
-"""F, steps of a candidate plan (8 s)."""
+from cbp_prio.config import DT_S, FUTURE_STEPS
+
 SIM_STEP_S: Final = 0.1
-"""SUMO step (10 Hz)."""
+"""SUMO step (10 Hz). Plans and predictions use the model's step and horizon, ``cbp_prio.config.DT_S``
+(0.2 s) and ``FUTURE_STEPS`` (F = 40, 8 s)."""
 
 
 @dataclass(frozen=True)
@@ -149,8 +148,8 @@ class CandidateConfig:
         lookahead_m: how far the lane graph is followed.
     """
 
-    steps: int = PLAN_STEPS
-    dt_s: float = PLAN_DT_S
+    steps: int = FUTURE_STEPS
+    dt_s: float = DT_S
     lane_change_duration_s: float = 3.0
     min_lane_change_m: float = 15.0
     accel_mps2: tuple[float, ...] = (1.0, 2.0)
@@ -197,6 +196,9 @@ class LoopConfig:
         lane_radius_m: lane pieces within this distance of the ego enter the scene.
         end_on_collision: stop the episode at the ego's first collision.
         ego_start_speed_mps: speed the ego is inserted with.
+        metric_radius_m: vehicles within this distance enter the gap, TTC and collision records.
+        accounting_radius_m: every vehicle within this distance must be covered by a prediction tier
+            (issue 11's ``unaccounted_agents``).
     """
 
     duration_s: float = 30.0
@@ -204,8 +206,10 @@ class LoopConfig:
     sim_step_s: float = SIM_STEP_S
     replan_every_steps: int = 2
     history_steps: int = 6
-    history_dt_s: float = PLAN_DT_S
+    history_dt_s: float = DT_S
     scene_radius_m: float = 100.0
     lane_radius_m: float = 80.0
     end_on_collision: bool = True
     ego_start_speed_mps: float = 8.0
+    metric_radius_m: float = 60.0
+    accounting_radius_m: float = 50.0

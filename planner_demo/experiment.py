@@ -1,135 +1,322 @@
-"""``python -m planner_demo.experiment``: prediction strategies x budgets in closed loop.
+"""``python -m planner_demo.experiment``: the budget study, prediction strategies x budgets in closed loop.
 
-Runs every (strategy, budget) of the grid on the same fixed episodes (episode i: scenario
-``scenarios[i % len(scenarios)]``, seed ``seed + i``) and writes into ``--out``:
+Every cell (strategy, budget) of the grid runs on the same fixed episodes (episode i: scenario
+``scenarios[i % len(scenarios)]``, seed ``seed + i``), so the cells differ only in which agents get
+the plan-conditional prediction. Every agent outside the budget keeps the cheap tier
+(`planner_demo.predictions`), so budget 0 (``cheap``) is the cheap-tier-only baseline and ``all``
+predicts everyone conditionally. The grid has no duplicates: at budget 0 every selection strategy is
+``cheap-0``, at budget "all" every one is ``all-all``.
 
-- ``runs/<strategy>-<budget>.jsonl``: one line per finished episode with the provider's model version
-  (the run resumes from these; lines of another model version are not reused);
-- ``planner_experiment.json`` and ``planner_experiment.md``: the summary table;
-- ``planner_experiment.png``: collision rate and route completion against the budget.
+Written into ``--out``:
 
-Duplicates are skipped: with budget "all" every model strategy predicts everyone, so only ``all``
-(and ``cv``) run at that budget, and ``all`` runs only there. Strategies whose model is not
-available are reported as such and skipped.
+- ``runs/<strategy>-<budget>.jsonl``: one line per finished episode, tagged with the model version
+  and the cheap tier; a run resumes from these (lines of another model version or cheap tier are not
+  reused, a truncated last line is ignored), so an interrupted study loses at most the episodes in
+  flight;
+- ``planner_experiment.json``: per cell the summary of `planner_demo.io.summarize` (``episodes``,
+  ``at_fault_rate``, ``at_fault_ci95`` = Wilson 95% interval, collisions, min TTC p5/p50, progress,
+  route completion, jerk, cycle p50/p99, conditional rows per cycle, ``unaccounted_agents_max``), and
+  the comparisons the issue's targets ask for;
+- ``planner_experiment.md``: the table; ``planner_experiment.png``: at-fault rate (with its
+  interval) and cycle time p50 against the budget, one line per strategy.
+
+Episodes run through ``cbp_prio.sources.sumo.executors.map_units`` (``--executor local`` with
+``--workers`` processes, or ``--executor ray``: one Ray task per episode).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import io
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Final
 
+from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic, write_text_atomic
 from planner_demo.cli import DEFAULT_WORKDIR, DEMO_SCENARIOS, parse_budget
 from planner_demo.closed_loop import EpisodeMetrics, EpisodeResult
 from planner_demo.config import LoopConfig
+from planner_demo.predictions import CHEAP_TIERS, DEFAULT_CHEAP_TIER, PredictionProvider
 
-DEFAULT_STRATEGIES: Final = ("mi", "distance", "all", "cv")
-DEFAULT_BUDGETS: Final = ("1", "2", "4", "8", "all")
+DEFAULT_STRATEGIES: Final = ("mi", "distance", "hybrid", "all", "cheap")
+DEFAULT_BUDGETS: Final = ("0", "1", "2", "4", "8", "all")
+SELECTION_STRATEGIES: Final = frozenset({"mi", "distance", "hybrid"})
+"""Strategies that choose the top tier by a score (budget 0 = ``cheap``, budget all = ``all``)."""
 
 
 def grid(strategies: Sequence[str], budgets: Sequence[int | None]) -> list[tuple[str, int | None]]:
-    """The (strategy, budget) runs without duplicates.
+    """The (strategy, budget) cells without duplicates.
+
+    ``all`` runs only at budget all, ``cheap`` only at budget 0; a selection strategy skips budget 0
+    when ``cheap`` runs and budget all when ``all`` runs (the same predictions); other strategies
+    (``cv``) run at every budget.
 
     Args:
         strategies: strategy names.
         budgets: budgets (None = all).
 
     Returns:
-        The runs, in order.
+        The cells, in order.
     """
     out: list[tuple[str, int | None]] = []
     for s in strategies:
         for b in budgets:
             if s == "all" and b is not None:
                 continue
-            if s in ("mi", "distance") and b is None and "all" in strategies:
+            if s == "cheap" and b != 0:
+                continue
+            same_as_cheap = b == 0 and "cheap" in strategies
+            same_as_all = b is None and "all" in strategies
+            if s in SELECTION_STRATEGIES and (same_as_cheap or same_as_all):
                 continue
             out.append((s, b))
     return out
 
 
-def _label(strategy: str, budget: int | None) -> str:
+def cell_label(strategy: str, budget: int | None) -> str:
+    """The name of a cell (file names, JSON keys).
+
+    Args:
+        strategy: strategy name.
+        budget: budget (None = all).
+
+    Returns:
+        ``"<strategy>-<budget>"``.
+    """
     return f"{strategy}-{'all' if budget is None else budget}"
 
 
-def _load(path: Path, version: str | None) -> dict[int, dict[str, Any]]:
-    """Stored episodes of a run; those made with another model version (when known) are ignored."""
+@dataclass(frozen=True)
+class StudyJob:
+    """One episode of one cell (picklable: it travels to worker processes and Ray tasks).
+
+    Attributes:
+        label: the cell.
+        episode: episode index (the same in every cell).
+        scenario: scenario name.
+        seed: episode seed.
+        strategy: prediction strategy.
+        budget: top-tier agents at most (None: all).
+        cheap: the cheap tier.
+        version: model version tag stored with the result.
+        workdir: scenario files folder.
+        duration_s: simulated seconds.
+    """
+
+    label: str
+    episode: int
+    scenario: str
+    seed: int
+    strategy: str
+    budget: int | None
+    cheap: str
+    version: str
+    workdir: str
+    duration_s: float
+
+
+@functools.lru_cache(maxsize=8)
+def _provider(strategy: str, cheap: str) -> PredictionProvider:
+    """One provider per strategy and process (loading the model once per worker)."""
+    from planner_demo.predictions import make_provider
+
+    return make_provider(strategy, cheap)
+
+
+def provider_version(strategy: str, cheap: str) -> str:
+    """The tag that decides whether a stored episode may be reused.
+
+    Args:
+        strategy: strategy name.
+        cheap: cheap tier.
+
+    Returns:
+        ``"<model version>/cheap=<tier>"`` (``cv`` needs no model: ``"cv/cheap=cv"``).
+
+    Raises:
+        ProviderUnavailableError: the strategy's model is missing.
+    """
+    prov = _provider(strategy, cheap)
+    return f"{getattr(prov, 'version', prov.name)}/cheap={cheap if strategy != 'cv' else 'cv'}"
+
+
+def run_job(job: StudyJob) -> dict[str, Any]:
+    """Run one episode (module level, so worker processes and Ray tasks can call it).
+
+    Args:
+        job: the episode.
+
+    Returns:
+        The record stored in the cell's JSONL: ``episode``, ``provider_version``, ``metrics``,
+        ``cycle_times_ms``, or ``error`` when the episode failed.
+    """
+    from planner_demo.closed_loop import run_episode
+
+    base = {"label": job.label, "episode": job.episode, "provider_version": job.version}
+    try:
+        res = run_episode(job.scenario, job.seed, job.strategy, job.budget, Path(job.workdir),
+                          replace(LoopConfig(), duration_s=job.duration_s), provider=_provider(job.strategy, job.cheap))
+    except Exception as exc:  # noqa: BLE001 - one broken episode must not end the study
+        return {**base, "error": f"{job.scenario}/{job.seed}: {type(exc).__name__}: {exc}"}
+    return {**base, "metrics": res.metrics.to_json(), "cycle_times_ms": list(res.cycle_times_ms)}
+
+
+def load_cell(path: Path, version: str | None) -> dict[int, dict[str, Any]]:
+    """Stored episodes of a cell; other versions and unreadable (truncated) lines are ignored.
+
+    Args:
+        path: the cell's JSONL.
+        version: keep only records of this version (None: all).
+
+    Returns:
+        Record per episode index.
+    """
     done: dict[int, dict[str, Any]] = {}
     if path.exists():
         for line in path.read_text().splitlines():
-            if line.strip():
+            try:
                 rec = json.loads(line)
-                if version is None or rec.get("provider_version") == version:
-                    done[int(rec["episode"])] = rec
+            except json.JSONDecodeError:
+                continue
+            if "metrics" in rec and (version is None or rec.get("provider_version") == version):
+                done[int(rec["episode"])] = rec
     return done
 
 
-def _result_from(rec: dict[str, Any]) -> EpisodeResult:
-    m = dict(rec["metrics"])
-    for key in ("first_collision_s", "min_distance_m", "min_ttc_s", "cycle_ms_p50", "cycle_ms_p99"):
-        if m.get(key) is None:
-            m[key] = float("inf") if key in ("min_distance_m", "min_ttc_s") else float("nan")
-    return EpisodeResult(metrics=EpisodeMetrics(**m), cycle_times_ms=tuple(rec.get("cycle_times_ms", ())))
-
-
-def save_plot(summaries: dict[str, dict[str, Any]], runs: list[tuple[str, int | None]], path: Path) -> Path:
-    """Collision rate and route completion against the budget, one line per strategy.
+def result_from(rec: dict[str, Any]) -> EpisodeResult:
+    """An `EpisodeResult` from a stored record.
 
     Args:
-        summaries: summary per run label.
-        runs: the grid.
+        rec: a JSONL record with ``metrics``.
+
+    Returns:
+        The result (no frames).
+    """
+    return EpisodeResult(metrics=EpisodeMetrics.from_json(rec["metrics"]),
+                         cycle_times_ms=tuple(rec.get("cycle_times_ms", ())))
+
+
+def comparisons(summaries: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The figures the issue's targets compare (None where a cell is missing).
+
+    Args:
+        summaries: summary per cell label.
+
+    Returns:
+        ``mi-4`` vs ``distance-4`` and vs ``all-all`` at-fault rates (and whether their intervals
+        overlap), cycle p50 at budget 8 and for ``all``, conditional rows saved against ``all``.
+    """
+
+    def get(label: str, key: str) -> Any:
+        s = summaries.get(label, {})
+        return s.get(key) if s.get("episodes") else None
+
+    def overlap(a: str, b: str) -> bool | None:
+        ca, cb = get(a, "at_fault_ci95"), get(b, "at_fault_ci95")
+        return None if ca is None or cb is None else bool(ca[0] <= cb[1] and cb[0] <= ca[1])
+
+    mi4, d4, al = get("mi-4", "at_fault_rate"), get("distance-4", "at_fault_rate"), get("all-all", "at_fault_rate")
+    rows_all = get("all-all", "conditional_rows_per_cycle")
+    out: dict[str, Any] = {
+        "mi4_at_fault_rate": mi4, "distance4_at_fault_rate": d4, "all_at_fault_rate": al,
+        "mi4_vs_distance4_ci_overlap": overlap("mi-4", "distance-4"),
+        "mi4_vs_all_ci_overlap": overlap("mi-4", "all-all"),
+        "mi4_over_all_ratio": (mi4 / al) if mi4 is not None and al else None,
+        "cycle_ms_p50_all": get("all-all", "cycle_ms_p50"),
+    }
+    for s in sorted(SELECTION_STRATEGIES):
+        out[f"cycle_ms_p50_{s}8"] = get(f"{s}-8", "cycle_ms_p50")
+        rows = get(f"{s}-8", "conditional_rows_per_cycle")
+        out[f"conditional_rows_saved_{s}8_vs_all"] = (rows_all - rows) if rows is not None and rows_all else None
+    return out
+
+
+def save_plot(summaries: dict[str, dict[str, Any]], cells: list[tuple[str, int | None]], path: Path) -> Path:
+    """At-fault collision rate (Wilson 95% bars) and cycle time p50 against the budget, per strategy.
+
+    Each selection strategy's line starts at ``cheap-0`` (budget 0) and ends at ``all-all``.
+
+    Args:
+        summaries: summary per cell label.
+        cells: the grid.
         path: destination ``.png``.
 
     Returns:
         The path written.
     """
-    import os
-    import tempfile
-
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    budgets = sorted({b for _, b in runs}, key=lambda b: 1e9 if b is None else b)
+    budgets = sorted({b for _, b in cells}, key=lambda b: 1e9 if b is None else b)
     xs = {b: i for i, b in enumerate(budgets)}
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    for key, ax, title in (("collision_rate", axes[0], "collision rate"),
-                           ("route_completion_mean", axes[1], "route completion (mean)"),
-                           ("min_distance_m_mean", axes[2], "min gap to any agent [m] (mean)")):
-        for strategy in dict.fromkeys(s for s, _ in runs):
-            pts = [(xs[b], summaries[_label(s, b)].get(key)) for s, b in runs
-                   if s == strategy and summaries.get(_label(s, b), {}).get("episodes")]
-            pts = [(x, y) for x, y in pts if y is not None]
-            if strategy == "all" and pts:  # everyone predicted: a reference level for every budget
-                ax.axhline(pts[0][1], color="k", ls="--", lw=1.2, label="all (every agent predicted)")
-            elif pts:
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=strategy)
+    strategies = [s for s in dict.fromkeys(s for s, _ in cells) if s not in ("all", "cheap")]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
+    for key, ax, title in (("at_fault_rate", axes[0], "at-fault collision rate (Wilson 95%)"),
+                           ("cycle_ms_p50", axes[1], "planner cycle p50 [ms]")):
+        for j, strategy in enumerate(strategies):
+            pts: list[tuple[float, float, list[float]]] = []
+            for b in budgets:
+                label = cell_label(strategy, b)
+                if label not in summaries and b == 0:
+                    label = "cheap-0"
+                if label not in summaries and b is None:
+                    label = "all-all"
+                s = summaries.get(label, {})
+                if s.get("episodes") and s.get(key) is not None:
+                    pts.append((xs[b] + 0.06 * (j - 1), float(s[key]), list(s.get("at_fault_ci95") or [0.0, 0.0])))
+            if not pts:
+                continue
+            x = [p[0] for p in pts]
+            y = [p[1] for p in pts]
+            if key == "at_fault_rate":
+                err = [[max(0.0, p[1] - p[2][0]) for p in pts], [max(0.0, p[2][1] - p[1]) for p in pts]]
+                ax.errorbar(x, y, yerr=err, fmt="o-", capsize=3, label=strategy)
+            else:
+                ax.plot(x, y, "o-", label=strategy)
         ax.set_xticks(range(len(budgets)), ["all" if b is None else str(b) for b in budgets])
-        ax.set_xlabel("budget (predicted agents)")
+        ax.set_xlabel("budget (agents with plan-conditional prediction; 0 = cheap tier only)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
-    axes[0].set_ylim(bottom=0.0)
+        ax.set_ylim(bottom=0.0)
     axes[0].legend()
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
-    return path
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return write_bytes_atomic(path, buf.getvalue())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser.
+
+    Returns:
+        The parser.
+    """
+    p = argparse.ArgumentParser(prog="python -m planner_demo.experiment", description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=100, help="episodes per cell (the same seeds in every cell)")
+    p.add_argument("--out", type=Path, default=Path("reports/planner"))
+    p.add_argument("--strategies", default=",".join(DEFAULT_STRATEGIES))
+    p.add_argument("--budgets", default=",".join(DEFAULT_BUDGETS))
+    p.add_argument("--scenarios", default=",".join(DEMO_SCENARIOS))
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--duration-s", type=float, default=20.0)
+    p.add_argument("--cheap-tier", choices=CHEAP_TIERS, default=DEFAULT_CHEAP_TIER)
+    p.add_argument("--workdir", type=Path, default=DEFAULT_WORKDIR)
+    p.add_argument("--executor", choices=("local", "ray"), default="local", help="ray: one task per episode")
+    p.add_argument("--workers", type=int, default=1, help="parallel episodes (local processes or Ray CPUs)")
+    p.add_argument("--ray-address", default=None, help="a running Ray cluster (default: start a local one)")
+    p.add_argument("--title", default="Planner experiment", help="heading of the Markdown report")
+    return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the experiment.
+    """Run (or resume) the study and write its report.
 
     Args:
         argv: arguments without the program name.
@@ -137,94 +324,69 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns:
         Exit code.
     """
-    p = argparse.ArgumentParser(prog="python -m planner_demo.experiment", description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--out", type=Path, default=Path("reports/planner"))
-    p.add_argument("--strategies", default=",".join(DEFAULT_STRATEGIES))
-    p.add_argument("--budgets", default=",".join(DEFAULT_BUDGETS))
-    p.add_argument("--scenarios", default=",".join(DEMO_SCENARIOS))
-    p.add_argument("--seed", type=int, default=1000)
-    p.add_argument("--duration-s", type=float, default=20.0)
-    p.add_argument("--workdir", type=Path, default=DEFAULT_WORKDIR)
-    args = p.parse_args(argv)
-
+    args = build_parser().parse_args(argv)
     from tqdm import tqdm
 
-    from planner_demo.closed_loop import run_episode
-    from planner_demo.io import format_table, summarize, write_json_atomic
-    from planner_demo.predictions import ProviderUnavailableError, make_provider
+    from cbp_prio.sources.sumo.executors import map_units
+    from planner_demo.io import format_table, summarize
+    from planner_demo.predictions import ProviderUnavailableError
 
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
     budgets = [parse_budget(b.strip()) for b in args.budgets.split(",") if b.strip()]
     scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
-    runs = grid(strategies, budgets)
+    cells = grid(strategies, budgets)
     episodes = [(i, scenarios[i % len(scenarios)], args.seed + i) for i in range(args.episodes)]
-    loop_cfg = replace(LoopConfig(), duration_s=args.duration_s)
     runs_dir = args.out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
-    summaries: dict[str, dict[str, Any]] = {}
     unavailable: dict[str, str] = {}
+    done: dict[str, dict[int, dict[str, Any]]] = {}
+    jobs: list[StudyJob] = []
+    for strategy, budget in cells:
+        label = cell_label(strategy, budget)
+        try:
+            version: str | None = provider_version(strategy, args.cheap_tier)
+        except ProviderUnavailableError as exc:
+            unavailable[strategy], version = str(exc), None
+        done[label] = load_cell(runs_dir / f"{label}.jsonl", version)
+        if version is None:  # keep what earlier runs stored, run nothing new
+            continue
+        jobs += [StudyJob(label, i, sc, seed, strategy, budget, args.cheap_tier, version, str(args.workdir),
+                          args.duration_s) for i, sc, seed in episodes if i not in done[label]]
     errors: list[str] = []
-    providers: dict[str, Any] = {}
-    total = len(runs) * len(episodes)
-    with tqdm(total=total, desc="episodes", unit="ep") as bar:
-        for strategy, budget in runs:
-            label = _label(strategy, budget)
-            path = runs_dir / f"{label}.jsonl"
-            if strategy not in providers and strategy not in unavailable:
-                try:
-                    providers[strategy] = make_provider(strategy)
-                except ProviderUnavailableError as exc:
-                    unavailable[strategy] = str(exc)
-            version = str(getattr(providers[strategy], "version", strategy)) if strategy in providers else None
-            done = _load(path, version)
-            results: list[EpisodeResult] = []
-            for i, scenario, seed in episodes:
-                if i in done:
-                    results.append(_result_from(done[i]))
-                    bar.update(1)
-                    continue
-                if strategy in unavailable:  # keep what earlier runs stored, run nothing new
-                    bar.update(1)
-                    continue
-                bar.set_postfix_str(f"{label} {scenario}/{seed}")
-                try:
-                    res = run_episode(scenario, seed, strategy, budget, args.workdir, loop_cfg,
-                                      provider=providers[strategy])
-                except Exception as exc:  # noqa: BLE001 - one broken episode must not end the run
-                    errors.append(f"{label} {scenario}/{seed}: {type(exc).__name__}: {exc}")
-                    print(f"episode failed: {errors[-1]}", file=sys.stderr)
-                    bar.update(1)
-                    continue
-                rec = {"episode": i, "provider_version": version, "metrics": res.metrics.to_json(),
-                       "cycle_times_ms": list(res.cycle_times_ms)}
-                with path.open("a") as fh:
-                    fh.write(json.dumps(rec) + "\n")
-                results.append(res)
-                bar.update(1)
-            summaries[label] = summarize(results)
-            if strategy in unavailable:
-                summaries[label]["unavailable"] = unavailable[strategy]
-    table = format_table([(label, summaries[label]) for label in (_label(s, b) for s, b in runs)])
-    header = (f"# Planner experiment\n\n{args.episodes} episodes per run ({', '.join(scenarios)}; seeds "
-              f"{args.seed}..{args.seed + args.episodes - 1}; {args.duration_s:.0f} s each).\n\n")
+    with tqdm(total=len(jobs), desc="episodes", unit="ep") as bar:
+        for rec in map_units(run_job, jobs, args.workers, executor=args.executor, ray_address=args.ray_address):
+            bar.update(1)
+            if "error" in rec:
+                errors.append(f"{rec['label']} {rec['error']}")
+                print(f"episode failed: {errors[-1]}", file=sys.stderr)
+                continue
+            with (runs_dir / f"{rec['label']}.jsonl").open("a") as fh:  # one line per episode: resumable
+                fh.write(json.dumps(rec) + "\n")
+            done[rec["label"]][int(rec["episode"])] = rec
+    wanted = {i for i, _, _ in episodes}
+    summaries = {cell_label(s, b): summarize([result_from(r) for i, r in sorted(done[cell_label(s, b)].items())
+                                              if i in wanted]) for s, b in cells}
+    for strategy, msg in unavailable.items():
+        for s, b in cells:
+            if s == strategy:
+                summaries[cell_label(s, b)]["unavailable"] = msg
+    table = format_table([(label, summaries[label]) for label in summaries])
+    header = (f"# {args.title}\n\n{args.episodes} episodes per cell ({', '.join(scenarios)}; seeds "
+              f"{args.seed}..{args.seed + args.episodes - 1}; {args.duration_s:.0f} s each; cheap tier "
+              f"`{args.cheap_tier}`).\n\n")
     notes = "".join(f"\n- `{s}` unavailable: {msg}" for s, msg in unavailable.items())
     notes += "".join(f"\n- failed episode: {e}" for e in errors)
-    args.out.mkdir(parents=True, exist_ok=True)
-    md = args.out / "planner_experiment.md"
-    tmp = md.with_suffix(".md.tmp")
-    tmp.write_text(header + table + "\n" + (("\n" + notes.strip() + "\n") if notes else ""))
-    tmp.replace(md)
+    write_text_atomic(args.out / "planner_experiment.md",
+                      header + table + "\n" + (("\n" + notes.strip() + "\n") if notes else ""))
     write_json_atomic(args.out / "planner_experiment.json", {
-        "episodes": args.episodes, "scenarios": scenarios, "seed": args.seed, "duration_s": args.duration_s,
-        "runs": {label: summaries[label] for label in summaries}, "unavailable": unavailable,
-        "failed_episodes": errors,
+        "title": args.title, "episodes": args.episodes, "scenarios": scenarios, "seed": args.seed,
+        "duration_s": args.duration_s, "cheap_tier": args.cheap_tier, "runs": summaries,
+        "comparisons": comparisons(summaries), "unavailable": unavailable, "failed_episodes": errors,
     })
-    save_plot(summaries, runs, args.out / "planner_experiment.png")
+    save_plot(summaries, cells, args.out / "planner_experiment.png")
     print(table)
-    if unavailable:
-        print("\n".join(f"unavailable: {s}: {m}" for s, m in unavailable.items()), file=sys.stderr)
-    print(f"written: {md}, {args.out / 'planner_experiment.json'}, {args.out / 'planner_experiment.png'}")
+    print(f"written: {args.out / 'planner_experiment.md'}, {args.out / 'planner_experiment.json'}, "
+          f"{args.out / 'planner_experiment.png'}")
     return 0
 
 

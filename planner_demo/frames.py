@@ -3,13 +3,12 @@ chosen plan, the predicted agents (highlighted) and their predicted modes."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from cbp_prio.io_utils import atomic_path
 from planner_demo.closed_loop import EpisodeMetrics, FrameRecord
 from planner_demo.geometry import box_corners
 
@@ -107,22 +106,17 @@ def save_frames(
     if metrics is not None:
         fig.suptitle(
             f"{metrics.scenario} (seed {metrics.seed}), strategy {metrics.strategy}, budget "
-            f"{'all' if metrics.budget < 0 else metrics.budget}: collided={metrics.collided}, "
+            f"{'all' if metrics.budget < 0 else metrics.budget}: collided={metrics.collided} "
+            f"(at fault: {metrics.at_fault}), "
             f"min gap {metrics.min_distance_m:.1f} m, progress {metrics.progress_m:.0f} m, "
             f"fallbacks {metrics.fallbacks}/{metrics.cycles}",
             fontsize=11,
         )
     fig.tight_layout(rect=(0, 0.04, 1, 0.96))
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".tmp-", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        with atomic_path(out) as tmp:
+            fig.savefig(tmp, dpi=110)
     finally:
         plt.close(fig)
     return out

@@ -24,7 +24,8 @@ p_{k+1} = (x_{k+1}, y_{k+1}) are
     s_k = s_ref_k + t_k . (p_{k+1} - r_k)        (progress)
     e_lat_k = n_k . (p_{k+1} - r_k)              (lane-centre offset)
 
-Cost (weights ``w`` from `planner_demo.config.CostWeights`):
+Cost (weights ``w`` from `planner_demo.config.CostWeights`; the one implementation is
+`planner_demo.cost.plan_cost`, which the ranker evaluates in numpy):
 
     J = - w_progress s_{T-1}
         + dt sum_k [ w_speed (v_{k+1} - v_ref_k)^2 + w_accel a_k^2 + w_jerk ((a_k - a_{k-1}) / dt)^2
@@ -52,6 +53,7 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat
 from planner_demo.config import PlannerConfig
+from planner_demo.cost import casadi_ops, plan_cost
 from planner_demo.risk import Obstacles
 
 _NO_STOP_M = 1e4
@@ -178,17 +180,10 @@ class TrajectoryOptimizer:
         kern = ca.exp(-0.5 * (dlon**2 * self._p_ilon + dlat**2 * self._p_ilat))
         risk = ca.sum1(self._p_ow * kern)
 
-        running = (
-            w.speed * ca.sumsqr(v[1:] - self._p_vref)
-            + w.accel * ca.sumsqr(a)
-            + w.jerk * ca.sumsqr(jerk)
-            + w.curvature_rate * ca.sumsqr(kappa - k_prev)
-            + w.lateral_accel * ca.sumsqr(lat_acc)
-            + w.lane_offset * ca.sumsqr(e_lat)
-            + w.stop_violation * ca.sumsqr(E)
-            + w.collision * ca.sum2(risk)
-        )
-        opti.minimize(-w.progress * s_lin[T - 1] + dt * running)
+        opti.minimize(plan_cost(
+            w, dt, s_lin[T - 1], v[1:] - self._p_vref, a, jerk, e_lat, risk,
+            curvature_rate=kappa - k_prev, lateral_accel=lat_acc, stop_excess=E, ops=casadi_ops(),
+        ))
         opts: dict[str, Any] = {
             "print_time": False,
             "expand": True,

@@ -9,11 +9,16 @@ One cycle (`PredictivePlanner.compute_planner_trajectory`):
    collision risk); candidates failing the safety test go to the back;
 4. the best ``refine_top`` candidates are refined by `TrajectoryOptimizer`; among the successful,
    safe refinements the cheapest wins;
-5. otherwise (IPOPT failed or hit its time limit, nothing safe, no lane, any exception) the fallback
-   is used and counted: comfortable braking along the current lane, or hard braking when comfortable
-   braking itself fails the safety test.
+5. otherwise (IPOPT failed or hit its time limit, nothing safe, no lane, any exception, a non-finite
+   plan) the fallback is used and counted: comfortable braking along the current lane, or hard braking
+   when comfortable braking itself fails the safety test.
 
-The planner never raises into the loop. `PlannerRunTimeWrapper` records each cycle's wall time.
+Predictions come in two tiers (`planner_demo.predictions`): the top tier conditional on each
+candidate, the cheap tier (every other agent observed now) shared by all; the risk, the safety test
+and the optimiser's obstacles use both.
+
+The planner never raises into the loop and never returns a non-finite trajectory; malformed inputs
+are refused earlier, when `PlannerInput`/`EgoState` are built. `PlannerRunTimeWrapper` records each cycle's wall time.
 """
 
 from __future__ import annotations
@@ -27,12 +32,13 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat
 from planner_demo.candidates import AgentsNow, CandidateSet, generate_candidates
-from planner_demo.config import CostWeights, PlannerConfig
+from planner_demo.config import PlannerConfig
+from planner_demo.cost import plan_cost
 from planner_demo.lanes import LaneGraph, LanePath, interp_polyline
 from planner_demo.optimizer import OptimizerProblem, OptimizerResult, TrajectoryOptimizer
-from planner_demo.predictions import PredictedAgents, PredictionProvider
-from planner_demo.risk import agent_weights, build_obstacles, plan_risk
-from planner_demo.state import EgoState, PlannedTrajectory, PlannerInput, PlannerOutput
+from planner_demo.predictions import PredictedAgents, PredictionProvider, TieredPredictions
+from planner_demo.risk import Obstacles, agent_weights, build_obstacles, plan_risk
+from planner_demo.state import EgoState, PlannedTrajectory, PlannerInput, PlannerInputError, PlannerOutput
 
 
 class AbstractPlanner(ABC):
@@ -93,12 +99,20 @@ class PlannerRunTimeWrapper(AbstractPlanner):
 
 
 @dataclass(frozen=True, eq=False)
-class _Scored:
-    """Per-candidate predictions context of one cycle."""
+class _Tier:
+    """One prediction tier with the agents' current headings and risk weights."""
 
     preds: PredictedAgents
     heading0: NDArrayFloat
     weight: NDArrayFloat
+
+
+@dataclass(frozen=True, eq=False)
+class _Scored:
+    """The predictions of one cycle, both tiers ready for the risk terms."""
+
+    preds: TieredPredictions
+    tiers: tuple[_Tier, _Tier]
 
 
 def project_points(path: LanePath, pts: NDArrayFloat) -> tuple[NDArrayFloat, NDArrayFloat]:
@@ -125,50 +139,6 @@ def project_points(path: LanePath, pts: NDArrayFloat) -> tuple[NDArrayFloat, NDA
     u = ab[i] / seg_len[:, None]
     r = pts - proj[rows, i]
     return s, u[:, 0] * r[:, 1] - u[:, 1] * r[:, 0]
-
-
-def plan_cost(
-    w: CostWeights,
-    dt_s: float,
-    progress_m: float,
-    speed: NDArrayFloat,
-    accel: NDArrayFloat,
-    accel0: float,
-    lateral_offset: NDArrayFloat,
-    risk: NDArrayFloat,
-    speed_limit_mps: float,
-    lane_change: bool,
-    on_route: bool,
-) -> float:
-    """The ranking cost of a plan (the optimiser's terms, with the speed term towards the limit).
-
-    Args:
-        w: weights.
-        dt_s: plan step.
-        progress_m: arc length reached at the horizon.
-        speed: (F,) speeds.
-        accel: (F,) accelerations.
-        accel0: current acceleration (for the first jerk).
-        lateral_offset: (F,) offsets from the reference path.
-        risk: (F,) collision risk per step.
-        speed_limit_mps: the path's speed limit.
-        lane_change: the plan changes lane.
-        on_route: the plan stays on the route.
-
-    Returns:
-        The cost.
-    """
-    jerk = np.diff(accel, prepend=accel0) / dt_s
-    running = (
-        w.speed * np.sum((speed - speed_limit_mps) ** 2)
-        + w.accel * np.sum(accel**2)
-        + w.jerk * np.sum(jerk**2)
-        + w.lane_offset * np.sum(lateral_offset**2)
-        + w.collision * np.sum(risk)
-    )
-    return float(
-        -w.progress * progress_m + dt_s * running + w.lane_change * lane_change + w.off_route * (not on_route)
-    )
 
 
 class PredictivePlanner(AbstractPlanner):
@@ -203,14 +173,28 @@ class PredictivePlanner(AbstractPlanner):
             current_input: the planner input.
 
         Returns:
-            The plan (never raises).
+            The plan: never raises and never non-finite (from a validated `PlannerInput`, whose
+            `EgoState` is finite, braking along the heading is always finite).
+
+        Raises:
+            PlannerInputError: ``current_input`` is not a `PlannerInput`.
         """
+        if not isinstance(current_input, PlannerInput):
+            raise PlannerInputError(f"current_input: expected a PlannerInput, got {type(current_input).__name__}")
         self.counters["cycles"] += 1
         try:
-            return self._plan(current_input)
+            out = self._plan(current_input)
         except Exception as exc:  # noqa: BLE001 - the loop must keep running
             self.counters["errors"] += 1
-            return self._fallback(current_input, None, None, f"error: {type(exc).__name__}: {exc}", {})
+            out = self._fallback(current_input, None, None, f"error: {type(exc).__name__}: {exc}", {})
+        if not out.trajectory.is_finite():
+            self.counters["non_finite_plans"] += 1
+            out = self._fallback(current_input, None, None, "non_finite_plan", out.timings_ms)
+        if not out.trajectory.is_finite():  # the lane path itself is broken: brake along the heading
+            out = replace(out, trajectory=self._braking(
+                current_input.ego, None, self.cfg.limits.comfort_brake_mps2, self.cfg.candidates.dt_s,
+                self.cfg.candidates.steps))
+        return out
 
     # -- internals -----------------------------------------------------------------------------
 
@@ -224,22 +208,29 @@ class PredictivePlanner(AbstractPlanner):
             length_m=sc.size_lw[mask, 0].astype(np.float64),
         )
 
-    def _context(self, inp: PlannerInput, preds: PredictedAgents) -> _Scored:
+    def _tier(self, inp: PlannerInput, preds: PredictedAgents) -> _Tier:
         sc = inp.scene
         rows = np.array([sc.index_of(int(i)) for i in preds.ids], dtype=np.int64)
         heading0 = sc.history_heading[rows, -1].astype(np.float64) if rows.size else np.zeros(0)
         xy = sc.current_xy[rows].astype(np.float64) if rows.size else np.zeros((0, 2))
         weight = agent_weights(inp.ego.xy, inp.ego.heading_rad, xy, heading0, self.cfg.risk, self.cfg.limits)
-        return _Scored(preds, heading0, weight)
+        return _Tier(preds, heading0, weight)
+
+    def _context(self, inp: PlannerInput, preds: TieredPredictions) -> _Scored:
+        return _Scored(preds, (self._tier(inp, preds.top), self._tier(inp, preds.cheap)))
 
     def _risk(self, ctx: _Scored, xy: NDArrayFloat, plan_index: int | None) -> NDArrayFloat:
-        """(P, F) risk of plans; ``plan_index`` picks one plan's predictions for all of them."""
-        p = ctx.preds
-        probs, means, cov = p.probs, p.means, p.cov_m2
-        if plan_index is not None:
-            j = min(plan_index, probs.shape[0] - 1)
-            probs, means, cov = probs[j : j + 1], means[j : j + 1], cov[j : j + 1]
-        return plan_risk(xy, probs, means, cov, p.size_lw, ctx.heading0, ctx.weight, self.cfg.risk, self.cfg.limits)
+        """(P, F) risk of plans against both tiers; ``plan_index`` picks one plan's conditionals for all."""
+        total = np.zeros(xy.shape[:2])
+        for tier in ctx.tiers:
+            p = tier.preds
+            probs, means, cov = p.probs, p.means, p.cov_m2
+            if plan_index is not None:
+                j = min(plan_index, probs.shape[0] - 1)
+                probs, means, cov = probs[j : j + 1], means[j : j + 1], cov[j : j + 1]
+            total = total + plan_risk(xy, probs, means, cov, p.size_lw, tier.heading0, tier.weight,
+                                      self.cfg.risk, self.cfg.limits)
+        return total
 
     def _unsafe(self, risk: NDArrayFloat, dt_s: float) -> bool:
         n = max(1, int(round(self.cfg.risk.check_horizon_s / dt_s)))
@@ -258,18 +249,15 @@ class PredictivePlanner(AbstractPlanner):
         preds = self.provider.predict(inp.scene, inp.budget, cands.xy)
         t2 = time.perf_counter()
         ctx = self._context(inp, preds)
-        risk = self._risk(ctx, cands.xy, None) if preds.conditional else self._risk(ctx, cands.xy, 0)
-        if preds.conditional and risk.shape[0] != cands.num:
-            raise ValueError(f"provider returned {risk.shape[0]} conditional sets for {cands.num} plans")
+        if preds.conditional and preds.top.probs.shape[0] != cands.num:
+            raise ValueError(f"provider returned {preds.top.probs.shape[0]} conditional sets for {cands.num} plans")
+        risk = self._risk(ctx, cands.xy, None)
         dt = cands.dt_s
         costs = np.empty(cands.num)
         unsafe = np.zeros(cands.num, dtype=bool)
         for p in range(cands.num):
-            costs[p] = plan_cost(
-                cfg.weights, dt, float(cands.s_m[p, -1]), cands.speed_mps[p], cands.accel_mps2[p],
-                inp.ego.accel_mps2, np.zeros(cands.xy.shape[1]), risk[p], float(cands.speed_limit_mps[p]),
-                bool(cands.lane_change[p]), bool(cands.on_route[p]),
-            )
+            costs[p] = self._cost(inp.ego, float(cands.s_m[p, -1]), cands.speed_mps[p], cands.accel_mps2[p],
+                                  np.zeros(cands.xy.shape[1]), risk[p], cands, p, dt)
             unsafe[p] = self._unsafe(risk[p], dt)
         order = np.lexsort((costs, unsafe))
         t3 = time.perf_counter()
@@ -290,10 +278,7 @@ class PredictivePlanner(AbstractPlanner):
                 continue
             path = cands.paths[int(cands.path_index[p])]
             s, lat = project_points(path, traj.xy[1:])
-            cost = plan_cost(
-                cfg.weights, dt, float(s[-1]), traj.speed_mps[1:], traj.accel_mps2[1:], inp.ego.accel_mps2,
-                lat, r, float(cands.speed_limit_mps[p]), bool(cands.lane_change[p]), bool(cands.on_route[p]),
-            )
+            cost = self._cost(inp.ego, float(s[-1]), traj.speed_mps[1:], traj.accel_mps2[1:], lat, r, cands, p, dt)
             if best is None or cost < best[0]:
                 best = (cost, p, traj, float(r[: self._check_steps(dt)].max(initial=0.0)))
         t4 = time.perf_counter()
@@ -323,6 +308,17 @@ class PredictivePlanner(AbstractPlanner):
             candidate_unsafe=unsafe,
         )
 
+    def _cost(
+        self, ego: EgoState, progress_m: float, speed: NDArrayFloat, accel: NDArrayFloat, lateral: NDArrayFloat,
+        risk: NDArrayFloat, cands: CandidateSet, p: int, dt_s: float,
+    ) -> float:
+        """The ranking cost (`planner_demo.cost.plan_cost`, speed term towards the path's limit)."""
+        return float(plan_cost(
+            self.cfg.weights, dt_s, progress_m, speed - float(cands.speed_limit_mps[p]), accel,
+            np.diff(accel, prepend=ego.accel_mps2) / dt_s, lateral, risk,
+            lane_change=bool(cands.lane_change[p]), on_route=bool(cands.on_route[p]),
+        ))
+
     def _check_steps(self, dt_s: float) -> int:
         return max(1, int(round(self.cfg.risk.check_horizon_s / dt_s)))
 
@@ -347,9 +343,11 @@ class PredictivePlanner(AbstractPlanner):
         v_mid = np.maximum(0.5 * (v[:-1] + v[1:]), 0.5)
         kappa = np.clip(np.diff(heading) / (v_mid * dt), -lim.max_curvature_1pm, lim.max_curvature_1pm)
         idx = np.clip(np.round(t_grid / cands.dt_s).astype(np.int64) - 1, 0, cands.xy.shape[1] - 1)
-        probs, means, cov = ctx.preds.for_plan(p)
-        obs = build_obstacles(probs, means, cov, ctx.preds.size_lw, ctx.heading0, ctx.weight,
-                              self.cfg.risk, lim, steps=idx)
+        obs = Obstacles.concat([
+            (build_obstacles(*tier.preds.for_plan(p), tier.preds.size_lw, tier.heading0, tier.weight,
+                             self.cfg.risk, lim, steps=idx), tier.preds.num_agents)
+            for tier in ctx.tiers
+        ])
         if obs.num > self.cfg.risk.max_obstacles:
             # keep the pairs that come closest to the reference (with a widened kernel)
             d = ref_xy[None] - obs.xy
@@ -426,7 +424,7 @@ class PredictivePlanner(AbstractPlanner):
                 risk = float(self._risk(ctx, traj.xy[None, 1:], 0)[0][: self._check_steps(dt)].max(initial=0.0))
         self.counters[f"fallback_{kind}"] += 1
         self.counters[f"fallback_reason_{reason.split(':')[0]}"] += 1
-        preds = ctx.preds if ctx is not None else PredictedAgents.empty(dt, steps)
+        preds = ctx.preds if ctx is not None else TieredPredictions.empty(dt, steps)
         return PlannerOutput(
             trajectory=traj,
             candidates_xy=cands.xy if cands is not None else np.zeros((0, steps, 2)),

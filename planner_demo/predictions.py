@@ -1,21 +1,33 @@
 """Prediction providers: one small protocol in front of every way the planner gets agent futures.
 
 A provider takes the current `Scene`, a budget and the candidate ego plans and returns
-`PredictedAgents`: for the N agents chosen for prediction, per candidate plan (or one set shared by
-all plans), K modes with probabilities, mean positions and a 2x2 position covariance per step.
+`TieredPredictions`, two tiers that together cover every agent observed now (issue 11):
+
+- the **top tier** (`TieredPredictions.top`): the N agents chosen for full prediction, per
+  candidate plan (``predict_conditional``: one batched call for all P plans) or one set shared by all
+  plans (``cv``);
+- the **cheap tier** (`TieredPredictions.cheap`): every other agent valid at the current step, with
+  one prediction shared by all plans. ``cheap="marginal"`` (the default, see below) uses the model's
+  marginal (one query row per agent, from the encoding ``select`` already made), ``cheap="cv"``
+  constant velocity; agents the model never sees (beyond its agent cap) always get constant velocity.
+
+The planner's collision risk, safety test and optimiser obstacles use both tiers. Each result counts
+what was computed: query-head rows (query x predicted agent pairs) spent on conditionals
+(``P * N``) and on marginals (the cheap-tier agents with a model marginal).
 
 Providers live in a registry (`PROVIDERS`, `register_provider`, `make_provider`), so the closed loop
 never matches strategy strings:
 
-- ``cv``: the nearest ``budget`` agents, one constant-velocity mode each (no model needed): the
-  means of ``cbp_prio.metrics.constant_velocity_gmm``, with a covariance aligned with the velocity
+- ``cv``: the nearest ``budget`` agents in the top tier, everyone at constant velocity (no model):
+  the means of ``cbp_prio.metrics.constant_velocity_gmm``, with a covariance aligned with the velocity
   (along-track sigma ``0.5 + 0.5 t`` m, cross-track ``0.3 + 0.1 t`` m: a car keeps its lane far
   better than its speed);
-- ``distance``, ``mi``: ``cbp_prio.select`` with that strategy, then ``cbp_prio.predict_conditional``
-  for all candidate plans in one batched call;
-- ``all``: every agent predicted by the model (budget ignored).
+- ``distance``, ``mi``, ``hybrid``: ``cbp_prio.select`` with that strategy, then
+  ``cbp_prio.predict_conditional`` for all candidate plans in one batched call;
+- ``all``: every agent the model sees predicted conditionally (budget ignored);
+- ``cheap``: the cheap tier only (no conditional prediction, budget ignored): the baseline of budget 0.
 
-Shapes: P candidate plans, N predicted agents, K modes, F future steps.
+Shapes: P candidate plans, N top-tier agents, M cheap-tier agents, K modes, F future steps.
 """
 
 from __future__ import annotations
@@ -23,11 +35,11 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Final, Protocol
+from typing import Any, Final, Literal, Protocol
 
 import numpy as np
 
-from cbp_prio.array_types import NDArrayFloat, NDArrayInt
+from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
 from cbp_prio.scene import Scene
 
 CV_SIGMA0_M: Final = 0.5
@@ -39,6 +51,11 @@ CV_LATERAL_SIGMA0_M: Final = 0.3
 CV_LATERAL_GROWTH_MPS: Final = 0.1
 """Growth of the cross-track standard deviation per second."""
 
+CheapTier = Literal["marginal", "cv"]
+"""How the cheap tier predicts: the model's marginal, or constant velocity."""
+CHEAP_TIERS: Final = ("marginal", "cv")
+DEFAULT_CHEAP_TIER: Final[CheapTier] = "marginal"
+
 
 class ProviderUnavailableError(RuntimeError):
     """A provider's dependencies (the ONNX model, ``cbp_prio.select``) are not available."""
@@ -46,7 +63,7 @@ class ProviderUnavailableError(RuntimeError):
 
 @dataclass(frozen=True, eq=False)
 class PredictedAgents:
-    """Futures of the predicted agents, per candidate plan or shared by all plans.
+    """Futures of one tier's agents, per candidate plan or shared by all plans.
 
     Attributes:
         ids: (N,) int64 ids of the predicted agents.
@@ -55,9 +72,6 @@ class PredictedAgents:
         means: (Pp, N, K, F, 2) world-frame mean positions [m] at ``dt_s`` steps from now.
         cov_m2: (Pp, N, K, F, 2, 2) position covariance [m^2].
         dt_s: step of ``means``.
-        context_ids: ids in the scene that were not predicted.
-        scores: score per scene id (MI in nats, negative distance for ``cv``).
-        timings_ms: named timings of the provider.
     """
 
     ids: NDArrayInt
@@ -66,9 +80,6 @@ class PredictedAgents:
     means: NDArrayFloat
     cov_m2: NDArrayFloat
     dt_s: float
-    context_ids: NDArrayInt = field(default_factory=lambda: np.zeros(0, np.int64))
-    scores: dict[int, float] = field(default_factory=dict)
-    timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property
     def num_agents(self) -> int:
@@ -113,26 +124,77 @@ class PredictedAgents:
         )
 
 
+@dataclass(frozen=True, eq=False)
+class TieredPredictions:
+    """Both tiers of one planning cycle and what they cost.
+
+    Attributes:
+        top: the agents chosen for full (plan-conditional) prediction.
+        cheap: every other agent observed now, one prediction shared by all plans (Pp = 1).
+        cheap_is_model: (M,) bool, the cheap-tier agent has the model's marginal (else constant velocity).
+        rows_conditional: query-head rows (query x predicted agent pairs) spent on conditionals, P * N.
+        rows_marginal: query-head rows whose marginals the cheap tier uses (one per model-covered agent).
+        scores: score per scene id (MI in nats, negative distance for ``distance``/``cv``).
+        timings_ms: named timings of the provider.
+    """
+
+    top: PredictedAgents
+    cheap: PredictedAgents
+    cheap_is_model: NDArrayBool
+    rows_conditional: int = 0
+    rows_marginal: int = 0
+    scores: dict[int, float] = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def conditional(self) -> bool:
+        """Whether the top tier differs per candidate plan."""
+        return self.top.conditional
+
+    def covered_ids(self) -> NDArrayInt:
+        """(N + M,) ids of every agent either tier predicts.
+
+        Returns:
+            The ids, top tier first.
+        """
+        return np.concatenate([self.top.ids, self.cheap.ids]).astype(np.int64)
+
+    @staticmethod
+    def empty(dt_s: float, future_steps: int) -> TieredPredictions:
+        """No agents in either tier (the fallback before any prediction ran).
+
+        Args:
+            dt_s: step of the (empty) futures.
+            future_steps: F.
+
+        Returns:
+            Empty tiers.
+        """
+        e = PredictedAgents.empty(dt_s, future_steps)
+        return TieredPredictions(top=e, cheap=e, cheap_is_model=np.zeros(0, dtype=bool))
+
+
 class PredictionProvider(Protocol):
     """Anything that predicts the agents of a scene for a set of candidate ego plans."""
 
     name: str
 
-    def predict(self, scene: Scene, budget: int | None, ego_plans: NDArrayFloat) -> PredictedAgents:
-        """Predict the chosen agents.
+    def predict(self, scene: Scene, budget: int | None, ego_plans: NDArrayFloat) -> TieredPredictions:
+        """Predict every agent observed now, the chosen ones for each plan.
 
         Args:
             scene: the current scene (ego at ``scene.ego_index``).
-            budget: at most this many agents are predicted; ``None`` predicts everyone.
+            budget: at most this many agents get the top tier; ``None`` puts everyone there.
             ego_plans: (P, F, 2) candidate ego plans, world frame, at the scene's ``dt_s``.
 
         Returns:
-            The predicted agents (their futures at the plans' step).
+            Both tiers (their futures at the plans' step).
         """
         ...
 
 
-ProviderFactory = Callable[[], PredictionProvider]
+ProviderFactory = Callable[[str], PredictionProvider]
+"""Builds a provider given the cheap tier (`CHEAP_TIERS`)."""
 PROVIDERS: dict[str, ProviderFactory] = {}
 
 
@@ -153,22 +215,26 @@ def register_provider(name: str) -> Callable[[ProviderFactory], ProviderFactory]
     return deco
 
 
-def make_provider(name: str) -> PredictionProvider:
+def make_provider(name: str, cheap: str = DEFAULT_CHEAP_TIER) -> PredictionProvider:
     """Build a registered provider.
 
     Args:
         name: a key of `PROVIDERS`.
+        cheap: the cheap tier, one of `CHEAP_TIERS`.
 
     Returns:
         The provider.
 
     Raises:
         KeyError: unknown name (the message lists the known ones).
+        ValueError: unknown cheap tier.
         ProviderUnavailableError: the provider's model or runtime is missing.
     """
     if name not in PROVIDERS:
         raise KeyError(f"unknown prediction strategy {name!r}; known: {sorted(PROVIDERS)}")
-    return PROVIDERS[name]()
+    if cheap not in CHEAP_TIERS:
+        raise ValueError(f"cheap tier: expected one of {CHEAP_TIERS}, got {cheap!r}")
+    return PROVIDERS[name](cheap)
 
 
 def gmm_to_arrays(gmm: Any) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
@@ -186,11 +252,23 @@ def gmm_to_arrays(gmm: Any) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
     return probs, means, cov
 
 
-def _nearest_agents(scene: Scene, budget: int | None) -> tuple[NDArrayInt, NDArrayInt, dict[int, float]]:
-    """Indices of the ``budget`` nearest valid non-ego agents, the rest, and -distance scores."""
-    valid = scene.current_valid.copy()
+def observed_others(scene: Scene) -> NDArrayInt:
+    """Rows of the agents valid at the current step, the ego excluded.
+
+    Args:
+        scene: the scene.
+
+    Returns:
+        (A',) int64 row indices.
+    """
+    valid = np.asarray(scene.current_valid, dtype=bool).copy()
     valid[scene.ego_index] = False
-    idx = np.flatnonzero(valid)
+    return np.flatnonzero(valid).astype(np.int64)
+
+
+def _nearest_agents(scene: Scene, budget: int | None) -> tuple[NDArrayInt, NDArrayInt, dict[int, float]]:
+    """Rows of the ``budget`` nearest observed agents, the rest, and -distance scores."""
+    idx = observed_others(scene)
     d = np.linalg.norm(scene.current_xy[idx] - scene.current_xy[scene.ego_index], axis=-1)
     order = idx[np.argsort(d, kind="stable")]
     n = order.size if budget is None else max(0, min(budget, order.size))
@@ -231,64 +309,136 @@ def constant_velocity_arrays(
     return np.ones((xy.shape[0], 1)), means, cov
 
 
-@register_provider("cv")
+def _cv_rows(scene: Scene, rows: NDArrayInt, future_steps: int) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
+    return constant_velocity_arrays(
+        scene.current_xy[rows].astype(np.float64),
+        scene.history_velocity[rows, -1].astype(np.float64),
+        scene.history_heading[rows, -1].astype(np.float64),
+        future_steps,
+        scene.dt_s,
+    )
+
+
+def cheap_tier(
+    scene: Scene,
+    top_ids: NDArrayInt,
+    future_steps: int,
+    marginal_ids: NDArrayInt | None = None,
+    marginal: tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat] | None = None,
+) -> tuple[PredictedAgents, NDArrayBool]:
+    """The cheap tier: every agent observed now that the top tier does not predict.
+
+    Agents in ``marginal_ids`` get the model's marginal, every other one constant velocity (its
+    single mode padded with zero-probability copies to the model's K).
+
+    Args:
+        scene: the scene.
+        top_ids: (N,) ids of the top tier.
+        future_steps: F.
+        marginal_ids: (M',) ids with a model marginal, aligned with ``marginal``.
+        marginal: probs (M', K), means (M', K, F, 2), cov_m2 (M', K, F, 2, 2) world frame.
+
+    Returns:
+        The tier (Pp = 1) and the (M,) bool mask of its agents with a model marginal.
+
+    Raises:
+        ValueError: ``marginal`` does not match ``marginal_ids`` or the horizon.
+    """
+    top = {int(i) for i in np.asarray(top_ids).reshape(-1)}
+    rows = np.array([r for r in observed_others(scene) if int(scene.ids[r]) not in top], dtype=np.int64)
+    ids = scene.ids[rows].astype(np.int64)
+    m_ids = np.zeros(0, np.int64) if marginal_ids is None else np.asarray(marginal_ids, dtype=np.int64).reshape(-1)
+    k = 1
+    if marginal is not None:
+        probs_m, means_m, cov_m = marginal
+        if probs_m.shape[0] != m_ids.shape[0] or means_m.shape[2] != future_steps:
+            raise ValueError(f"cheap tier: marginals of shape {means_m.shape} for {m_ids.shape[0]} ids and "
+                             f"F = {future_steps}")
+        k = max(1, int(probs_m.shape[1]))
+    where = {int(i): j for j, i in enumerate(m_ids)}
+    n = rows.shape[0]
+    probs = np.zeros((n, k))
+    means = np.zeros((n, k, future_steps, 2))
+    cov = np.zeros((n, k, future_steps, 2, 2))
+    is_model = np.array([int(i) in where for i in ids], dtype=bool)
+    if marginal is not None and is_model.any():
+        src = np.array([where[int(i)] for i in ids[is_model]], dtype=np.int64)
+        probs[is_model], means[is_model], cov[is_model] = probs_m[src], means_m[src], cov_m[src]
+    if (~is_model).any():
+        p1, m1, c1 = _cv_rows(scene, rows[~is_model], future_steps)
+        probs[~is_model, :1] = p1
+        means[~is_model] = m1  # broadcast over the K copies
+        cov[~is_model] = c1
+    tier = PredictedAgents(
+        ids=ids, size_lw=scene.size_lw[rows].astype(np.float64), probs=probs[None], means=means[None],
+        cov_m2=cov[None], dt_s=scene.dt_s,
+    )
+    return tier, is_model
+
+
 @dataclass
 class ConstantVelocityProvider:
-    """The nearest ``budget`` agents, each with one constant-velocity mode (no model)."""
+    """The nearest ``budget`` agents in the top tier, every agent at constant velocity (no model).
+
+    Attributes:
+        name: the registry name.
+    """
 
     name: str = "cv"
 
-    def predict(self, scene: Scene, budget: int | None, ego_plans: NDArrayFloat) -> PredictedAgents:
-        """Predict the nearest agents at constant velocity.
+    def predict(self, scene: Scene, budget: int | None, ego_plans: NDArrayFloat) -> TieredPredictions:
+        """Predict every observed agent at constant velocity, the nearest ``budget`` in the top tier.
 
         Args:
             scene: the current scene.
-            budget: agents predicted at most; ``None`` for all.
+            budget: top-tier agents at most; ``None`` for all.
             ego_plans: (P, F, 2) candidate plans (only F and the step are used).
 
         Returns:
-            Futures shared by all plans (Pp = 1).
+            Both tiers, shared by all plans (Pp = 1), no query-head rows.
         """
         t0 = time.perf_counter()
         future_steps = int(ego_plans.shape[1])
-        chosen, rest, scores = _nearest_agents(scene, budget)
-        if chosen.size == 0:
-            return PredictedAgents.empty(scene.dt_s, future_steps)
-        probs, means, cov = constant_velocity_arrays(
-            scene.current_xy[chosen].astype(np.float64),
-            scene.history_velocity[chosen, -1].astype(np.float64),
-            scene.history_heading[chosen, -1].astype(np.float64),
-            future_steps,
-            scene.dt_s,
-        )
-        return PredictedAgents(
-            ids=scene.ids[chosen].astype(np.int64),
-            size_lw=scene.size_lw[chosen].astype(np.float64),
-            probs=probs[None],
-            means=means[None],
-            cov_m2=cov[None],
-            dt_s=scene.dt_s,
-            context_ids=scene.ids[rest].astype(np.int64),
-            scores=scores,
-            timings_ms={"predict": 1e3 * (time.perf_counter() - t0)},
-        )
+        chosen, _, scores = _nearest_agents(scene, budget)
+        if chosen.size:
+            probs, means, cov = _cv_rows(scene, chosen, future_steps)
+            top = PredictedAgents(
+                ids=scene.ids[chosen].astype(np.int64), size_lw=scene.size_lw[chosen].astype(np.float64),
+                probs=probs[None], means=means[None], cov_m2=cov[None], dt_s=scene.dt_s,
+            )
+        else:
+            top = PredictedAgents.empty(scene.dt_s, future_steps)
+        cheap, is_model = cheap_tier(scene, top.ids, future_steps)
+        return TieredPredictions(top=top, cheap=cheap, cheap_is_model=is_model, scores=scores,
+                                 timings_ms={"predict": 1e3 * (time.perf_counter() - t0)})
+
+
+@register_provider("cv")
+def _cv_provider(cheap: str) -> PredictionProvider:
+    return ConstantVelocityProvider()
 
 
 @dataclass
 class CbpProvider:
-    """``cbp_prio.select`` with a strategy, then one batched ``cbp_prio.predict_conditional``.
+    """``cbp_prio.select`` with a strategy, one batched ``predict_conditional``, and the cheap tier.
 
     Attributes:
-        strategy: the selection strategy passed to ``cbp_prio.select`` ("mi", "distance").
-        predict_all: ignore the budget and predict every agent.
+        strategy: the selection strategy passed to ``cbp_prio.select`` ("mi", "distance", "hybrid").
+        predict_all: ignore the budget and predict every agent the model sees conditionally.
+        cheap_only: ignore the budget and predict no agent conditionally (the budget-0 baseline).
+        cheap: the cheap tier of the agents not predicted conditionally (`CHEAP_TIERS`).
         name: the registry name.
     """
 
     strategy: str
     predict_all: bool = False
+    cheap_only: bool = False
+    cheap: str = DEFAULT_CHEAP_TIER
     name: str = ""
 
     def __post_init__(self) -> None:
+        if self.cheap not in CHEAP_TIERS:
+            raise ValueError(f"cheap tier: expected one of {CHEAP_TIERS}, got {self.cheap!r}")
         try:
             import cbp_prio
             from cbp_prio.runtime import Predictor
@@ -303,59 +453,77 @@ class CbpProvider:
                 f"cbp_prio.predict_conditional (the ONNX runtime): {exc}"
             ) from exc
         if not self.name:
-            self.name = "all" if self.predict_all else self.strategy
+            self.name = "all" if self.predict_all else ("cheap" if self.cheap_only else self.strategy)
 
-    def predict(self, scene: Scene, budget: int | None, ego_plans: NDArrayFloat) -> PredictedAgents:
-        """Select agents and predict them conditioned on every candidate plan.
+    def _budget(self, scene: Scene, budget: int | None) -> int:
+        if self.cheap_only:
+            return 0
+        return scene.num_agents if (budget is None or self.predict_all) else int(budget)
+
+    def predict(self, scene: Scene, budget: int | None, ego_plans: NDArrayFloat) -> TieredPredictions:
+        """Select agents, predict them given every candidate plan, and the others cheaply.
 
         Args:
             scene: the current scene.
-            budget: agents predicted at most; ``None`` (or ``predict_all``) for all.
+            budget: top-tier agents at most; ``None`` (or ``predict_all``) for all.
             ego_plans: (P, F, 2) candidate ego plans, world frame.
 
         Returns:
-            Conditional futures (Pp = P).
+            Both tiers; the top tier conditional (Pp = P) unless it is empty.
         """
         future_steps = int(ego_plans.shape[1])
-        n_budget = scene.num_agents if (budget is None or self.predict_all) else int(budget)
         t0 = time.perf_counter()
-        selection = self._select(scene, n_budget, strategy=self.strategy, predictor=self._predictor)
+        selection = self._select(scene, self._budget(scene, budget), strategy=self.strategy,
+                                 predictor=self._predictor)
         t1 = time.perf_counter()
         ids = np.asarray(selection.selected_ids, dtype=np.int64)
-        context = np.asarray(getattr(selection, "context_ids", np.zeros(0)), dtype=np.int64)
-        scores = {int(k): float(v) for k, v in dict(getattr(selection, "scores", {})).items()}
-        if ids.size == 0:
-            out = PredictedAgents.empty(scene.dt_s, future_steps)
-            return PredictedAgents(**{**out.__dict__, "context_ids": context, "scores": scores})
-        gmm = self._predict_conditional(scene, selection, np.asarray(ego_plans, dtype=np.float64), self._predictor)
+        scores = {int(k): float(v) for k, v in dict(selection.scores).items()}
+        top = PredictedAgents.empty(scene.dt_s, future_steps)
+        if ids.size:
+            gmm = self._predict_conditional(scene, selection, np.asarray(ego_plans, dtype=np.float64),
+                                            self._predictor)
+            probs, means, cov = gmm_to_arrays(gmm)
+            rows = np.array([scene.index_of(int(i)) for i in ids], dtype=np.int64)
+            top = PredictedAgents(ids=ids, size_lw=scene.size_lw[rows].astype(np.float64), probs=probs,
+                                  means=means, cov_m2=cov, dt_s=scene.dt_s)
         t2 = time.perf_counter()
-        probs, means, cov = gmm_to_arrays(gmm)
-        rows = np.array([scene.index_of(int(i)) for i in ids], dtype=np.int64)
-        timings = {"select": 1e3 * (t1 - t0), "predict_conditional": 1e3 * (t2 - t1)}
-        timings.update({f"select.{k}": float(v) for k, v in dict(getattr(selection, "timings_ms", {})).items()})
-        return PredictedAgents(
-            ids=ids,
-            size_lw=scene.size_lw[rows].astype(np.float64),
-            probs=probs,
-            means=means,
-            cov_m2=cov,
-            dt_s=scene.dt_s,
-            context_ids=context,
-            scores=scores,
-            timings_ms=timings,
+        context = np.asarray(selection.context_ids, dtype=np.int64)
+        marginal = None
+        if self.cheap == "marginal" and context.size and selection.encoded is not None:
+            given = getattr(selection, "context_marginals", None)  # from select's own call, when offered
+            gmm_m = given if given is not None else self._predictor.predict(selection.encoded, None, context)[0]
+            marginal = gmm_to_arrays(gmm_m)
+        cheap, is_model = cheap_tier(scene, ids, future_steps, context if marginal is not None else None, marginal)
+        t3 = time.perf_counter()
+        timings = {"select": 1e3 * (t1 - t0), "predict_conditional": 1e3 * (t2 - t1), "cheap": 1e3 * (t3 - t2)}
+        timings.update({f"select.{k}": float(v) for k, v in dict(selection.timings_ms).items()})
+        return TieredPredictions(
+            top=top, cheap=cheap, cheap_is_model=is_model,
+            rows_conditional=int(ego_plans.shape[0] * ids.size) if ids.size else 0,
+            rows_marginal=int(is_model.sum()), scores=scores, timings_ms=timings,
         )
 
 
 @register_provider("mi")
-def _mi_provider() -> PredictionProvider:
-    return CbpProvider(strategy="mi", name="mi")
+def _mi_provider(cheap: str) -> PredictionProvider:
+    return CbpProvider(strategy="mi", cheap=cheap, name="mi")
 
 
 @register_provider("distance")
-def _distance_provider() -> PredictionProvider:
-    return CbpProvider(strategy="distance", name="distance")
+def _distance_provider(cheap: str) -> PredictionProvider:
+    return CbpProvider(strategy="distance", cheap=cheap, name="distance")
+
+
+@register_provider("hybrid")
+def _hybrid_provider(cheap: str) -> PredictionProvider:
+    return CbpProvider(strategy="hybrid", cheap=cheap, name="hybrid")
 
 
 @register_provider("all")
-def _all_provider() -> PredictionProvider:
-    return CbpProvider(strategy="distance", predict_all=True, name="all")
+def _all_provider(cheap: str) -> PredictionProvider:
+    return CbpProvider(strategy="distance", predict_all=True, cheap=cheap, name="all")
+
+
+@register_provider("cheap")
+def _cheap_provider(cheap: str) -> PredictionProvider:
+    return CbpProvider(strategy="distance", cheap_only=True, cheap=cheap, name="cheap")

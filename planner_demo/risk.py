@@ -72,6 +72,25 @@ class Obstacles:
         return Obstacles(self.xy[index], self.cos[index], self.sin[index], self.inv_lon2[index],
                          self.inv_lat2[index], self.weight[index], self.agent[index])
 
+    @staticmethod
+    def concat(parts: list[tuple[Obstacles, int]]) -> Obstacles:
+        """Obstacles of several tiers in one set, ``agent`` indices offset by the earlier tiers' agents.
+
+        Args:
+            parts: (obstacles, number of agents they were built from) per tier, same time grid.
+
+        Returns:
+            The union.
+        """
+        offsets = np.cumsum([0] + [n for _, n in parts[:-1]])
+        obs = [o for o, _ in parts]
+        return Obstacles(
+            np.concatenate([o.xy for o in obs]), np.concatenate([o.cos for o in obs]),
+            np.concatenate([o.sin for o in obs]), np.concatenate([o.inv_lon2 for o in obs]),
+            np.concatenate([o.inv_lat2 for o in obs]), np.concatenate([o.weight for o in obs]),
+            np.concatenate([o.agent + float(off) for o, off in zip(obs, offsets, strict=True)]),
+        )
+
     def peak_weight(self) -> NDArrayFloat:
         """Largest weight of each obstacle over the steps.
 

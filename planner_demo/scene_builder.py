@@ -8,6 +8,7 @@ Shapes: n vehicles in a snapshot, A agents in the scene, H history steps, L lane
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -15,6 +16,7 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat, NDArrayInt
 from cbp_prio.config import TrafficLightState
+from cbp_prio.geometry import wrap_angle
 from cbp_prio.scene import Scene
 from cbp_prio.sources.sumo.network_map import NetworkMap
 
@@ -26,10 +28,9 @@ def sumo_heading(angle_deg: float) -> float:
         angle_deg: SUMO angle.
 
     Returns:
-        Heading [rad] in (-pi, pi].
+        Heading [rad] in [-pi, pi).
     """
-    h = np.radians(90.0 - angle_deg)
-    return float(np.arctan2(np.sin(h), np.cos(h)))
+    return wrap_angle(math.radians(90.0 - angle_deg))
 
 
 def sumo_angle(heading_rad: float) -> float:

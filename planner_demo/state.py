@@ -1,17 +1,25 @@
 """Frozen data passed between the loop, the planner and its parts (nuplan-style planner contract).
 
+Inputs validate themselves on construction: a non-finite or mistyped field raises `PlannerInputError`
+naming the field, so the planner never sees a NaN state (and so never plans from one).
+
 Shapes: F plan steps, P candidate plans.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat
 from cbp_prio.scene import Scene
-from planner_demo.predictions import PredictedAgents
+from planner_demo.predictions import TieredPredictions
+
+
+class PlannerInputError(ValueError):
+    """A planner input (ego state, scene, route, budget) is malformed; the message names the field."""
 
 
 @dataclass(frozen=True)
@@ -35,6 +43,16 @@ class EgoState:
     accel_mps2: float = 0.0
     curvature_1pm: float = 0.0
     time_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+                raise PlannerInputError(f"EgoState.{f.name}: expected a number, got {type(value).__name__}")
+            if not math.isfinite(float(value)):
+                raise PlannerInputError(f"EgoState.{f.name}: must be finite, got {float(value)}")
+        if self.speed_mps < 0.0:
+            raise PlannerInputError(f"EgoState.speed_mps: must be >= 0, got {self.speed_mps}")
 
     @property
     def xy(self) -> NDArrayFloat:
@@ -62,6 +80,18 @@ class PlannerInput:
     stop_lane_ids: frozenset[str] = frozenset()
     iteration: int = 0
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.ego, EgoState):
+            raise PlannerInputError(f"PlannerInput.ego: expected an EgoState, got {type(self.ego).__name__}")
+        if not isinstance(self.scene, Scene):
+            raise PlannerInputError(f"PlannerInput.scene: expected a cbp_prio.Scene, got {type(self.scene).__name__}")
+        if not isinstance(self.route_edges, tuple) or not all(isinstance(e, str) and e for e in self.route_edges):
+            raise PlannerInputError(f"PlannerInput.route_edges: expected a tuple of edge ids, got {self.route_edges!r}")
+        if self.budget is not None and (
+            isinstance(self.budget, bool) or not isinstance(self.budget, int | np.integer) or self.budget < 0
+        ):
+            raise PlannerInputError(f"PlannerInput.budget: expected None or an int >= 0, got {self.budget!r}")
+
 
 @dataclass(frozen=True, eq=False)
 class PlannedTrajectory:
@@ -80,6 +110,17 @@ class PlannedTrajectory:
     heading_rad: NDArrayFloat
     speed_mps: NDArrayFloat
     accel_mps2: NDArrayFloat
+
+    def is_finite(self) -> bool:
+        """Whether every number of the plan is finite.
+
+        Returns:
+            True when the plan can be executed.
+        """
+        return bool(
+            math.isfinite(self.dt_s)
+            and all(np.all(np.isfinite(a)) for a in (self.xy, self.heading_rad, self.speed_mps, self.accel_mps2))
+        )
 
     @property
     def times_s(self) -> NDArrayFloat:
@@ -117,7 +158,7 @@ class PlannerOutput:
         chosen: index of the candidate the plan was refined from (-1: fallback).
         fallback: "" or the fallback used ("comfort_brake", "hard_brake").
         fallback_reason: "" or why ("ipopt_failed", "unsafe", "no_lane", "error: ...").
-        predictions: the predictions the plan was made with.
+        predictions: the predictions (both tiers) the plan was made with.
         risk: collision risk of the plan (the safety test's value).
         solver_status: IPOPT return status of each refined candidate.
         timings_ms: named timings of the cycle.
@@ -131,7 +172,7 @@ class PlannerOutput:
     chosen: int
     fallback: str
     fallback_reason: str
-    predictions: PredictedAgents
+    predictions: TieredPredictions
     risk: float
     solver_status: tuple[str, ...] = ()
     timings_ms: dict[str, float] = field(default_factory=dict)

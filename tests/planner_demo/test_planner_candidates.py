@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,11 +15,13 @@ from planner_demo.lanes import LaneGraph, project_on_polyline
 from planner_demo.predictions import PROVIDERS, ProviderUnavailableError, make_provider
 from planner_demo.state import EgoState
 
+Fixture = Callable[..., Any]
+"""A fixture factory of conftest.py."""
 ROUTE = ("m0", "m1", "m2", "m3")
 
 
 @pytest.mark.parametrize("speed", [0.0, 8.0, 20.0], ids=["standstill", "8mps", "20mps"])
-def test_candidates_shape_and_lanes(highway_graph: LaneGraph, ego_on_m0: Callable, speed: float) -> None:
+def test_candidates_shape_and_lanes(highway_graph: LaneGraph, ego_on_m0: Fixture, speed: float) -> None:
     ego = ego_on_m0(40.0, speed)
     cands = generate_candidates(highway_graph, ego, ROUTE, AgentsNow.none(), CandidateConfig(), VehicleLimits())
     assert cands is not None
@@ -27,8 +30,8 @@ def test_candidates_shape_and_lanes(highway_graph: LaneGraph, ego_on_m0: Callabl
     assert np.isfinite(cands.xy).all()
     assert {lab.split("/")[0] for lab in cands.labels} == {"keep", "left"}  # m0 has 2 lanes, ego on the right
     lane = highway_graph.lane("m0_0")
-    for p in np.flatnonzero([lab.startswith("keep/") for lab in cands.labels]):
-        offsets = [abs(project_on_polyline(lane.shape_xy, lane.arc_m, pt)[1]) for pt in cands.xy[p]
+    for keep in np.flatnonzero([lab.startswith("keep/") for lab in cands.labels]):
+        offsets = [abs(project_on_polyline(lane.shape_xy, lane.arc_m, pt)[1]) for pt in cands.xy[keep]
                    if project_on_polyline(lane.shape_xy, lane.arc_m, pt)[0] < lane.length_m - 1.0]
         assert max(offsets, default=0.0) < 0.3  # keep-lane plans stay on the lane centreline
     assert (np.diff(cands.s_m, axis=1) >= -1e-9).all()  # never backwards
@@ -41,7 +44,7 @@ def test_candidates_shape_and_lanes(highway_graph: LaneGraph, ego_on_m0: Callabl
     assert after and max(after) < 0.3  # on the left lane's centreline once the change is done
 
 
-def test_follow_profile_stays_behind_leader(highway_graph: LaneGraph, ego_on_m0: Callable) -> None:
+def test_follow_profile_stays_behind_leader(highway_graph: LaneGraph, ego_on_m0: Fixture) -> None:
     ego = ego_on_m0(40.0, 15.0)
     d = np.array([np.cos(ego.heading_rad), np.sin(ego.heading_rad)])
     leader = AgentsNow(xy=(ego.xy + 25.0 * d)[None], velocity=(5.0 * d)[None], length_m=np.array([4.8]))
@@ -52,22 +55,28 @@ def test_follow_profile_stays_behind_leader(highway_graph: LaneGraph, ego_on_m0:
     assert (cands.s_m[p] < lead_s - 4.8).all()
 
 
-def test_registry_and_cv_provider(make_scene: Callable, ego_on_m0: Callable) -> None:
-    assert {"mi", "distance", "all", "cv"} <= set(PROVIDERS)
+def test_registry_and_cv_provider(make_scene: Fixture, ego_on_m0: Fixture) -> None:
+    assert {"mi", "distance", "hybrid", "all", "cheap", "cv"} <= set(PROVIDERS)
     with pytest.raises(KeyError, match="known"):
         make_provider("nope")
+    with pytest.raises(ValueError, match="cheap tier"):
+        make_provider("cv", "psychic")
     ego = EgoState(0.0, 0.0, 0.0, 10.0)
     scene: Scene = make_scene(ego, [(30.0, 0.0, 0.0, 5.0), (10.0, 3.5, 0.0, 10.0), (-50.0, 0.0, 0.0, 10.0)])
     preds = make_provider("cv").predict(scene, 2, np.zeros((5, 40, 2)))
-    assert preds.ids.tolist() == [2, 1]  # nearest first
-    assert preds.context_ids.tolist() == [3]
-    assert preds.means.shape == (1, 2, 1, 40, 2)
-    assert preds.cov_m2.shape == (1, 2, 1, 40, 2, 2)
-    np.testing.assert_allclose(preds.means[0, 1, 0, -1], [30.0 + 5.0 * 8.0, 0.0], atol=1e-9)
-    cov = preds.cov_m2[0, 0, 0, -1]
+    assert preds.top.ids.tolist() == [2, 1]  # nearest first
+    assert preds.cheap.ids.tolist() == [3]  # everyone else observed now: the cheap tier
+    assert not preds.cheap_is_model.any() and preds.rows_conditional == preds.rows_marginal == 0
+    assert preds.top.means.shape == (1, 2, 1, 40, 2)
+    assert preds.top.cov_m2.shape == (1, 2, 1, 40, 2, 2)
+    np.testing.assert_allclose(preds.top.means[0, 1, 0, -1], [30.0 + 5.0 * 8.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(preds.cheap.means[0, 0, 0, -1], [-50.0 + 10.0 * 8.0, 0.0], atol=1e-9)
+    cov = preds.top.cov_m2[0, 0, 0, -1]
     assert cov[0, 0] > cov[1, 1]  # along-track uncertainty dominates for a car driving along +x
     everyone = make_provider("cv").predict(scene, None, np.zeros((5, 40, 2)))
-    assert everyone.num_agents == 3
+    assert everyone.top.num_agents == 3 and everyone.cheap.num_agents == 0
+    nobody = make_provider("cv").predict(scene, 0, np.zeros((5, 40, 2)))
+    assert nobody.top.num_agents == 0 and sorted(nobody.cheap.ids.tolist()) == [1, 2, 3]
 
 
 def test_model_providers_unavailable_without_model() -> None:

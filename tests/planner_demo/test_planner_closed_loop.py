@@ -31,6 +31,9 @@ def test_episode_end_to_end(workdir: Path, tmp_path: Path) -> None:
     assert m.mean_abs_jerk_mps3 >= 0.0
     assert m.min_distance_m >= 0.0
     assert m.predicted_mean <= 4.0
+    assert m.unaccounted_agents == 0  # every vehicle within 50 m had a prediction
+    assert m.in_range_mean >= m.top_in_range_mean + m.cheap_in_range_mean - 1e-9
+    assert m.conditional_rows_mean == 0.0  # cv: no query-head rows
     assert len(res.frames) == m.cycles
     png = save_frames(res.frames, tmp_path / "frames.png", m)
     assert png.stat().st_size > 10_000
@@ -64,16 +67,55 @@ def test_cli_writes_json_and_frames(workdir: Path, tmp_path: Path) -> None:
     assert code == 0
     data = json.loads(out.read_text())
     assert data["budget"] == "all" and data["summary"]["episodes"] == 1
-    assert data["episodes"][0]["scenario"] == "roundabout"
+    ep = data["episodes"][0]
+    assert ep["scenario"] == "roundabout"
+    assert {"unaccounted_agents", "at_fault", "collision_kind", "conditional_rows_mean"} <= set(ep)
+    assert ep["unaccounted_agents"] == 0 and isinstance(ep["at_fault"], bool)
+    assert ep["collision_kind"] in (None, "ego_rear_ends", "rear_ended", "side_junction")
     assert png.exists()
 
 
-def test_experiment_grid_skips_duplicates() -> None:
-    from planner_demo.cli import parse_budget
-    from planner_demo.experiment import grid
+def test_model_episode_two_tiers(workdir: Path) -> None:
+    """With the model: top-tier agents are predicted for every candidate (P * N rows), the rest get the
+    marginal, and no vehicle within 50 m is left out."""
+    from planner_demo.closed_loop import run_episode
+    from planner_demo.predictions import ProviderUnavailableError, make_provider
 
-    runs = grid(["mi", "distance", "all", "cv"], [1, 8, None])
-    assert ("all", None) in runs and ("all", 1) not in runs
-    assert ("mi", None) not in runs and ("cv", None) in runs
-    assert len(runs) == 2 * 2 + 1 + 3
-    assert parse_budget("all") is None and parse_budget("4") == 4
+    try:
+        provider = make_provider("mi")
+    except ProviderUnavailableError as exc:
+        pytest.skip(f"no model: {exc}")
+    res = run_episode("left_turn", 0, "mi", 1, workdir, LoopConfig(duration_s=3.0), provider=provider)
+    m = res.metrics
+    assert m.unaccounted_agents == 0
+    assert m.predicted_mean <= 1.0
+    if m.predicted_mean > 0:
+        assert m.conditional_rows_mean >= m.predicted_mean * 2  # P >= 2 candidates per top-tier agent
+    assert m.marginal_rows_mean >= 0.0 and m.agents_mean >= m.predicted_mean
+
+
+def test_experiment_pipeline_resumes(workdir: Path, tmp_path: Path) -> None:
+    from planner_demo.experiment import main
+
+    out = tmp_path / "study"
+    argv = ["--episodes", "2", "--strategies", "cv", "--budgets", "0,all", "--scenarios", "merge,car_following",
+            "--duration-s", "2", "--out", str(out), "--workdir", str(workdir), "--title", "test study"]
+    assert main(argv) == 0
+    data = json.loads((out / "planner_experiment.json").read_text())
+    for label in ("cv-0", "cv-all"):
+        run = data["runs"][label]
+        assert run["episodes"] == 2 and 0.0 <= run["at_fault_rate"] <= 1.0
+        lo, hi = run["at_fault_ci95"]
+        assert 0.0 <= lo <= run["at_fault_rate"] <= hi <= 1.0
+        assert run["unaccounted_agents_max"] == 0
+    lines = (out / "runs" / "cv-0.jsonl").read_text().splitlines()
+    assert len(lines) == 2
+    assert main(argv) == 0  # resumed: nothing re-run
+    assert (out / "runs" / "cv-0.jsonl").read_text().splitlines() == lines
+    assert (out / "planner_experiment.png").stat().st_size > 5_000
+
+
+def test_parse_budget() -> None:
+    from planner_demo.cli import parse_budget
+
+    assert parse_budget("all") is None and parse_budget("4") == 4 and parse_budget("0") == 0

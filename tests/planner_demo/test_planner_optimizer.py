@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,6 +15,8 @@ from planner_demo.planner import PlannerRunTimeWrapper, PredictivePlanner
 from planner_demo.predictions import make_provider
 from planner_demo.state import EgoState, PlannerInput
 
+Fixture = Callable[..., Any]
+"""A fixture factory of conftest.py."""
 ROUTE = ("m0", "m1", "m2", "m3")
 
 
@@ -24,7 +27,7 @@ def _ahead(ego: EgoState, gap_m: float) -> tuple[float, float, float, float]:
     return float(x), float(y), ego.heading_rad, 0.0
 
 
-def test_slows_for_stopped_cars(highway_graph: LaneGraph, make_scene: Callable, ego_on_m0: Callable) -> None:
+def test_slows_for_stopped_cars(highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture) -> None:
     ego = ego_on_m0(60.0, 15.0)
     ahead = _ahead(ego, 30.0)
     left = (ahead[0], ahead[1] + 3.2, ahead[2], 0.0)  # both lanes blocked
@@ -40,7 +43,7 @@ def test_slows_for_stopped_cars(highway_graph: LaneGraph, make_scene: Callable, 
     assert len(planner.runtimes_ms) == 1
 
 
-def test_stopped_car_is_avoided(highway_graph: LaneGraph, make_scene: Callable, ego_on_m0: Callable) -> None:
+def test_stopped_car_is_avoided(highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture) -> None:
     ego = ego_on_m0(60.0, 15.0)
     car = _ahead(ego, 30.0)
     out = PredictivePlanner(highway_graph, make_provider("cv")).compute_planner_trajectory(
@@ -55,7 +58,7 @@ def test_stopped_car_is_avoided(highway_graph: LaneGraph, make_scene: Callable, 
         assert ((np.abs(rel[:, 0]) > 4.8) | (np.abs(rel[:, 1]) > 2.0)).all()
 
 
-def test_free_road_keeps_going(highway_graph: LaneGraph, make_scene: Callable, ego_on_m0: Callable) -> None:
+def test_free_road_keeps_going(highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture) -> None:
     ego = ego_on_m0(60.0, 15.0)
     out = PredictivePlanner(highway_graph, make_provider("cv")).compute_planner_trajectory(
         PlannerInput(ego, make_scene(ego, []), ROUTE, budget=8))
@@ -65,7 +68,7 @@ def test_free_road_keeps_going(highway_graph: LaneGraph, make_scene: Callable, e
 
 
 def test_fallback_when_collision_unavoidable(
-    highway_graph: LaneGraph, make_scene: Callable, ego_on_m0: Callable
+    highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture
 ) -> None:
     ego = ego_on_m0(60.0, 15.0)
     scene = make_scene(ego, [_ahead(ego, 2.0)])
@@ -78,7 +81,7 @@ def test_fallback_when_collision_unavoidable(
     assert np.all(np.diff(out.trajectory.speed_mps) <= 1e-9)  # braking only
 
 
-def test_fallback_when_ipopt_times_out(highway_graph: LaneGraph, make_scene: Callable, ego_on_m0: Callable) -> None:
+def test_fallback_when_ipopt_times_out(highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture) -> None:
     ego = ego_on_m0(60.0, 15.0)
     cfg = PlannerConfig()
     cfg = replace(cfg, optimizer=replace(cfg.optimizer, max_cpu_time_s=1e-6))
@@ -90,7 +93,7 @@ def test_fallback_when_ipopt_times_out(highway_graph: LaneGraph, make_scene: Cal
     assert all(s != "Solve_Succeeded" for s in out.solver_status)
 
 
-def test_errors_become_fallbacks(highway_graph: LaneGraph, make_scene: Callable, ego_on_m0: Callable) -> None:
+def test_errors_become_fallbacks(highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture) -> None:
     class Broken:
         name = "broken"
 
@@ -113,16 +116,16 @@ def test_optimizer_config_is_frozen(max_cpu_time_s: float) -> None:
 
 
 def test_conditional_predictions_per_candidate(
-    highway_graph: LaneGraph, make_scene: Callable, ego_on_m0: Callable
+    highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture
 ) -> None:
     """A provider returning one prediction set per candidate (as ``predict_conditional`` does): the
     agent ahead stops only if the ego keeps its lane, so the planner should not keep lane at speed."""
-    from planner_demo.predictions import PredictedAgents
+    from planner_demo.predictions import PredictedAgents, TieredPredictions
 
     class Conditional:
         name = "conditional"
 
-        def predict(self, scene: object, budget: object, ego_plans: np.ndarray) -> PredictedAgents:
+        def predict(self, scene: object, budget: object, ego_plans: np.ndarray) -> TieredPredictions:
             p = ego_plans.shape[0]
             t = 0.2 * np.arange(1, 41)
             start = ego.xy + np.array([40.0, 0.0])
@@ -131,12 +134,14 @@ def test_conditional_predictions_per_candidate(
             lateral = np.abs(ego_plans[:, -1, 1] - ego.y_m)
             means = np.where((lateral < 1.0)[:, None, None], stopped, moving)[:, None, None]
             cov = np.broadcast_to(np.eye(2) * 0.25, (p, 1, 1, 40, 2, 2)).copy()
-            return PredictedAgents(ids=np.array([1]), size_lw=np.array([[4.8, 1.9]]), probs=np.ones((p, 1, 1)),
-                                   means=means, cov_m2=cov, dt_s=0.2)
+            top = PredictedAgents(ids=np.array([1]), size_lw=np.array([[4.8, 1.9]]), probs=np.ones((p, 1, 1)),
+                                  means=means, cov_m2=cov, dt_s=0.2)
+            return TieredPredictions(top=top, cheap=PredictedAgents.empty(0.2, 40),
+                                     cheap_is_model=np.zeros(0, dtype=bool), rows_conditional=p)
 
     ego = ego_on_m0(60.0, 15.0)
     scene = make_scene(ego, [(ego.x_m + 40.0, ego.y_m, 0.0, 12.0)])
-    planner = PredictivePlanner(highway_graph, Conditional())  # type: ignore[arg-type]
+    planner = PredictivePlanner(highway_graph, Conditional())
     out = planner.compute_planner_trajectory(PlannerInput(ego, scene, ROUTE, budget=1))
     assert out.fallback == ""
     assert out.predictions.conditional
