@@ -414,3 +414,28 @@ def heading_from_path(
         prev = np.where(moving, np.arctan2(delta[..., 1], delta[..., 0]), prev)
         out[..., t] = prev
     return out
+
+
+def extend_constant_velocity(xy: NDArrayFloat, horizon: int, dt_s: float) -> NDArrayFloat:
+    """Trajectories known for ``horizon`` steps, continued at their last velocity to all F steps.
+
+    Used where data ends before the model's horizon (Argoverse 2: 6 s of 8 s) and a ground-truth
+    future must serve as a full-length query trajectory.
+
+    Args:
+        xy: (..., F, 2) positions; steps ``>= horizon`` are ignored.
+        horizon: known steps (>= 2 to estimate a velocity; 1 holds the position).
+        dt_s: step length [s].
+
+    Returns:
+        (..., F, 2) positions: unchanged up to ``horizon``, then extrapolated.
+    """
+    out = np.array(xy, dtype=np.float64)
+    F = out.shape[-2]
+    if horizon >= F:
+        return out
+    last = out[..., horizon - 1, :]
+    vel = (last - out[..., horizon - 2, :]) / dt_s if horizon >= 2 else np.zeros_like(last)
+    t = dt_s * np.arange(1, F - horizon + 1)[:, None]
+    out[..., horizon:, :] = last[..., None, :] + vel[..., None, :] * t
+    return out

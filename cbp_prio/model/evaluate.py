@@ -18,7 +18,7 @@ Conventions (``convention``): ``paper`` scores as above; ``av2`` and ``womd`` ad
 the leaderboards' own definitions (`cbp_prio.metrics.av2_metrics`, `cbp_prio.metrics.womd_metrics`)
 under ``"av2"`` / ``"womd"``. Real data whose futures end before the model's horizon (Argoverse 2:
 6 s of 8 s) takes as queries the vehicles known over the data's whole horizon; their query
-trajectories are extended past it at constant velocity (`extend_constant_velocity`).
+trajectories are extended past it at constant velocity (`metrics.extend_constant_velocity`).
 """
 
 from __future__ import annotations
@@ -44,28 +44,6 @@ from cbp_prio.scene import Scene
 METRIC_NAMES = ("wade6", "minade6", "minfde6", "miss")
 CONVENTIONS = ("paper", "av2", "womd")
 """Metric conventions of ``cbp-prio evaluate --convention``."""
-
-
-def extend_constant_velocity(xy: np.ndarray, horizon: int, dt_s: float) -> np.ndarray:
-    """Trajectories known for ``horizon`` steps, continued at their last velocity to all F steps.
-
-    Args:
-        xy: (..., F, 2) positions; steps ``>= horizon`` are ignored.
-        horizon: known steps (>= 2 to estimate a velocity; 1 holds the position).
-        dt_s: step length [s].
-
-    Returns:
-        (..., F, 2) positions: unchanged up to ``horizon``, then extrapolated.
-    """
-    out = np.array(xy, dtype=np.float64)
-    F = out.shape[-2]
-    if horizon >= F:
-        return out
-    last = out[..., horizon - 1, :]
-    vel = (last - out[..., horizon - 2, :]) / dt_s if horizon >= 2 else np.zeros_like(last)
-    t = dt_s * np.arange(1, F - horizon + 1)[:, None]
-    out[..., horizon:, :] = last[..., None, :] + vel[..., None, :] * t
-    return out
 
 
 def convention_scores(
@@ -253,7 +231,7 @@ def score_pairs(
         queries = full[:max_queries]
         if targets.size < 2 or queries.size == 0:
             continue
-        fut = extend_constant_velocity(f.future_xy, horizon, cfg.dt_s)  # unchanged when horizon = F
+        fut = metrics.extend_constant_velocity(f.future_xy, horizon, cfg.dt_s)  # unchanged when horizon = F
         xy = f.agent_xy.astype(np.float64)
         heading = f.agent_heading.astype(np.float64)
         types = pair_types(xy, heading, fut, f.future_valid)

@@ -3,7 +3,9 @@
 For a scene with ground truth, `score_scene` encodes it once (ONNX `Predictor`), then:
 
 1. queries: vehicles whose whole future is known, nearest the ego first, at most
-   ``PairConfig.max_queries``; targets: vehicles with at least one valid future step;
+   ``PairConfig.max_queries`` (data ending before the model's horizon, like Argoverse 2 at 6 s:
+   known over the data's horizon, the query continued at constant velocity past it,
+   `cbp_prio.metrics.extend_constant_velocity`); targets: vehicles with at least one valid future step;
 2. one marginal query-head call predicting the scene's prediction set (the ``max_targets`` nearest
    targets plus the queries) gives each query agent's marginal; its top-6 modes and renormalised
    probabilities are the MI queries (`cbp_prio.interactivity.query_modes`' convention);
@@ -603,12 +605,14 @@ class SceneAgents:
         return self.targets[self.targets != query][:max_targets]
 
 
-def scene_agents(features: SceneFeatures, config: PairConfig) -> SceneAgents:
+def scene_agents(features: SceneFeatures, config: PairConfig, horizon: int | None = None) -> SceneAgents:
     """Queries and targets of a scene (see the module docstring).
 
     Args:
         features: features with ground truth.
         config: caps.
+        horizon: future steps the data holds (None: all F); queries are known over these
+            (Argoverse 2 ends at 6 s of the model's 8 s).
 
     Returns:
         The agent sets (empty when the scene has no ground truth).
@@ -618,7 +622,8 @@ def scene_agents(features: SceneFeatures, config: PairConfig) -> SceneAgents:
         return SceneAgents(empty, empty, empty)
     vehicle = features.agent_type == int(AgentType.VEHICLE)
     targets = np.flatnonzero(vehicle & features.future_valid.any(axis=1)).astype(np.int64)
-    queries = np.flatnonzero(vehicle & features.future_valid.all(axis=1))[: config.max_queries].astype(np.int64)
+    known = features.future_valid[:, :horizon].all(axis=1)
+    queries = np.flatnonzero(vehicle & known)[: config.max_queries].astype(np.int64)
     predicted = np.union1d(targets[: config.max_targets], queries).astype(np.int64)
     return SceneAgents(queries, targets, predicted)
 
@@ -644,17 +649,18 @@ def score_scene(
     """
     enc = predictor.encode(scene) if encoded is None else encoded
     f = enc.features
-    agents = scene_agents(f, config)
+    F = predictor.future_steps
+    horizon = F if scene.future_xy is None else min(F, scene.future_xy.shape[1])
+    agents = scene_agents(f, config, horizon)
     if agents.queries.size == 0 or agents.targets.size < 2 or f.future_xy is None or f.future_valid is None:
         return PairTable.empty()
-    F = predictor.future_steps
     rng = scene_rng(config, ref.key)
     marginal_all = predictor.predict_ego_frame(enc, np.zeros((1, F, 2)), np.array([MARGINAL]), agents.predicted)[0]
     lane, signal, junction = lane_signals(scene, f, config)
     speed_change, final_dir = future_motion(f, float(predictor.feature_config.dt_s))
     xy = f.agent_xy.astype(np.float64)
     heading = f.agent_heading.astype(np.float64)
-    fut = f.future_xy.astype(np.float64)
+    fut = metrics.extend_constant_velocity(f.future_xy, horizon, float(predictor.feature_config.dt_s))
     rows: list[dict[str, np.ndarray]] = []
     for rank, q in enumerate(agents.queries.tolist()):
         tgt = agents.targets_of(q, config.max_targets)
@@ -755,7 +761,9 @@ def pair_prediction(
     """
     enc = predictor.encode(scene)
     f = enc.features
-    agents = scene_agents(f, config)
+    F = predictor.future_steps
+    horizon = F if scene.future_xy is None else min(F, scene.future_xy.shape[1])
+    agents = scene_agents(f, config, horizon)
     q = int(enc.indices_of([query_id])[0])
     if q not in set(agents.queries.tolist()) or f.future_xy is None:
         raise ValueError(f"agent {query_id} is not a query agent of this scene")
@@ -763,7 +771,8 @@ def pair_prediction(
     ids = enc.ids[tgt]
     if target_id not in set(ids.tolist()):
         raise ValueError(f"agent {target_id} is not predicted with query {query_id}")
-    world_future = enc.frame.to_world(f.future_xy[q].astype(np.float64))
+    dt_s = float(predictor.feature_config.dt_s)
+    world_future = enc.frame.to_world(metrics.extend_constant_velocity(f.future_xy[q], horizon, dt_s))
     queries = Queries(
         np.stack([np.zeros_like(world_future), world_future]), np.array([MARGINAL, query_id], dtype=np.int64)
     )

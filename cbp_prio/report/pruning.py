@@ -130,7 +130,9 @@ def prune_scene(predictor: Predictor, scene: Scene, config: PruningConfig = Prun
 
     enc = predictor.encode(scene)
     f = enc.features
-    if f.future_xy is None or f.future_valid is None or not f.future_valid[0].all():
+    if scene.future_xy is None or f.future_xy is None or f.future_valid is None:
+        return None
+    if not f.future_valid[0, : scene.future_xy.shape[1]].all():  # over the data's horizon (AV2: 6 s)
         return None
     num_candidates = enc.num_agents - 1
     if num_candidates < config.min_candidates:

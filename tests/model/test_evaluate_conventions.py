@@ -8,8 +8,8 @@ import pytest
 pytest.importorskip("torch")
 
 from cbp_prio.gmm import TrajectoryGMM  # noqa: E402
-from cbp_prio.metrics import av2_metrics  # noqa: E402
-from cbp_prio.model.evaluate import convention_scores, extend_constant_velocity  # noqa: E402
+from cbp_prio.metrics import av2_metrics, extend_constant_velocity  # noqa: E402
+from cbp_prio.model.evaluate import convention_scores  # noqa: E402
 
 
 def test_extend_constant_velocity() -> None:

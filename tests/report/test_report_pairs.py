@@ -67,9 +67,13 @@ def test_pair_prediction_matches_scoring(report_predictor: Predictor) -> None:
 
 
 def test_score_scene_av2(report_predictor: Predictor, av2_scene: Scene) -> None:
-    # AV2 futures are 6 s (30 of the model's 40 steps): only vehicles, no query with a full 8 s future
+    # AV2 futures are 6 s (30 of the model's 40 steps): queries are the vehicles known over those 6 s
+    assert av2_scene.future_xy is not None and av2_scene.future_valid is not None
+    assert av2_scene.future_xy.shape[1] == 30
     table = score_scene(report_predictor, av2_scene, SceneRef("av2", 0))
-    assert len(table) == 0
+    assert len(table) > 0
+    for qid in np.unique(table["query_id"]).tolist():
+        assert av2_scene.future_valid[av2_scene.index_of(qid)].all()
 
 
 def test_table_csv_round_trip(report_predictor: Predictor, tmp_path: Path) -> None:
