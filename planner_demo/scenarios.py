@@ -25,6 +25,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from cbp_prio.io_utils import write_text_atomic
 from cbp_prio.sources.sumo.demand import demand_spec, write_trips, write_vtypes
 from cbp_prio.sources.sumo.network_map import load_network_map
 from cbp_prio.sources.sumo.networks import build_network, network_spec
@@ -148,7 +149,7 @@ def _write_routes(path: Path, routes: dict[str, list[str]], flows: list[tuple[st
             f'vehsPerHour="{vph:.0f}" departLane="best" departSpeed="max"/>'
         )
     lines += ["</routes>", ""]
-    path.write_text("\n".join(lines))
+    write_text_atomic(path, "\n".join(lines))  # cells running in parallel build the same episodes
 
 
 def _trips(net_file: Path, trips: Path, seed: int, spec: Any) -> None:

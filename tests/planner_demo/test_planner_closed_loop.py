@@ -119,3 +119,16 @@ def test_parse_budget() -> None:
     from planner_demo.cli import parse_budget
 
     assert parse_budget("all") is None and parse_budget("4") == 4 and parse_budget("0") == 0
+
+
+def test_bench_runs_cells_side_by_side(workdir: Path, tmp_path: Path) -> None:
+    from planner_demo.bench import main, parse_cell
+
+    assert parse_cell("mi:8") == ("mi", 8) and parse_cell("all:all") == ("all", None)
+    out = tmp_path / "bench.json"
+    assert main(["--scenario", "merge", "--episodes", "1", "--duration-s", "2", "--a", "cv:1", "--b", "cv:all",
+                 "--workdir", str(workdir), "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["a"]["cycles"] == data["b"]["cycles"] > 0  # same episode for both cells
+    assert data["a"]["cycle_ms_p50"] > 0 and len(data["load_average_start"]) == 3
+    assert data["conditional_rows_saved_per_cycle"] == 0.0  # cv spends no query-head rows
