@@ -28,6 +28,7 @@ COMMANDS: Final[dict[str, str]] = {
     "select": "cbp_prio.commands.select",
     "bench-mi": "cbp_prio.bench.mi",
     "bench-select": "cbp_prio.bench.select",
+    "fuzz": "cbp_prio.bench.fuzz",
     "report": "cbp_prio.report.cli",
     "mine": "cbp_prio.report.mine_cli",
     "convert": "cbp_prio.commands.convert",

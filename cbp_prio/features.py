@@ -127,17 +127,20 @@ def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFe
     )
 
     current_valid = scene.current_valid
-    dist = np.linalg.norm(np.where(current_valid[:, None], scene.current_xy - frame.origin_xy, np.inf), axis=1)
+    # invalid entries may hold anything (NaN, inf, 1e300): they are replaced before any arithmetic
+    now_xy = np.where(current_valid[:, None], scene.current_xy, frame.origin_xy)
+    dist = np.where(current_valid, np.linalg.norm(now_xy - frame.origin_xy, axis=1), np.inf)
     dist[ego] = -1.0
     order = np.argsort(dist, kind="stable")
     order = order[current_valid[order]]
     kept, dropped = order[: config.max_agents], order[config.max_agents :]
 
     hist_valid = scene.history_valid[kept, -H:]
-    xy = frame.to_ego(scene.history_xy[kept, -H:])
+    step_valid = hist_valid[..., None]
+    xy = frame.to_ego(np.where(step_valid, scene.history_xy[kept, -H:], frame.origin_xy))
     rot = frame.world_from_ego
-    vel = np.asarray(scene.history_velocity[kept, -H:], dtype=np.float64) @ rot
-    heading = np.asarray(scene.history_heading[kept, -H:], dtype=np.float64) - frame.yaw_rad
+    vel = np.where(step_valid, scene.history_velocity[kept, -H:], 0.0).astype(np.float64) @ rot
+    heading = np.where(hist_valid, scene.history_heading[kept, -H:], frame.yaw_rad).astype(np.float64) - frame.yaw_rad
     types = scene.types[kept].astype(np.int64)
     size = np.asarray(scene.size_lw[kept], dtype=np.float64)
 
@@ -162,7 +165,8 @@ def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFe
         fut = np.zeros((A, F, 2), dtype=np.float32)
         n = min(F, scene.future_xy.shape[1])
         fut_valid[:, :n] = scene.future_valid[kept, :n]
-        fut[:, :n] = np.where(fut_valid[:, :n, None], frame.to_ego(scene.future_xy[kept, :n]), 0.0)
+        fut_world = np.where(fut_valid[:, :n, None], scene.future_xy[kept, :n], frame.origin_xy)
+        fut[:, :n] = np.where(fut_valid[:, :n, None], frame.to_ego(fut_world), 0.0)
         future_xy, future_valid = fut, fut_valid
 
     return SceneFeatures(

@@ -51,8 +51,9 @@ MAX_LANE_POINTS: Final = 2_000_000
 """Cap on L * P, all lane points of a scene (32 MB of float64 coordinates)."""
 MAX_ABS_POSITION_M: Final = 2.0e7
 """Cap on the absolute value of every valid x or y [m] (half the Earth's circumference: covers UTM)."""
-MAX_SPEED_MPS: Final = 1.0e3
-"""Cap on the absolute value of every valid velocity component [m/s] (no road user is faster)."""
+MAX_SPEED_MPS: Final = 200.0
+"""Cap on the absolute value of every valid velocity component [m/s] (720 km/h: no road user is faster;
+8 s at this speed stays well inside the runtime's ego-frame bound `cbp_prio.runtime.MAX_DISTANCE_M`)."""
 MAX_SIZE_M: Final = 1.0e3
 """Cap on agent length and width [m]."""
 _INT64_MAX: Final = int(np.iinfo(np.int64).max)

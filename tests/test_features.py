@@ -346,3 +346,25 @@ def test_a_lane_of_20000_km_is_cropped_cheaply() -> None:
     # the pieces near the ego lie on the same line as those of a short lane through the same points
     np.testing.assert_allclose(f_long.lane_points[..., 1], 0.0, atol=1e-6)
     np.testing.assert_allclose(f_long.lane_points[..., 2:4], f_short.lane_points[:1, :, 2:4].repeat(near, 0))
+
+
+@pytest.mark.parametrize("junk", [np.nan, np.inf, 1e300], ids=["nan", "inf", "1e300"])
+def test_junk_under_false_masks_is_never_read(scene_kwargs: dict[str, Any], junk: float) -> None:
+    import warnings
+
+    reference = build_features(Scene(**scene_kwargs))
+    kw = dict(scene_kwargs)
+    for name, mask in [
+        ("history_xy", "history_valid"),
+        ("history_heading", "history_valid"),
+        ("history_velocity", "history_valid"),
+        ("future_xy", "future_valid"),
+    ]:
+        kw[name] = np.array(kw[name], dtype=np.float64)
+        kw[name][~kw[mask]] = junk
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow/invalid-value warnings either
+        f = build_features(Scene(**kw))
+    np.testing.assert_array_equal(f.agent_history, reference.agent_history)
+    assert f.future_xy is not None and reference.future_xy is not None
+    np.testing.assert_array_equal(f.future_xy, reference.future_xy)

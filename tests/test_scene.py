@@ -466,7 +466,7 @@ HARDENING_CASES: list[tuple[str, Mutation, str]] = [
     (
         "velocity-x1e30",
         lambda kw: kw.update(history_velocity=kw["history_velocity"] * 1e30),
-        r"^history_velocity: \|value\| 5e\+30 > 1e\+03 at agent 0",
+        r"^history_velocity: \|value\| 5e\+30 > 200 at agent 0",
     ),
     ("future-1e300-m", _put("future_xy", (2, 0, 1), 1e300), r"^future_xy: \|value\| 1e\+300 > 2e\+07 at agent 2"),
     ("lane-point-1e8-m", _lane(1e8), r"^lane_xy: \|value\| 1e\+08 > 2e\+07 at lane 0, step \(1,\)"),
