@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -40,3 +42,26 @@ def test_convention_scores_keys_and_values() -> None:
     np.testing.assert_array_equal(womd["womd/miss_rate@3s"], 0.0)
     with pytest.raises(ValueError, match="convention"):
         convention_scores("nuplan", *args)
+
+
+def test_tiny_model_scores_womd_records_in_both_conventions(tmp_path: Path) -> None:
+    """Records built here -> convert -> score_pairs with a tiny untrained model, WOMD and AV2 conventions."""
+    pytest.importorskip("google.protobuf")
+    pytest.importorskip("google_crc32c")
+    from model_helpers import tiny_config
+
+    from cbp_prio.model.evaluate import score_pairs, summarise
+    from cbp_prio.model.train import build_model
+    from cbp_prio.sources.convert import ConvertConfig, convert
+    from cbp_prio.sources.shards import iter_scenes
+    from tests.sources.womd_records import CURRENT, make_scenario, write_womd
+
+    write_womd(tmp_path / "src" / "x.tfrecord", [make_scenario("a"), make_scenario("b", CURRENT + 61)])
+    convert(tmp_path / "src", tmp_path / "data", ConvertConfig("womd"), progress=False)
+    model = build_model(tiny_config()).eval()
+    for conv, key in (("womd", "minade@8s"), ("av2", "brier_minfde6")):
+        s = summarise(score_pairs(model, list(iter_scenes(tmp_path / "data")), progress=False, convention=conv))
+        assert s["marginal"][conv][f"{key}_rows"] > 0 and np.isfinite(s["marginal"][conv][key])
+        # the record cut at 6 s has F = 40 with the last 2 s invalid: no vehicle is known over the
+        # whole horizon, so it has no query (unlike AV2 data, whose scenes end at F = 30)
+        assert s["scenes"] == 1
