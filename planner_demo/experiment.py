@@ -391,4 +391,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # run the importable module's main: under ``python -m`` this file is __main__, and worker processes
+    # and Ray tasks cannot unpickle `run_job`/`StudyJob` from there
+    from planner_demo.experiment import main as _main
+
+    raise SystemExit(_main())
