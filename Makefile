@@ -2,7 +2,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
-EXTRAS := train,sim,planner,plots,av2,womd,dev
+EXTRAS := train,sim,planner,plots,av2,womd,ray,dev
 
 .PHONY: install demo test lint pytest clean-venv
 

@@ -21,7 +21,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=1, help="run seed; training < 1000 <= held-out")
     parser.add_argument("--workers", type=int, default=2, help="processes, one SUMO simulation each")
     parser.add_argument("--shard-size", type=int, default=500, help="scenes per shard")
+    add_executor_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--executor`` and ``--ray-address`` (shared by the generating subcommands).
+
+    Args:
+        parser: the subcommand parser.
+    """
+    parser.add_argument("--executor", choices=("local", "ray"), default="local",
+                        help="local processes, or Ray tasks (pip install 'cbp-prio[ray]'); same shards either way")
+    parser.add_argument("--ray-address", default=None,
+                        help="Ray cluster address (default: start a local Ray instance with --workers CPUs)")
 
 
 def format_summary(summary: dict[str, object]) -> str:
@@ -60,8 +73,9 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("--scenes and --shard-size must be positive and --seed >= 0")
     role = "held-out" if args.seed >= TEST_SEED_MIN else "training"
     print(f"generating {args.scenes} {role} scenes into {args.out} "
-          f"(seed {args.seed}, {args.workers} workers)")
+          f"(seed {args.seed}, {args.workers} workers, executor {args.executor})")
     cfg = GenerateConfig(scenes=args.scenes, seed=args.seed, shard_size=args.shard_size)
-    index = generate(args.out, cfg, workers=args.workers, progress=not args.no_progress)
+    index = generate(args.out, cfg, workers=args.workers, progress=not args.no_progress,
+                     executor=args.executor, ray_address=args.ray_address)
     print(format_summary(index["summary"]))
     return 0 if index["complete"] else 1

@@ -15,12 +15,12 @@ redoes the others, and deletes stale temp files. The same arguments give byte-id
 from __future__ import annotations
 
 import math
-import multiprocessing
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, TypeVar
 
 import numpy as np
 
@@ -35,6 +35,7 @@ from cbp_prio.sources.shards import (
     write_shard,
 )
 from cbp_prio.sources.sumo import demand, networks
+from cbp_prio.sources.sumo.executors import map_units
 from cbp_prio.sources.sumo.network_map import load_network_map
 from cbp_prio.sources.sumo.scenes import INTERACTION_KINDS, CutConfig, SceneStats, cut_scenes
 from cbp_prio.sources.sumo.simulate import FRAME_S, simulate_windows, sumo_command
@@ -151,7 +152,7 @@ class UnitResult:
 
 def simulate_unit(
     unit: Unit, cfg: GenerateConfig, cache_dir: Path
-) -> tuple[list[tuple[Scene, SceneStats]], dict[str, Any]]:
+) -> tuple[list[tuple[Scene, SceneStats]], dict[str, Any], list[str]]:
     """Run the simulation of a unit and cut its scenes.
 
     Args:
@@ -160,8 +161,9 @@ def simulate_unit(
         cache_dir: network cache folder.
 
     Returns:
-        (scene, stats) pairs (exactly ``unit.num_scenes``) and facts about the unit (network kind,
-        demand, simulated time).
+        (scene, stats) pairs (exactly ``unit.num_scenes``), facts about the unit (network kind,
+        demand, simulated time) and the SUMO command that produced them (re-running it reproduces
+        the simulation: the counterfactual branches use it).
     """
     net_file, spec = networks.build_network(unit.seed, cache_dir)
     nm = load_network_map(net_file)
@@ -206,8 +208,37 @@ def simulate_unit(
                 "sim_time_s": sim_end,
                 "attempt": attempt,
             }
-            return out[:need], facts
+            return out[:need], facts, cmd
     raise RuntimeError(f"unit {unit.index} (seed {unit.seed}): only {len(out)} of {need} scenes")
+
+
+def write_scene_shard(out_dir: Path, unit: Unit, shard: int, chunk: list[tuple[Scene, SceneStats]],
+                      facts: dict[str, Any]) -> dict[str, Any]:
+    """Write one shard of scenes and return its index record.
+
+    Args:
+        out_dir: data folder.
+        unit: the unit the scenes come from.
+        shard: shard number.
+        chunk: its (scene, stats) pairs.
+        facts: the unit's facts (`simulate_unit`), copied into the record.
+
+    Returns:
+        The index record (file, sha256, counts, unit facts, agents per scene, interaction counts).
+    """
+    name = shard_name(shard)
+    digest = write_shard(out_dir / name, [s for s, _ in chunk])
+    return {
+        "file": name,
+        "shard": shard,
+        "num_scenes": len(chunk),
+        "sha256": digest,
+        "unit": unit.index,
+        "unit_seed": unit.seed,
+        **facts,
+        "agents_per_scene": [st.num_agents for _, st in chunk],
+        "interactions": {kind: int(sum(getattr(st, kind) for _, st in chunk)) for kind in INTERACTION_KINDS},
+    }
 
 
 def run_unit(unit: Unit, cfg: GenerateConfig, out_dir: Path, skip: frozenset[int]) -> UnitResult:
@@ -223,7 +254,7 @@ def run_unit(unit: Unit, cfg: GenerateConfig, out_dir: Path, skip: frozenset[int
         Index entries of the shards written.
     """
     t0 = time.perf_counter()
-    pairs, facts = simulate_unit(unit, cfg, out_dir / NETWORK_DIR)
+    pairs, facts, _ = simulate_unit(unit, cfg, out_dir / NETWORK_DIR)
     records = []
     pos = 0
     for k, n in unit.shards:
@@ -231,22 +262,7 @@ def run_unit(unit: Unit, cfg: GenerateConfig, out_dir: Path, skip: frozenset[int
         pos += n
         if k in skip:
             continue
-        name = shard_name(k)
-        digest = write_shard(out_dir / name, [s for s, _ in chunk])
-        rec: dict[str, Any] = {
-            "file": name,
-            "shard": k,
-            "num_scenes": n,
-            "sha256": digest,
-            "unit": unit.index,
-            "unit_seed": unit.seed,
-            **facts,
-            "agents_per_scene": [st.num_agents for _, st in chunk],
-            "interactions": {
-                kind: int(sum(getattr(st, kind) for _, st in chunk)) for kind in INTERACTION_KINDS
-            },
-        }
-        records.append(rec)
+        records.append(write_scene_shard(out_dir, unit, k, chunk, facts))
     return UnitResult(unit=unit.index, records=records, seconds=time.perf_counter() - t0,
                       sim_time_s=float(facts["sim_time_s"]))
 
@@ -295,14 +311,23 @@ def _base_index(cfg: GenerateConfig) -> dict[str, Any]:
     }
 
 
-def _finished_shards(out_dir: Path, cfg: GenerateConfig) -> dict[int, dict[str, Any]]:
+def _record_files(rec: dict[str, Any]) -> list[tuple[str, Any]]:
+    """(file name, recorded sha256) of every file of a shard record: ``file``/``sha256`` and each
+    ``<name>_file``/``<name>_sha256`` pair (extensions such as the counterfactual records)."""
+    pairs = [(str(rec["file"]), rec.get("sha256"))]
+    for key in sorted(rec):
+        if key.endswith("_file") and key != "file":
+            pairs.append((str(rec[key]), rec.get(key[: -len("file")] + "sha256")))
+    return pairs
+
+
+def _finished_shards(out_dir: Path, base: dict[str, Any]) -> tuple[dict[int, dict[str, Any]], list[Any]]:
     try:
         index = load_index(out_dir)
     except ShardError:
         if (out_dir / "index.json").exists():
             raise
-        return {}
-    base = _base_index(cfg)
+        return {}, []
     for key in ("generator_version", "arguments"):
         if index.get(key) != base[key]:
             raise ShardError(
@@ -311,10 +336,11 @@ def _finished_shards(out_dir: Path, cfg: GenerateConfig) -> dict[int, dict[str, 
             )
     done = {}
     for rec in index["shards"]:
-        path = out_dir / rec["file"]
-        if path.exists() and file_sha256(path) == rec.get("sha256"):
+        files = _record_files(rec)
+        if all((out_dir / name).exists() and file_sha256(out_dir / name) == sha for name, sha in files):
             done[int(rec["shard"])] = rec
-    return done
+    runs = index.get("runs", [])
+    return done, list(runs) if isinstance(runs, list) else []
 
 
 def generate(
@@ -323,15 +349,62 @@ def generate(
     workers: int = 1,
     progress: bool = True,
     on_result: Callable[[UnitResult], None] | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> dict[str, Any]:
     """Generate (or resume) a data folder.
 
     Args:
         out_dir: data folder.
         cfg: run arguments.
-        workers: processes (one libsumo simulation each); 1 runs in this process.
+        workers: processes (one libsumo simulation each); 1 runs in this process (local executor).
         progress: show a tqdm bar over scenes.
         on_result: called in the parent after each finished unit.
+        executor: ``"local"`` (processes) or ``"ray"`` (Ray tasks, `executors.map_units`).
+        ray_address: Ray cluster address; None starts a local Ray instance with ``workers`` CPUs.
+
+    Returns:
+        The final index.
+    """
+    return run_units(out_dir, _base_index(cfg), plan_units(cfg), cfg, _worker, summarize, workers=workers,
+                     progress=progress, on_result=on_result, executor=executor, ray_address=ray_address)
+
+
+C = TypeVar("C")
+
+
+def run_units(
+    out_dir: Path,
+    base_index: dict[str, Any],
+    units: list[Unit],
+    cfg: C,
+    worker: Callable[[tuple[Unit, C, Path, frozenset[int]]], UnitResult],
+    summarize_records: Callable[[list[dict[str, Any]]], dict[str, Any]],
+    workers: int = 1,
+    progress: bool = True,
+    on_result: Callable[[UnitResult], None] | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
+    isolate: bool = False,
+) -> dict[str, Any]:
+    """Run (or resume) the units of a sharded data folder: skip finished shards, index, progress, rate.
+
+    The index gets ``runs``: one entry per invocation that did work (scenes made, wall seconds,
+    executor, workers, load average), from which the rate of the run is read.
+
+    Args:
+        out_dir: data folder.
+        base_index: the index fields that define the data (``generator_version``, ``arguments``, ...).
+        units: all work units of the run.
+        cfg: the run's configuration, passed to ``worker``.
+        worker: module-level function of (unit, cfg, out_dir, shards to skip) -> `UnitResult`.
+        summarize_records: shard records -> ``index["summary"]``.
+        workers: parallel processes / Ray CPUs.
+        progress: show a tqdm bar over scenes.
+        on_result: called in the parent after each finished unit.
+        executor: ``"local"`` or ``"ray"``.
+        ray_address: Ray cluster address (None: local instance).
+        isolate: never run a unit in this process (for workers that fork).
 
     Returns:
         The final index.
@@ -340,45 +413,54 @@ def generate(
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob(".tmp-*"):
         stale.unlink(missing_ok=True)
-    done = _finished_shards(out_dir, cfg)
-    index = _base_index(cfg)
-    units = plan_units(cfg)
+    done, runs = _finished_shards(out_dir, base_index)
+    index = dict(base_index)
     todo = [u for u in units if any(k not in done for k, _ in u.shards)]
     all_shards = {k for u in units for k, _ in u.shards}
+    total = sum(u.num_scenes for u in units)
+    t0 = time.perf_counter()
+    made = 0
 
     def save() -> None:
         recs = [done[k] for k in sorted(done)]
         index["shards"] = recs
-        index["summary"] = summarize(recs)
+        index["summary"] = summarize_records(recs)
         index["complete"] = set(done) == all_shards
+        this_run = {"executor": executor, "workers": workers, "scenes": made,
+                    "seconds": round(time.perf_counter() - t0, 3), "load_average_1min": os.getloadavg()[0]}
+        index["runs"] = runs + ([this_run] if made else [])
         write_index(out_dir, index)
 
     save()
     from tqdm import tqdm
 
-    bar = tqdm(total=cfg.scenes, initial=sum(r["num_scenes"] for r in done.values()), unit="scene",
+    bar = tqdm(total=total, initial=sum(r["num_scenes"] for r in done.values()), unit="scene",
                disable=not progress, smoothing=0.05)
     jobs = [(u, cfg, out_dir, frozenset(k for k, _ in u.shards if k in done)) for u in todo]
     try:
-        if workers <= 1:
-            results = map(_worker, jobs)
-            for res in results:
-                _absorb(res, done, bar, save, on_result)
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(workers, maxtasksperchild=20) as pool:
-                for res in pool.imap_unordered(_worker, jobs):
-                    _absorb(res, done, bar, save, on_result)
+        for res in map_units(worker, jobs, workers, executor=executor, isolate=isolate, ray_address=ray_address):
+            for rec in res.records:
+                done[int(rec["shard"])] = rec
+                bar.update(rec["num_scenes"])
+                made += int(rec["num_scenes"])
+            save()
+            if on_result is not None:
+                on_result(res)
     finally:
         bar.close()
     return index
 
 
-def _absorb(res: UnitResult, done: dict[int, dict[str, Any]], bar: Any, save: Callable[[], None],
-            on_result: Callable[[UnitResult], None] | None) -> None:
-    for rec in res.records:
-        done[int(rec["shard"])] = rec
-        bar.update(rec["num_scenes"])
-    save()
-    if on_result is not None:
-        on_result(res)
+def run_rate(index: dict[str, Any]) -> float:
+    """Scenes per minute over the runs recorded in an index (wall clock of the invocations that worked).
+
+    Args:
+        index: a data folder's index.
+
+    Returns:
+        Scenes per minute; NaN when no run is recorded.
+    """
+    runs = [r for r in index.get("runs", []) if r.get("scenes", 0) > 0 and r.get("seconds", 0) > 0]
+    if not runs:
+        return float("nan")
+    return 60.0 * sum(r["scenes"] for r in runs) / sum(r["seconds"] for r in runs)

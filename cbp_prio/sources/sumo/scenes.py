@@ -70,12 +70,14 @@ class SceneStats:
         leader_follower: scene has a close leader-follower pair near the ego.
         yielding: scene has a yielding event at a junction near the ego.
         lane_change: scene has a lane change near the ego.
+        cut_frame: absolute 5 Hz frame of the scene's current time (SUMO step ``2 * cut_frame``).
     """
 
     num_agents: int
     leader_follower: bool
     yielding: bool
     lane_change: bool
+    cut_frame: int = -1
 
 
 def cut_scenes(
@@ -184,6 +186,7 @@ def _one_scene(
         leader_follower=_leader_follower(lane, lane_pos, speed, nm, dist_now <= 30.0),
         yielding=_yielding(lane, lane_pos, speed, nm, w.lane_has_tl, dist_now <= 50.0),
         lane_change=_lane_change(lane, nm, dist_now <= 30.0),
+        cut_frame=int(w.frame0 + r),
     )
     return scene, stats
 

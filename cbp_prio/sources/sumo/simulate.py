@@ -109,6 +109,28 @@ def sumo_command(net_file: Path, route_file: Path, add_file: Path, seed: int, en
     ]
 
 
+def centre_and_heading(
+    front_xy: NDArrayFloat, angle_deg: NDArrayFloat, length_m: NDArrayFloat
+) -> tuple[NDArrayFloat, NDArrayFloat]:
+    """SUMO's front-bumper position and compass angle -> vehicle centre and heading (the one conversion).
+
+    Element-wise, so a value does not depend on the shape of the arrays it comes in (the
+    counterfactual branches rely on this to reproduce the recorded future bit for bit).
+
+    Args:
+        front_xy: (..., 2) float64 front-bumper position [m].
+        angle_deg: (...) float64 SUMO angle [deg], clockwise from north.
+        length_m: (...) float64 vehicle length [m] (broadcast against ``angle_deg``).
+
+    Returns:
+        (centre (..., 2) [m], heading (...) [rad] in [-pi, pi), counter-clockwise from +x).
+    """
+    heading = wrap_angle(np.radians(90.0 - angle_deg))
+    cos_h, sin_h = np.cos(heading), np.sin(heading)
+    xy = np.stack([front_xy[..., 0] - 0.5 * length_m * cos_h, front_xy[..., 1] - 0.5 * length_m * sin_h], axis=-1)
+    return xy, heading
+
+
 class _TlTable:
     """Traffic-light links of a network as flat arrays, to turn state strings into lane states."""
 
@@ -266,10 +288,7 @@ def _dense(
         if f in frames:
             lane_pos[f - start, frames[f][0]] = frames[f][1][:, 4]
     length = np.asarray(lengths, dtype=np.float64)
-    heading = np.radians(90.0 - raw[..., 2])
-    heading = wrap_angle(heading)
-    cos_h, sin_h = np.cos(heading), np.sin(heading)
-    xy = np.stack([raw[..., 0] - 0.5 * length * cos_h, raw[..., 1] - 0.5 * length * sin_h], axis=-1)
+    xy, heading = centre_and_heading(raw[..., :2], raw[..., 2], length)
     drop = np.zeros(num_v, dtype=bool)
     if dropped:
         drop[list(dropped)] = True

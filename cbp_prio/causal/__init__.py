@@ -1,0 +1,1 @@
+"""Causal ground truth from counterfactual simulation: labels (`labels`) and the benchmark (`bench`)."""

@@ -1,0 +1,57 @@
+"""Causal labels on the hand-built scenario (follower behind a braking ego reacts; an unrelated car does not)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libsumo")
+
+from cbp_prio.causal.labels import LabelThresholds, max_displacement_m, scene_labels  # noqa: E402
+from cbp_prio.scene import Scene  # noqa: E402
+from cbp_prio.sources.sumo.counterfactual import CounterfactualRecord  # noqa: E402
+
+
+def test_max_displacement_uses_only_steps_valid_in_both() -> None:
+    fact = np.zeros((2, 3, 2))
+    branch = np.zeros((1, 2, 3, 2))
+    branch[0, 0, 2] = [30.0, 40.0]  # 50 m at a step the factual future lacks
+    branch[0, 0, 1] = [3.0, 4.0]  # 5 m
+    fv = np.array([[True, True, False], [False, False, False]])
+    bv = np.ones((1, 2, 3), dtype=bool)
+    d = max_displacement_m(fact, fv, branch, bv)
+    assert d[0, 0] == pytest.approx(5.0) and np.isnan(d[0, 1])
+    with pytest.raises(ValueError, match="shapes"):
+        max_displacement_m(fact, fv, branch[:, :1], bv[:, :1])
+
+
+def test_follower_reacts_and_unrelated_car_does_not(scenario: dict[int, tuple[Scene, CounterfactualRecord]]) -> None:
+    scene, rec = scenario[1]
+    lab = scene_labels(scene, rec)
+    ids = scene.ids.tolist()
+    follower, side = ids.index(2), ids.index(3)
+    assert lab.labelled[follower] and lab.labelled[side] and not lab.labelled[0]
+    assert lab.reacts_to_ego[follower] and lab.reacts_displacement_m[follower] > 10.0
+    assert not lab.reacts_to_ego[side] and lab.reacts_displacement_m[side] == 0.0
+    # the ego drives a free road: neither removal moves it
+    assert not lab.affects_ego.any() and np.nanmax(lab.affects_displacement_m) == 0.0
+    assert lab.either[follower] and not lab.either[side]
+    # the probe 400 m away on another road never moves; no dawdling, so the placebo moves nobody
+    assert not lab.probe_reacts.any()
+    assert np.nanmax(lab.placebo_displacement_m) == 0.0
+
+
+def test_the_leader_affects_the_follower_as_ego(scenario: dict[int, tuple[Scene, CounterfactualRecord]]) -> None:
+    scene, rec = scenario[2]  # ego = the follower: removing its leader frees it
+    lab = scene_labels(scene, rec)
+    leader = scene.ids.tolist().index(1)
+    assert lab.affects_ego[leader] and lab.affects_displacement_m[leader] > 1.0
+
+
+def test_thresholds_are_applied(scenario: dict[int, tuple[Scene, CounterfactualRecord]]) -> None:
+    scene, rec = scenario[1]
+    follower = scene.ids.tolist().index(2)
+    d = scene_labels(scene, rec).reacts_displacement_m[follower]
+    assert not scene_labels(scene, rec, LabelThresholds(reacts_m=float(d) + 1.0)).reacts_to_ego[follower]
+    with pytest.raises(ValueError):
+        LabelThresholds(reacts_m=0.0)
