@@ -14,7 +14,9 @@ redone. A run on an existing folder must use the same source kind, source folder
 Index fields beyond the shard format: ``generator`` (``"cbp_prio.sources.convert"``),
 ``source_kind`` (``av2`` / ``womd``), ``arguments``, ``summary`` (scenes, mean agents per scene,
 records skipped), per shard ``sources`` (file or folder names), ``source_kind``,
-``agents_per_scene`` and, for WOMD, ``scenarios`` (`WomdScenario.metadata` of each scene);
+``agents_per_scene`` and ``scenarios``, one per scene: WOMD `WomdScenario.metadata` (scenario id,
+tracks to predict, objects of interest), AV2 scenario id, ``focal_id`` and ``scored_ids`` (the
+challenge's designated tracks, `av2_scored_tracks`) as scene agent ids; AV2 also ``scenario_ids``;
 ``skipped`` lists the records left out (``errors="skip"``) with the reason.
 """
 
@@ -120,13 +122,48 @@ def _unit_scenes(sources: Sequence[Path], config: ConvertConfig) -> tuple[list[S
 
     for folder in sources:
         try:
-            scenes.append(load_scenario(folder, config.features))
-            meta.append({"scenario_id": folder.name, "source": folder.name})
+            scene = load_scenario(folder, config.features)
+            meta.append({"scenario_id": folder.name, "source": folder.name} | av2_scored_tracks(folder, scene))
+            scenes.append(scene)
         except (SceneError, FileNotFoundError, OSError) as e:
             if config.errors == "raise":
                 raise SceneError(f"{folder}: {e}") from e
             skipped.append(f"{folder}: {e}")
     return scenes, meta, skipped
+
+
+AV2_CATEGORY_SCORED: Final = 2
+"""AV2 ``object_category`` of tracks scored in the multi-agent challenge."""
+AV2_CATEGORY_FOCAL: Final = 3
+"""AV2 ``object_category`` of the focal track (the single-agent challenge's scored track)."""
+
+
+def av2_scored_tracks(folder: Path, scene: Scene) -> dict[str, Any]:
+    """The AV2 challenge's designated tracks of a scenario, as agent ids of its scene.
+
+    Args:
+        folder: the scenario folder.
+        scene: its scene (`cbp_prio.sources.av2.load_scenario`; ``id_names`` hold the track ids).
+
+    Returns:
+        ``{"focal_id": int | None, "scored_ids": [int, ...]}`` (ids absent from the scene are left out).
+    """
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from cbp_prio.sources.av2 import scenario_files
+
+    parquet, _ = scenario_files(folder)
+    table = pq.read_table(parquet, columns=["track_id", "object_category"])
+    names = table.column("track_id").to_numpy(zero_copy_only=False).astype(str)
+    category = table.column("object_category").to_numpy()
+    if scene.id_names is None:
+        raise SceneError(f"{folder}: scene has no id_names (not read by the AV2 loader?)")
+    id_of = dict(zip(scene.id_names.tolist(), scene.ids.tolist(), strict=True))
+    scored_mask = np.isin(category, (AV2_CATEGORY_SCORED, AV2_CATEGORY_FOCAL))
+    focal = sorted({id_of[n] for n in names[category == AV2_CATEGORY_FOCAL] if n in id_of})
+    scored = sorted({id_of[n] for n in names[scored_mask] if n in id_of})
+    return {"focal_id": int(focal[0]) if focal else None, "scored_ids": [int(i) for i in scored]}
 
 
 def convert_unit(job: tuple[int, list[str], str, ConvertConfig]) -> dict[str, Any]:
@@ -157,8 +194,9 @@ def convert_unit(job: tuple[int, list[str], str, ConvertConfig]) -> dict[str, An
         )
         if config.kind == "womd":
             rec["scenarios"] = meta
-        else:
+        else:  # per scene: scenario_id, source, focal_id, scored_ids
             rec["scenario_ids"] = [m["scenario_id"] for m in meta]
+            rec["scenarios"] = meta
     return rec
 
 

@@ -99,5 +99,10 @@ def test_av2_fixture_through_cli(tmp_path: Path, capsys: pytest.CaptureFixture[s
     index = load_index(out)
     assert index["shards"][0]["scenario_ids"] == [AV2_SCENARIO_DIR.name]
     (scene,) = list(iter_scenes(out))
+    meta = index["shards"][0]["scenarios"][0]
+    assert scene.id_names is not None
+    names = dict(zip(scene.ids.tolist(), scene.id_names.tolist(), strict=True))
+    assert names[meta["focal_id"]] == "138951"  # the fixture's focal_track_id (object_category 3)
+    assert sorted(names[i] for i in meta["scored_ids"]) == ["138951", "139344"]  # + category 2
     assert same_scene(scene, load_scenario(AV2_SCENARIO_DIR))
     assert main(["convert", "--from", "womd", str(AV2_SCENARIO_DIR), "--out", str(tmp_path / "x")]) == 2
