@@ -1,71 +1,107 @@
 """The deployment runtime: the two exported ONNX graphs behind one `Predictor` (numpy + onnxruntime only).
 
 This module never imports torch (not even indirectly: nothing from ``cbp_prio.model``). It loads a
-models folder written by ``python -m export``::
+models folder written by ``python -m export`` (layout and manifest: `cbp_prio.manifest`)::
 
-    models/
-      cbp_encoder.onnx      scene tensors -> per-agent embeddings, run once per scene
-      cbp_query_head.onnx   embeddings + Q queries + which agents to predict -> GMM parameters
-      manifest.json         format version, model version, names/shapes, feature config, sha256s
+    cbp_encoder.onnx      scene tensors -> per-agent embeddings, run once per scene
+    cbp_query_head.onnx   embeddings + Q queries + which agents to predict -> GMM parameters
+    manifest.json         `cbp_prio.manifest.Manifest`: versions, names/shapes, feature config, sha256s
 
-`Predictor.load` refuses a folder whose manifest format version is unknown or whose graph bytes do
-not hash to the manifest's sha256 (the error names the file), then creates both onnxruntime
-sessions once (thread counts configurable) and warms them up. Sessions are immutable after that:
-one `Predictor` may be used from several threads at once.
+The shipped model is package data (``cbp_prio/shipped_model/``, found with `importlib.resources`);
+``$CBP_PRIO_MODELS`` or an explicit folder overrides it (`default_models_dir`).
+
+`Predictor.load` parses the manifest (typed, every field checked), checks it against the runtime's
+constants and the tensors it feeds (`cbp_prio.manifest.check_consistency`), refuses a graph file
+outside the folder or whose bytes do not hash to the manifest's sha256, creates both onnxruntime
+sessions once (thread counts configurable), checks each session's own input/output metadata against
+the manifest and warms them up. Every refusal is a `ModelFileError` naming the file and field.
+Sessions are immutable after that: one `Predictor` may be used from several threads at once.
 
 `Predictor.encode` builds the features of a scene with the package's single feature code path
-(`cbp_prio.features.build_features` + `stack_features`) and runs the encoder; `Predictor.predict`
-runs the query head batched over queries and returns world-frame `TrajectoryGMM`s.
+(`cbp_prio.features.build_features` + `stack_features`) and runs the encoder. The task-level calls
+on an encoded scene (ego frame, agent-axis indices, one query-head call each) are `Predictor.marginal`,
+`Predictor.conditional`, `Predictor.conditional_and_marginal` and `Predictor.mode_queries`;
+`Predictor.predict` is the world-frame, id-based form.
 
-Shapes: A agents kept (ego first), L lanes, Q queries, N predicted agents, K modes, F future steps,
-D embedding width.
+Input bounds (checked before inference, `SceneError` naming the field): valid agent positions and
+query trajectories / plans within `MAX_DISTANCE_M` of the ego (`Scene` bounds absolute positions and
+speeds). Beyond them float32 inference overflows; a graph output that is still not finite raises
+`SceneError` too, never an error from inside `TrajectoryGMM`.
+
+Shapes: A agents kept (ego first), L lanes, Q queries, P query trajectories of one agent, N predicted
+agents, K modes, F future steps, D embedding width.
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
-import json
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any, Final, Protocol
 
 import numpy as np
 
-from cbp_prio.array_types import NDArrayFloat, NDArrayFloat32, NDArrayInt
-from cbp_prio.config import FeatureConfig
+from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
+from cbp_prio.config import TOP_MODES, FeatureConfig
+from cbp_prio.errors import ModelFileError
 from cbp_prio.features import ENCODER_INPUTS, EgoFrame, SceneFeatures, build_features, stack_features
 from cbp_prio.gmm import RHO_LIMIT, TrajectoryGMM
+from cbp_prio.io_utils import sha256_bytes
+from cbp_prio.manifest import (
+    CHECKPOINT_FILE,
+    ENCODER_FILE,
+    ENCODER_OUTPUTS,
+    MANIFEST_FILE,
+    MODEL_FORMAT_VERSION,
+    QUERY_HEAD_FILE,
+    QUERY_HEAD_INPUTS,
+    QUERY_HEAD_OUTPUTS,
+    Manifest,
+    check_consistency,
+    check_session_io,
+    graph_path,
+    read_manifest,
+)
 from cbp_prio.scene import Scene, SceneError
 
-MODEL_FORMAT_VERSION: Final = 1
-"""Version of the models-folder layout (manifest keys, graph inputs/outputs) this runtime reads."""
-MANIFEST_FILE: Final = "manifest.json"
-ENCODER_FILE: Final = "cbp_encoder.onnx"
-QUERY_HEAD_FILE: Final = "cbp_query_head.onnx"
-CHECKPOINT_FILE: Final = "model.pt"
+__all__ = [
+    "CHECKPOINT_FILE",
+    "ENCODER_FILE",
+    "ENCODER_OUTPUTS",
+    "MANIFEST_FILE",
+    "MARGINAL",
+    "MAX_DISTANCE_M",
+    "MODELS_ENV_VAR",
+    "MODEL_FORMAT_VERSION",
+    "QUERY_HEAD_FILE",
+    "QUERY_HEAD_INPUTS",
+    "QUERY_HEAD_OUTPUTS",
+    "SHIPPED_MODEL_DIR",
+    "ConditionalPrediction",
+    "EncodedScene",
+    "GraphSession",
+    "ModeQueries",
+    "ModelFileError",
+    "Predictor",
+    "Queries",
+    "check_trajectories",
+    "default_models_dir",
+    "rotate_translate",
+]
+
 MODELS_ENV_VAR: Final = "CBP_PRIO_MODELS"
 """Environment variable overriding the folder `Predictor.default` loads."""
-ENCODER_OUTPUTS: Final = ("agent_emb",)
-QUERY_HEAD_INPUTS: Final = (
-    "agent_emb",
-    "agent_xy",
-    "agent_heading",
-    "agent_speed",
-    "query_xy",
-    "query_agent",
-    "predict_index",
-    "predict_valid",
-)
-QUERY_HEAD_OUTPUTS: Final = ("logits", "means", "log_sigmas", "rho")
+SHIPPED_MODEL_DIR: Final = "shipped_model"
+"""Package-data folder of `cbp_prio` holding the shipped model (graphs + manifest; the checkpoint stays in
+the source tree and is not installed)."""
 MARGINAL: Final = -1
-"""Query agent id (and index) of a marginal query: no conditioning."""
-
-
-class ModelFileError(RuntimeError):
-    """A models folder is missing, corrupt or does not match its manifest; the message names the file."""
+"""Query agent index of a marginal query (no conditioning) in `Predictor.predict_ego_frame`; also the
+implicit marker in ``Queries.agent_ids`` when ``Queries.marginal`` is not given."""
+MAX_DISTANCE_M: Final = 1.0e4
+"""Largest distance from the ego [m] of a valid agent position or a query trajectory point."""
 
 
 class GraphSession(Protocol):
@@ -85,7 +121,10 @@ class GraphSession(Protocol):
 
 
 def default_models_dir() -> Path:
-    """The folder `Predictor.default` loads: ``$CBP_PRIO_MODELS`` or ``<repo root>/models``.
+    """The folder `Predictor.default` loads: ``$CBP_PRIO_MODELS`` if set, else the shipped model.
+
+    The shipped model is the package-data folder ``cbp_prio/shipped_model`` (`SHIPPED_MODEL_DIR`) of the
+    installed distribution (found with `importlib.resources`, so it works from a wheel as from the source tree).
 
     Returns:
         The folder path (not checked).
@@ -93,21 +132,7 @@ def default_models_dir() -> Path:
     env = os.environ.get(MODELS_ENV_VAR)
     if env:
         return Path(env)
-    import cbp_prio
-
-    return Path(cbp_prio.__file__).resolve().parents[1] / "models"
-
-
-def file_sha256(data: bytes) -> str:
-    """Hex sha256 of some bytes (the manifest's graph hashes).
-
-    Args:
-        data: the bytes.
-
-    Returns:
-        64 hex digits.
-    """
-    return hashlib.sha256(data).hexdigest()
+    return Path(str(resources.files("cbp_prio").joinpath(SHIPPED_MODEL_DIR)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,11 +217,31 @@ class Queries:
 
     Attributes:
         xy: (Q, F, 2) world-frame trajectories [m] at the model's dt (ignored for marginal rows).
-        agent_ids: (Q,) int64 scene id of each query's agent, `MARGINAL` (-1) for a marginal query.
+        agent_ids: (Q,) int64 scene id of each query's agent (ignored for marginal rows).
+        is_marginal: (Q,) bool, True for a marginal (unconditioned) row. None (the old form) reads
+            ``agent_ids == MARGINAL`` as marginal, so queries on a scene whose ids include -1 must
+            pass it (`for_agent` and `marginal` always do).
     """
 
     xy: NDArrayFloat
     agent_ids: NDArrayInt
+    is_marginal: NDArrayBool | None = None
+
+    def marginal_mask(self) -> NDArrayBool:
+        """(Q,) True for the marginal rows.
+
+        Returns:
+            The explicit mask, or ``agent_ids == MARGINAL`` when none was given.
+        """
+        ids = np.asarray(self.agent_ids).reshape(-1)
+        if self.is_marginal is None:
+            return np.asarray(ids == MARGINAL)
+        mask = np.asarray(self.is_marginal)
+        if mask.dtype != np.bool_ or mask.shape != ids.shape:
+            raise SceneError(
+                f"queries.is_marginal: expected a bool array of shape {ids.shape}, got {mask.dtype} {mask.shape}"
+            )
+        return mask
 
     @staticmethod
     def marginal(future_steps: int, count: int = 1) -> Queries:
@@ -209,11 +254,13 @@ class Queries:
         Returns:
             Q marginal queries.
         """
-        return Queries(np.zeros((count, future_steps, 2)), np.full(count, MARGINAL, dtype=np.int64))
+        return Queries(
+            np.zeros((count, future_steps, 2)), np.full(count, MARGINAL, dtype=np.int64), np.ones(count, dtype=bool)
+        )
 
     @staticmethod
     def for_agent(agent_id: int, xy: NDArrayFloat) -> Queries:
-        """Plans of one agent (e.g. candidate ego plans).
+        """Plans of one agent (e.g. candidate ego plans); any int64 id, -1 included.
 
         Args:
             agent_id: the scene id of the agent whose futures are given.
@@ -223,46 +270,141 @@ class Queries:
             Q queries of that agent.
         """
         arr = np.asarray(xy)
-        return Queries(arr, np.full(arr.shape[0] if arr.ndim == 3 else 0, int(agent_id), dtype=np.int64))
+        q = arr.shape[0] if arr.ndim == 3 else 0
+        return Queries(arr, np.full(q, int(agent_id), dtype=np.int64), np.zeros(q, dtype=bool))
 
 
-def check_trajectories(name: str, xy: Any, future_steps: int) -> NDArrayFloat:
+def check_trajectories(
+    name: str, xy: Any, future_steps: int, origin_xy: NDArrayFloat | None = None
+) -> NDArrayFloat:
     """Validate query trajectories / plans before any inference.
 
     Args:
         name: the argument's name, for the message.
         xy: (Q, F, 2) trajectories [m].
         future_steps: F the model needs.
+        origin_xy: (2,) the ego's position in the frame of ``xy``; when given, every point must lie
+            within `MAX_DISTANCE_M` of it (per coordinate).
 
     Returns:
         (Q, F, 2) float64 copy.
 
     Raises:
-        SceneError: wrong shape, Q = 0, non-numeric or non-finite values.
+        SceneError: wrong shape, Q = 0, non-numeric, non-finite or out-of-bound values.
     """
     arr = np.asarray(xy)
     if arr.ndim != 3 or arr.shape[1:] != (future_steps, 2) or arr.shape[0] < 1:
         raise SceneError(f"{name}: expected shape (Q >= 1, {future_steps}, 2), got {arr.shape}")
-    if not np.issubdtype(arr.dtype, np.floating) and not np.issubdtype(arr.dtype, np.integer):
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
         raise SceneError(f"{name}: expected a float array, got {arr.dtype}")
-    if not np.isfinite(arr).all():
-        q = int(np.argwhere(~np.isfinite(arr))[0][0])
+    out = arr.astype(np.float64)
+    if not np.isfinite(out).all():
+        q = int(np.argwhere(~np.isfinite(out))[0][0])
         raise SceneError(f"{name}: non-finite value in query {q}")
-    return arr.astype(np.float64)
+    if origin_xy is not None:
+        _check_within(name, out, origin_xy, np.ones(out.shape[0], dtype=bool))
+    return out
+
+
+def _check_within(name: str, xy: NDArrayFloat, origin_xy: NDArrayFloat, rows: NDArrayBool) -> None:
+    """Raise `SceneError` when a point of the selected rows of (Q, F, 2) ``xy`` is beyond `MAX_DISTANCE_M`."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        far = (np.abs(xy - np.asarray(origin_xy, dtype=np.float64)).max(axis=-1) > MAX_DISTANCE_M) & rows[:, None]
+    if far.any():
+        q, t = (int(v) for v in np.argwhere(far)[0])
+        raise SceneError(
+            f"{name}: query {q} step {t} lies more than {MAX_DISTANCE_M:g} m from the ego "
+            f"(point {xy[q, t].tolist()}); the model cannot represent it"
+        )
+
+
+def check_magnitudes(scene: Scene) -> None:
+    """Check that every valid agent position lies within `MAX_DISTANCE_M` of the ego (the model's ego frame).
+
+    `Scene` itself bounds absolute positions and speeds (`cbp_prio.scene.MAX_ABS_POSITION_M`,
+    `cbp_prio.scene.MAX_SPEED_MPS`); this is the tighter, ego-relative bound float32 inference needs.
+
+    Args:
+        scene: a validated scene.
+
+    Raises:
+        SceneError: names the field, the agent id, the step and the distance.
+    """
+    valid = np.asarray(scene.history_valid, dtype=bool)
+    ego_now = np.asarray(scene.history_xy[scene.ego_index, -1], dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        offset = np.abs(np.asarray(scene.history_xy, dtype=np.float64) - ego_now).max(axis=-1)
+    bad = valid & ~(offset <= MAX_DISTANCE_M)
+    if bad.any():
+        a, t = (int(v) for v in np.argwhere(bad)[0])
+        raise SceneError(
+            f"history_xy: agent id {int(scene.ids[a])} step {t} is {float(offset[a, t]):.3g} m from the ego, "
+            f"beyond the runtime's bound {MAX_DISTANCE_M:g} m (float32 inference would overflow)"
+        )
+
+
+@dataclass(frozen=True)
+class ModeQueries:
+    """The top-k modes of one agent's marginal as conditional queries (paper: MI over the query agent's modes).
+
+    Attributes:
+        xy: (k, F, 2) ego-frame mode trajectories [m], float64, most likely first.
+        weights: (k,) their probabilities renormalised over the k modes (sum 1).
+        agent_index: the agent's index among the kept agents (0 = ego).
+    """
+
+    xy: NDArrayFloat
+    weights: NDArrayFloat
+    agent_index: int
+
+    @staticmethod
+    def of(marginal: TrajectoryGMM, agent_index: int, k: int = TOP_MODES) -> ModeQueries:
+        """The queries of a marginal already predicted.
+
+        Args:
+            marginal: the agent's ego-frame marginal, batch shape ().
+            agent_index: its index among the kept agents.
+            k: modes kept (capped at K).
+
+        Returns:
+            The queries.
+        """
+        if marginal.batch_shape != ():
+            raise ValueError(f"ModeQueries.of: expected one agent's mixture, got batch shape {marginal.batch_shape}")
+        top = marginal.top_k(k)
+        return ModeQueries(top.means.astype(np.float64), top.mode_probs().astype(np.float64), int(agent_index))
+
+
+@dataclass(frozen=True)
+class ConditionalPrediction:
+    """Conditionals and the marginal of the same agents from one query-head call (row 0 marginal).
+
+    Predicting both with the same predicted set means a KL between them measures the effect of the
+    query only, not a change of the predicted set (which the GNN refinement would otherwise register).
+
+    Attributes:
+        conditional: (P, N) ego-frame mixtures, one row per query trajectory.
+        marginal: (N,) ego-frame marginals.
+    """
+
+    conditional: TrajectoryGMM
+    marginal: TrajectoryGMM
 
 
 class Predictor:
     """The two ONNX graphs of a models folder, ready to run (see the module docstring).
 
     Attributes:
-        manifest: the parsed ``manifest.json``.
+        manifest: the parsed, checked manifest.
         feature_config: the features the model was trained on (from the manifest).
+        num_modes: K.
+        hidden: D.
         source: the folder loaded, or None for sessions passed in directly.
     """
 
     def __init__(
         self,
-        manifest: Mapping[str, Any],
+        manifest: Manifest | Mapping[str, Any],
         encoder: GraphSession,
         query_head: GraphSession,
         source: Path | None = None,
@@ -270,22 +412,24 @@ class Predictor:
         """Wrap two graph sessions (normally via `load`; tests and benchmarks pass their own).
 
         Args:
-            manifest: a manifest as written by the export (``feature_config`` and ``graphs`` keys used).
+            manifest: a `Manifest`, or its JSON form (parsed and checked here).
             encoder: runs the encoder graph.
             query_head: runs the query-head graph.
             source: where they came from, for messages.
+
+        Raises:
+            ModelFileError: a malformed manifest, or one that disagrees with the runtime's constants.
         """
-        self.manifest: Mapping[str, Any] = manifest
+        where = str(source / MANIFEST_FILE) if source is not None else MANIFEST_FILE
+        parsed = manifest if isinstance(manifest, Manifest) else Manifest.from_dict(dict(manifest), where)
+        check_consistency(parsed, where)
+        self.manifest: Manifest = parsed
         self.source = source
         self._encoder = encoder
         self._query_head = query_head
-        where = source / MANIFEST_FILE if source is not None else MANIFEST_FILE
-        try:
-            self.feature_config = FeatureConfig(**manifest["feature_config"])
-            self.num_modes = int(manifest["num_modes"])
-            self.hidden = int(manifest["hidden"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ModelFileError(f"{where}: bad feature_config/num_modes/hidden ({e})") from e
+        self.feature_config: FeatureConfig = parsed.feature_config
+        self.num_modes = parsed.num_modes
+        self.hidden = parsed.hidden
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -308,28 +452,17 @@ class Predictor:
             The predictor.
 
         Raises:
-            ModelFileError: a file is missing, the format version is unknown, a graph's sha256
-                does not match the manifest, or a graph's inputs differ from the manifest's.
+            ModelFileError: a file is missing; the manifest is malformed, of an unknown format
+                version or disagrees with the runtime's constants; a graph file lies outside the
+                folder, does not hash to the manifest's sha256, or has inputs/outputs other than
+                the manifest's. The message names the file and the manifest field.
         """
         import onnxruntime as ort
 
         root = Path(models_dir)
-        manifest_path = root / MANIFEST_FILE
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except FileNotFoundError as e:
-            raise ModelFileError(
-                f"{manifest_path}: missing (export a model with `python -m export --checkpoint "
-                f"<model.pt> --out {root}`)"
-            ) from e
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ModelFileError(f"{manifest_path}: not valid JSON ({e})") from e
-        version = manifest.get("format_version") if isinstance(manifest, dict) else None
-        if version != MODEL_FORMAT_VERSION:
-            raise ModelFileError(
-                f"{manifest_path}: format_version {version!r}, this runtime reads {MODEL_FORMAT_VERSION} "
-                "(re-export the model with this version of cbp-prio)"
-            )
+        where = str(root / MANIFEST_FILE)
+        manifest = read_manifest(root)
+        check_consistency(manifest, where)
         options = ort.SessionOptions()
         options.intra_op_num_threads = max(1, int(threads))
         options.inter_op_num_threads = max(1, int(inter_op_threads))
@@ -337,32 +470,25 @@ class Predictor:
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
         sessions: dict[str, Any] = {}
-        for key, default_file, want_inputs in (
-            ("encoder", ENCODER_FILE, ENCODER_INPUTS),
-            ("query_head", QUERY_HEAD_FILE, QUERY_HEAD_INPUTS),
-        ):
-            graph = manifest.get("graphs", {}).get(key)
-            if not isinstance(graph, dict) or "sha256" not in graph:
-                raise ModelFileError(f"{manifest_path}: no graphs.{key}.sha256 entry")
-            path = root / str(graph.get("file", default_file))
+        for key, spec in manifest.graphs().items():
+            path = graph_path(root, key, spec, where)
             try:
                 data = path.read_bytes()
             except FileNotFoundError as e:
-                raise ModelFileError(f"{path}: graph file is missing") from e
-            digest = file_sha256(data)
-            if digest != graph["sha256"]:
+                raise ModelFileError(f"{path}: graph file is missing (graphs.{key}.file in {where})") from e
+            except OSError as e:
+                raise ModelFileError(f"{path}: cannot read the graph file ({e})") from e
+            digest = sha256_bytes(data)
+            if digest != spec.sha256:
                 raise ModelFileError(
-                    f"{path}: sha256 {digest[:16]}... does not match the manifest's "
-                    f"{str(graph['sha256'])[:16]}... "
-                    "(corrupt or mismatched graph file; re-export)"
+                    f"{path}: sha256 {digest[:16]}... does not match graphs.{key}.sha256 "
+                    f"{spec.sha256[:16]}... in {where} (corrupt or mismatched graph file; re-export)"
                 )
             try:
                 session = ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
             except Exception as e:  # onnxruntime raises its own exception types
                 raise ModelFileError(f"{path}: onnxruntime cannot load the graph ({e})") from e
-            names = tuple(i.name for i in session.get_inputs())
-            if set(names) != set(want_inputs):
-                raise ModelFileError(f"{path}: graph inputs {names} differ from the runtime's {tuple(want_inputs)}")
+            check_session_io(key, spec, session, path, where)
             sessions[key] = session
         predictor = cls(manifest, sessions["encoder"], sessions["query_head"], source=root)
         if warm_up:
@@ -383,8 +509,7 @@ class Predictor:
 
     def _warm_up(self) -> None:
         scene = _warm_up_scene(self.feature_config)
-        enc = self.encode(scene)
-        self.predict_ego_frame(enc, np.zeros((1, self.future_steps, 2)), np.array([MARGINAL]), np.array([0, 1]))
+        self.marginal(self.encode(scene))
 
     # ------------------------------------------------------------------ properties
     @property
@@ -395,7 +520,7 @@ class Predictor:
     @property
     def model_version(self) -> str:
         """The manifest's model version."""
-        return str(self.manifest.get("model_version", "unknown"))
+        return self.manifest.model_version
 
     # ------------------------------------------------------------------ inference
     def features(self, scene: Scene) -> SceneFeatures:
@@ -408,10 +533,12 @@ class Predictor:
             Its features under the manifest's feature config.
 
         Raises:
-            SceneError: the scene does not fit the model (too little history, other dt).
+            SceneError: the scene does not fit the model (too little history, other dt) or a
+                valid position is beyond the runtime's bound (`check_magnitudes`).
         """
         if not isinstance(scene, Scene):
             raise SceneError(f"scene: expected a cbp_prio.Scene, got {type(scene).__name__}")
+        check_magnitudes(scene)
         return build_features(scene, self.feature_config)
 
     def encode(self, scene: Scene, features: SceneFeatures | None = None) -> EncodedScene:
@@ -425,13 +552,16 @@ class Predictor:
             The encoded scene.
 
         Raises:
-            SceneError: the scene does not fit the model.
+            SceneError: the scene does not fit the model, or the encoder output is not finite.
         """
         feats = self.features(scene) if features is None else features
         inputs = stack_features([feats])
         (emb,) = self._encoder.run(list(ENCODER_OUTPUTS), {k: inputs[k] for k in ENCODER_INPUTS})
+        agent_emb = np.asarray(emb)
+        if not np.isfinite(agent_emb).all():
+            raise SceneError("scene: the encoder produced non-finite embeddings (inputs beyond what float32 holds)")
         ids = scene.ids[feats.agent_index].astype(np.int64)
-        return EncodedScene(scene=scene, features=feats, inputs=inputs, agent_emb=np.asarray(emb), ids=ids)
+        return EncodedScene(scene=scene, features=feats, inputs=inputs, agent_emb=agent_emb, ids=ids)
 
     def predict_ego_frame(
         self,
@@ -440,25 +570,31 @@ class Predictor:
         query_index: NDArrayInt,
         predict_index: NDArrayInt,
     ) -> TrajectoryGMM:
-        """One query-head call, everything in the ego frame and in agent-axis indices (the hot path).
+        """One query-head call, everything in the ego frame and in agent-axis indices (the raw hot path).
+
+        Prefer the task-level calls (`marginal`, `conditional`, `conditional_and_marginal`).
 
         Args:
             encoded: from `encode`.
             query_xy_ego: (Q, F, 2) query trajectories in the ego frame [m].
-            query_index: (Q,) int64 index of each query's agent among the kept agents, -1 = marginal.
+            query_index: (Q,) int64 index of each query's agent among the kept agents, `MARGINAL` (-1) = marginal.
             predict_index: (N,) int64 indices of the agents to predict, N >= 1.
 
         Returns:
             Ego-frame mixtures of batch shape (Q, N) (float32).
 
         Raises:
-            SceneError: Q = 0 or N = 0 (never sent to the graph).
+            SceneError: Q = 0, N = 0 or an index outside [0, A) (never sent to the graph), or the
+                graph produced non-finite values.
         """
         inputs = encoded.inputs
         pred = np.asarray(predict_index, dtype=np.int64).reshape(-1)
         q_index = np.asarray(query_index, dtype=np.int64).reshape(-1)
         if pred.size == 0 or q_index.size == 0:
             raise SceneError(f"query head needs Q >= 1 and N >= 1, got Q={q_index.size}, N={pred.size}")
+        A = encoded.num_agents
+        if pred.min() < 0 or pred.max() >= A or q_index.min() < MARGINAL or q_index.max() >= A:
+            raise SceneError(f"query head: agent indices must lie in [0, {A}) (query: -1 = marginal)")
         feeds = {
             "agent_emb": encoded.agent_emb,
             "agent_xy": inputs["agent_xy"],
@@ -470,7 +606,116 @@ class Predictor:
             "predict_valid": np.ones((1, pred.shape[0]), dtype=np.float32),
         }
         logits, means, log_sigmas, rho = self._query_head.run(list(QUERY_HEAD_OUTPUTS), feeds)
-        return TrajectoryGMM(np.asarray(logits)[0], np.asarray(means)[0], np.asarray(log_sigmas)[0], np.asarray(rho)[0])
+        try:
+            return TrajectoryGMM(
+                np.asarray(logits)[0], np.asarray(means)[0], np.asarray(log_sigmas)[0], np.asarray(rho)[0]
+            )
+        except ValueError as e:
+            raise SceneError(f"scene: the query head produced an invalid mixture ({e})") from e
+
+    def marginal(self, encoded: EncodedScene, predict_index: NDArrayInt | Sequence[int] | None = None) -> TrajectoryGMM:
+        """Marginal predictions of a set of agents (one query-head call).
+
+        Args:
+            encoded: from `encode`.
+            predict_index: (N,) indices among the kept agents (0 = ego); None = all A agents.
+
+        Returns:
+            Ego-frame mixtures of batch shape (N,) (float32).
+
+        Raises:
+            SceneError: N = 0 or an index outside [0, A).
+        """
+        pred = (
+            np.arange(encoded.num_agents, dtype=np.int64)
+            if predict_index is None
+            else np.asarray(predict_index, dtype=np.int64).reshape(-1)
+        )
+        zeros = np.zeros((1, self.future_steps, 2), np.float32)
+        return self.predict_ego_frame(encoded, zeros, np.array([MARGINAL], np.int64), pred)[0]
+
+    def conditional(
+        self,
+        encoded: EncodedScene,
+        query_index: int,
+        query_xy_ego: NDArrayFloat,
+        predict_index: NDArrayInt | Sequence[int],
+    ) -> TrajectoryGMM:
+        """Predictions of a set of agents given that one agent follows each of P trajectories (one call).
+
+        Args:
+            encoded: from `encode`.
+            query_index: index of the query agent among the kept agents (0 = ego).
+            query_xy_ego: (P, F, 2) its trajectories in the ego frame [m] (within `MAX_DISTANCE_M`).
+            predict_index: (N,) indices of the agents to predict.
+
+        Returns:
+            Ego-frame mixtures of batch shape (P, N) (float32).
+
+        Raises:
+            SceneError: malformed or out-of-bound trajectories, or bad indices.
+        """
+        xy = self._checked_query_xy(encoded, query_index, query_xy_ego)
+        q = np.full(xy.shape[0], int(query_index), np.int64)
+        return self.predict_ego_frame(encoded, xy, q, np.asarray(predict_index, dtype=np.int64))
+
+    def conditional_and_marginal(
+        self,
+        encoded: EncodedScene,
+        query_index: int,
+        query_xy_ego: NDArrayFloat,
+        predict_index: NDArrayInt | Sequence[int],
+    ) -> ConditionalPrediction:
+        """`conditional` and the marginal of the same agents, in one call of Q = 1 + P rows.
+
+        Args:
+            encoded: from `encode`.
+            query_index: index of the query agent among the kept agents (0 = ego).
+            query_xy_ego: (P, F, 2) its trajectories in the ego frame [m].
+            predict_index: (N,) indices of the agents to predict.
+
+        Returns:
+            Conditionals (P, N) and marginals (N,), ego frame, float32.
+
+        Raises:
+            SceneError: malformed or out-of-bound trajectories, or bad indices.
+        """
+        xy = self._checked_query_xy(encoded, query_index, query_xy_ego)
+        F = self.future_steps
+        q_xy = np.concatenate([np.zeros((1, F, 2)), xy])
+        q = np.concatenate([[MARGINAL], np.full(xy.shape[0], int(query_index))]).astype(np.int64)
+        out = self.predict_ego_frame(encoded, q_xy, q, np.asarray(predict_index, dtype=np.int64))
+        return ConditionalPrediction(conditional=out[1:], marginal=out[0])
+
+    def mode_queries(
+        self,
+        encoded: EncodedScene,
+        agent_index: int = 0,
+        k: int = TOP_MODES,
+        marginal: TrajectoryGMM | None = None,
+    ) -> ModeQueries:
+        """An agent's top-k marginal modes and their renormalised weights, as conditional queries.
+
+        Args:
+            encoded: from `encode`.
+            agent_index: the agent (0 = the ego: the ego's top-k queries).
+            k: modes kept (capped at K).
+            marginal: the agent's ego-frame marginal (batch ()) if already predicted; else one call
+                predicting every kept agent, as `cbp_prio.select` does (the refinement stage makes a
+                prediction depend on the predicted set).
+
+        Returns:
+            The queries (ego frame).
+        """
+        m = self.marginal(encoded)[agent_index] if marginal is None else marginal
+        return ModeQueries.of(m, agent_index, k)
+
+    def _checked_query_xy(self, encoded: EncodedScene, query_index: int, xy: NDArrayFloat) -> NDArrayFloat:
+        if isinstance(query_index, bool) or not isinstance(query_index, int | np.integer):
+            raise SceneError(f"query_index: expected an int, got {type(query_index).__name__}")
+        if not 0 <= int(query_index) < encoded.num_agents:
+            raise SceneError(f"query_index: {query_index} is not in [0, {encoded.num_agents})")
+        return check_trajectories("query_xy_ego", xy, self.future_steps, origin_xy=np.zeros(2))
 
     def predict(
         self,
@@ -478,7 +723,7 @@ class Predictor:
         queries: Queries | None,
         predict_ids: Sequence[int] | NDArrayInt,
     ) -> TrajectoryGMM:
-        """Predict agents under each query, batched in one query-head call.
+        """Predict agents under each query, batched in one query-head call (world frame, scene ids).
 
         Args:
             encoded: from `encode`.
@@ -489,19 +734,21 @@ class Predictor:
             World-frame mixtures of batch shape (Q, N), float64.
 
         Raises:
-            SceneError: an id is not a kept agent, N = 0, or the query trajectories are malformed.
+            SceneError: an id is not a kept agent, N = 0, or the query trajectories are malformed
+                or beyond `MAX_DISTANCE_M` from the ego.
         """
         q = Queries.marginal(self.future_steps) if queries is None else queries
         xy = check_trajectories("queries.xy", q.xy, self.future_steps)
         agent_ids = np.asarray(q.agent_ids, dtype=np.int64).reshape(-1)
         if agent_ids.shape[0] != xy.shape[0]:
             raise SceneError(f"queries.agent_ids: expected {xy.shape[0]} ids, got {agent_ids.shape[0]}")
+        cond = ~q.marginal_mask()
+        _check_within("queries.xy", xy, encoded.frame.origin_xy, cond)
         pred_ids = np.asarray(predict_ids, dtype=np.int64).reshape(-1)
         if pred_ids.size == 0:
             raise SceneError("predict_ids: at least one agent to predict is needed")
         pred = encoded.indices_of(pred_ids)
         q_index = np.full(agent_ids.shape, MARGINAL, dtype=np.int64)
-        cond = agent_ids != MARGINAL
         if cond.any():
             q_index[cond] = encoded.indices_of(agent_ids[cond])
         xy_ego = np.where(cond[:, None, None], encoded.frame.to_ego(xy), 0.0)

@@ -4,10 +4,12 @@
 full, all others staying in the scene as context. The default strategy ``"mi"`` is the paper's
 interactivity score (Method section), with the ego as query agent:
 
-1. one marginal query-head call predicting the ego and every candidate; the ego's top-6 marginal
-   modes become the conditional queries, weighted by their renormalised probabilities;
-2. one query-head call with Q = 1 + 6 rows predicting all candidates: row 0 marginal, rows 1..6
-   conditioned on the ego following each mode. Taking the candidates' marginals from row 0 (same
+1. one marginal query-head call predicting the ego and every candidate (`Predictor.marginal`); the
+   ego's top-6 marginal modes become the conditional queries, weighted by their renormalised
+   probabilities (`Predictor.mode_queries`);
+2. one query-head call with Q = 1 + 6 rows predicting all candidates
+   (`Predictor.conditional_and_marginal`): row 0 marginal, rows 1..6 conditioned on the ego
+   following each mode. Taking the candidates' marginals from row 0 (same
    predicted set as the conditionals) means a KL measures the effect of the ego's plan only, not the
    removal of the ego from the predicted set (which the GNN refinement would otherwise register);
 3. ``MI_n = sum_q w_q KL[p(S^n | s_q) || p(S^n)]`` per candidate
@@ -41,7 +43,7 @@ from cbp_prio.config import TOP_MODES
 from cbp_prio.features import SceneFeatures
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, kl_matrix, mutual_information
-from cbp_prio.runtime import MARGINAL, EncodedScene, Predictor, check_trajectories
+from cbp_prio.runtime import EncodedScene, Predictor, check_trajectories
 from cbp_prio.scene import Scene, SceneError
 
 TIMING_KEYS: Final = ("encode", "ego_marginal", "conditionals", "mi", "final", "total")
@@ -167,28 +169,22 @@ class _Context:
         """(A,) ego-frame marginals of the ego (index 0) and every candidate, one query-head call."""
         if self._marginal is None:
             t0 = time.perf_counter()
-            F = self.predictor.future_steps
-            pred = np.arange(self.encoded.num_agents, dtype=np.int64)
-            self._marginal = self.predictor.predict_ego_frame(
-                self.encoded, np.zeros((1, F, 2)), np.array([MARGINAL]), pred
-            )[0]
+            self._marginal = self.predictor.marginal(self.encoded)
             self.timings["ego_marginal"] += _ms(t0)
         return self._marginal
 
     def mutual_information(self) -> NDArrayFloat:
         """(C,) MI between the ego's and each candidate's future [nats]."""
         if self._mi is None:
-            ego = self.marginal()[0].top_k(self.config.top_modes)
-            modes, weights = ego.means, ego.mode_probs()
+            ego = self.predictor.mode_queries(self.encoded, 0, self.config.top_modes, marginal=self.marginal()[0])
             t0 = time.perf_counter()
-            F = self.predictor.future_steps
-            q_xy = np.concatenate([np.zeros((1, F, 2), modes.dtype), modes])
-            q_agent = np.array([MARGINAL] + [0] * modes.shape[0], dtype=np.int64)
-            out = self.predictor.predict_ego_frame(self.encoded, q_xy, q_agent, self.candidates)
+            out = self.predictor.conditional_and_marginal(self.encoded, 0, ego.xy, self.candidates)
             self.timings["conditionals"] += _ms(t0)
             t0 = time.perf_counter()
             rng = np.random.default_rng(self.seed)
-            self._mi = mutual_information(weights, out[1:], out[0], self.config.num_samples, rng, self.config.estimator)
+            self._mi = mutual_information(
+                ego.weights, out.conditional, out.marginal, self.config.num_samples, rng, self.config.estimator
+            )
             self.timings["mi"] += _ms(t0)
         return self._mi
 
@@ -336,8 +332,7 @@ def select(
     context = np.array([i for i in ctx.candidates.tolist() if i not in chosen_set], dtype=np.int64)
     if chosen.size:
         t0 = time.perf_counter()
-        final = pred.predict_ego_frame(encoded, np.zeros((1, pred.future_steps, 2)), np.array([MARGINAL]), chosen)
-        marginals = pred.to_world(encoded, final[0])
+        marginals = pred.to_world(encoded, pred.marginal(encoded, chosen))
         timings["final"] = _ms(t0)
     else:
         marginals = pred.empty_gmm((0,))
@@ -394,9 +389,9 @@ def predict_conditional(
     if ids.size == 0:
         return pred.empty_gmm((plans.shape[0], 0))
     encoded = _encoded_for(scene, pred, selection)
+    plans = check_trajectories("ego_plans", plans, pred.future_steps, origin_xy=encoded.frame.origin_xy)
     index = encoded.indices_of(ids)
-    plans_ego = encoded.frame.to_ego(plans)
-    gmm = pred.predict_ego_frame(encoded, plans_ego, np.zeros(plans.shape[0], np.int64), index)
+    gmm = pred.conditional(encoded, 0, encoded.frame.to_ego(plans), index)
     return pred.to_world(encoded, gmm)
 
 
@@ -442,10 +437,8 @@ def influence(
     if np.any(ids == scene.ego_id):
         raise SceneError("agent_ids: the ego cannot be scored against its own plans")
     encoded = pred.encode(scene, feats)
+    plans = check_trajectories("ego_plans", plans, pred.future_steps, origin_xy=encoded.frame.origin_xy)
     index = encoded.indices_of(ids)
-    F = pred.future_steps
-    q_xy = np.concatenate([np.zeros((1, F, 2)), encoded.frame.to_ego(plans)])
-    q_agent = np.array([MARGINAL] + [0] * plans.shape[0], dtype=np.int64)
-    out = pred.predict_ego_frame(encoded, q_xy, q_agent, index)
-    kl = kl_matrix(out[1:], out[0], num_samples, np.random.default_rng(seed), estimator)
+    out = pred.conditional_and_marginal(encoded, 0, encoded.frame.to_ego(plans), index)
+    kl = kl_matrix(out.conditional, out.marginal, num_samples, np.random.default_rng(seed), estimator)
     return np.asarray(kl, dtype=np.float64), ids

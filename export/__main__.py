@@ -57,13 +57,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ExportVerificationError as e:
         print(f"EXPORT VERIFICATION FAILED: {e}", file=sys.stderr)
         return 1
-    for case in manifest["verification"]["cases"]:
-        d = case["diffs"]
+    for case in manifest.verification.cases:
+        d = case.diffs
         print(
-            f"{case['name']:32s} {case['sizes']}  means {d['means']:.2e} m  logits {d['logits']:.2e}  "
+            f"{case.name:32s} {dict(case.sizes)}  means {d['means']:.2e} m  logits {d['logits']:.2e}  "
             f"log_sigmas {d['log_sigmas']:.2e}  rho {d['rho']:.2e}  emb {d['agent_emb']:.2e}"
         )
-    print(f"wrote {Path(args.out) / 'manifest.json'} (model_version {manifest['model_version']})")
+    print(f"wrote {Path(args.out) / 'manifest.json'} (model_version {manifest.model_version})")
     return 0
 
 

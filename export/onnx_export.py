@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
-import hashlib
 import warnings
 import zlib
 from collections.abc import Iterable, Sequence
@@ -37,22 +36,28 @@ from torch import Tensor, nn
 
 from cbp_prio.config import FeatureConfig
 from cbp_prio.features import ENCODER_INPUTS, build_features, stack_features
-from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic
-from cbp_prio.model.config import ExperimentConfig
-from cbp_prio.model.network import CBPModel
-from cbp_prio.model.train import load_model
-from cbp_prio.runtime import (
+from cbp_prio.io_utils import sha256_bytes, write_bytes_atomic, write_json_atomic
+from cbp_prio.manifest import (
     CHECKPOINT_FILE,
     ENCODER_FILE,
     ENCODER_OUTPUTS,
     MANIFEST_FILE,
-    MARGINAL,
-    MODEL_FORMAT_VERSION,
     QUERY_HEAD_FILE,
     QUERY_HEAD_OUTPUTS,
+    CheckpointSpec,
+    GraphSpec,
+    Manifest,
+    TensorSpec,
+    Verification,
+    VerificationCase,
+    check_consistency,
 )
-from cbp_prio.runtime_bench import synthetic_scene
+from cbp_prio.model.config import ExperimentConfig
+from cbp_prio.model.network import CBPModel
+from cbp_prio.model.train import load_model
+from cbp_prio.runtime import MARGINAL
 from cbp_prio.scene import Scene
+from cbp_prio.sources.synthetic import synthetic_scene
 
 OPSET: Final = 18
 MEANS_TOLERANCE_M: Final = 1e-4
@@ -228,7 +233,17 @@ def _export_one(
     assert program is not None
     proto = program.model_proto
     _name_dynamic_dims(proto, dynamic)
+    _strip_debug_metadata(proto)
     return proto
+
+
+def _strip_debug_metadata(proto: onnx.ModelProto) -> None:
+    """Drop the exporter's per-node debug metadata (stack traces, fx names, local paths; ~3/4 of a small graph)."""
+    for node in proto.graph.node:
+        del node.metadata_props[:]
+        node.doc_string = ""
+    for value in (*proto.graph.value_info, *proto.graph.input, *proto.graph.output):
+        del value.metadata_props[:]
 
 
 def _name_dynamic_dims(proto: onnx.ModelProto, dynamic: dict[str, str]) -> None:
@@ -249,28 +264,17 @@ def _shape_of(value: onnx.ValueInfoProto) -> list[int | str]:
     return out
 
 
-def _io_spec(proto: onnx.ModelProto) -> dict[str, list[dict[str, Any]]]:
-    def one(v: onnx.ValueInfoProto) -> dict[str, Any]:
+def _io_spec(proto: onnx.ModelProto) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
+    def one(v: onnx.ValueInfoProto) -> TensorSpec:
         elem = onnx.helper.tensor_dtype_to_np_dtype(v.type.tensor_type.elem_type)
-        return {"name": v.name, "shape": _shape_of(v), "dtype": str(np.dtype(elem))}
+        return TensorSpec(v.name, tuple(_shape_of(v)), str(np.dtype(elem)))
 
-    return {"inputs": [one(v) for v in proto.graph.input], "outputs": [one(v) for v in proto.graph.output]}
+    return tuple(one(v) for v in proto.graph.input), tuple(one(v) for v in proto.graph.output)
 
 
 # ---------------------------------------------------------------------- verification
-@dataclass(frozen=True)
-class CaseResult:
-    """Max abs differences onnxruntime - torch of one verification case.
-
-    Attributes:
-        name: the case.
-        sizes: A, L, Q, N of the case.
-        diffs: output name -> max abs difference.
-    """
-
-    name: str
-    sizes: dict[str, int]
-    diffs: dict[str, float]
+CaseResult = VerificationCase
+"""Max abs differences onnxruntime - torch of one verification case (`cbp_prio.manifest.VerificationCase`)."""
 
 
 @dataclass(frozen=True)
@@ -497,10 +501,6 @@ def verify_export(
 
 
 # ---------------------------------------------------------------------- the export
-def _sha256(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
 def export_model(
     checkpoint: str | Path,
     out_dir: str | Path,
@@ -509,7 +509,7 @@ def export_model(
     data_dir: str | Path | None = None,
     model_version: str | None = None,
     verify: bool = True,
-) -> dict[str, Any]:
+) -> Manifest:
     """Export a checkpoint to a models folder and verify it.
 
     Args:
@@ -523,10 +523,12 @@ def export_model(
         verify: run `verify_export` (the manifest is only written when it passes).
 
     Returns:
-        The manifest written.
+        The manifest written (format `cbp_prio.manifest.MODEL_FORMAT_VERSION`).
 
     Raises:
         ExportVerificationError: verification failed (graphs are left, the manifest is not written).
+        ModelFileError: the checkpoint does not match the manifest beside it, or the exported model
+            disagrees with the runtime's constants (`cbp_prio.manifest.check_consistency`).
     """
     import json
 
@@ -536,7 +538,7 @@ def export_model(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_bytes = ckpt.read_bytes()
-    ckpt_sha = _sha256(ckpt_bytes)
+    ckpt_sha = sha256_bytes(ckpt_bytes)
     model, config, meta = load_model(ckpt)
     model.eval()
 
@@ -549,11 +551,12 @@ def export_model(
         QUERY_HEAD_DYNAMIC,
         QUERY_HEAD_OUTPUTS,
     )
-    graphs: dict[str, Any] = {}
+    graphs: dict[str, GraphSpec] = {}
     for key, file, proto in (("encoder", ENCODER_FILE, enc_proto), ("query_head", QUERY_HEAD_FILE, qh_proto)):
         data = proto.SerializeToString()
         write_bytes_atomic(out / file, data)
-        graphs[key] = {"file": file, "sha256": _sha256(data), "bytes": len(data), **_io_spec(proto)}
+        inputs, outputs = _io_spec(proto)
+        graphs[key] = GraphSpec(file, sha256_bytes(data), len(data), inputs, outputs)
     if ckpt.resolve().parent != out.resolve():
         write_bytes_atomic(out / CHECKPOINT_FILE, ckpt_bytes)
 
@@ -567,34 +570,22 @@ def export_model(
         evaluation = json.loads(Path(eval_json).read_text())
     elif isinstance(meta.get("evaluation"), dict):
         evaluation = meta["evaluation"]
-    manifest: dict[str, Any] = {
-        "format_version": MODEL_FORMAT_VERSION,
-        "model_version": model_version or str(meta.get("model_version") or f"cbp-{ckpt_sha[:12]}"),
-        "created_utc": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "opset": OPSET,
-        "graphs": graphs,
-        "dynamic_axes": {
-            "A": "agents (ego first, >= 1)",
-            "L": "lane pieces (>= 0)",
-            "Q": "queries (>= 1)",
-            "N": "predicted agents (>= 1)",
-        },
-        "batch_size": 1,
-        "feature_config": dataclasses.asdict(config.features),
-        "num_modes": config.model.num_modes,
-        "hidden": config.model.hidden,
-        "future_steps": config.features.future_steps,
-        "history_steps": config.features.history_steps,
-        "dt_s": config.features.dt_s,
-        "model_config": config.to_dict()["model"],
-        "training": meta,
-        "evaluation": evaluation,
-        "checkpoint": {"file": CHECKPOINT_FILE, "sha256": ckpt_sha},
-        "verification": {
-            "means_tolerance_m": MEANS_TOLERANCE_M,
-            "cases": [dataclasses.asdict(r) for r in results],
-        },
-        "exporter": {"torch": torch.__version__, "onnx": onnx.__version__, "dynamo": True},
-    }
-    write_json_atomic(out / MANIFEST_FILE, manifest)
+    manifest = Manifest(
+        model_version=model_version or str(meta.get("model_version") or f"cbp-{ckpt_sha[:12]}"),
+        created_utc=dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        opset=OPSET,
+        encoder=graphs["encoder"],
+        query_head=graphs["query_head"],
+        feature_config=config.features,
+        num_modes=config.model.num_modes,
+        hidden=config.model.hidden,
+        model_config=config.to_dict()["model"],
+        training=meta,
+        evaluation=evaluation,
+        checkpoint=CheckpointSpec(CHECKPOINT_FILE, ckpt_sha),
+        verification=Verification(MEANS_TOLERANCE_M, tuple(results)),
+        exporter={"torch": torch.__version__, "onnx": onnx.__version__, "dynamo": True},
+    )
+    check_consistency(manifest, str(out / MANIFEST_FILE))
+    write_json_atomic(out / MANIFEST_FILE, manifest.to_dict())
     return manifest

@@ -19,6 +19,11 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_FIXTURES = REPO_ROOT.parent / "shared" / "fixtures"
 AV2_SCENARIO_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
 AV2_SCENARIO_DIR = SHARED_FIXTURES / "av2" / AV2_SCENARIO_ID
+TEST_DATA = REPO_ROOT / "tests" / "data"
+TINY_MODEL_DIR = TEST_DATA / "tiny_model"
+"""The committed tiny random model (graphs + manifest; `python -m export.tiny_model` rewrites it)."""
+GOLDEN_DIR = TEST_DATA / "golden"
+"""Golden scenes and outputs of the tiny model (`export.tiny_model`)."""
 
 
 def make_scene_kwargs() -> dict[str, Any]:
@@ -111,6 +116,12 @@ def scene_factory() -> Callable[..., Scene]:
         return Scene(**kwargs)
 
     return build
+
+
+@pytest.fixture(scope="session")
+def tiny_model_dir() -> Path:
+    """The committed tiny model's folder (torch-free: no export at test time)."""
+    return TINY_MODEL_DIR
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,7 @@
-"""The onnxruntime `Predictor`: loading checks, encode/predict, world frame, torch-free import, threads."""
+"""The onnxruntime `Predictor`: loading checks, task-level calls, goldens, input bounds, torch-free import, threads.
+
+Runs on the committed tiny model (tests/data/tiny_model) and needs only numpy + onnxruntime.
+"""
 
 from __future__ import annotations
 
@@ -14,31 +17,38 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import cbp_prio
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.runtime import (
     ENCODER_FILE,
     MANIFEST_FILE,
     MARGINAL,
+    MAX_DISTANCE_M,
     MODELS_ENV_VAR,
     QUERY_HEAD_FILE,
     ModelFileError,
+    ModeQueries,
     Predictor,
     Queries,
     default_models_dir,
     rotate_translate,
 )
-from cbp_prio.scene import Scene, SceneError
+from cbp_prio.scene import Scene, SceneError, load_scene
 from cbp_prio.sources.synthetic import synthetic_scene
+from tests.conftest import GOLDEN_DIR, REPO_ROOT
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.runtime
+
+GOLDEN_ATOL = 1e-4
+"""Graph outputs vs the goldens (float32 across CPUs / onnxruntime builds); `export.tiny_model.GOLDEN_ATOL`."""
+GOLDEN_MI_RTOL = 1e-3
+GOLDEN_MI_ATOL = 1e-6
 
 
 @pytest.fixture(scope="session")
-def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny untrained model exported once per session (shared with the other runtime tests)."""
-    from export.testing import tiny_models_dir
-
-    return tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_model")
+def tiny_models(tiny_model_dir: Path) -> Path:
+    """The committed tiny model (shared with the other runtime tests)."""
+    return tiny_model_dir
 
 
 @pytest.fixture(scope="session")
@@ -55,9 +65,10 @@ def _copy_models(src: Path, dst: Path) -> Path:
 # ---------------------------------------------------------------------- loading
 def test_load_reads_manifest(predictor: Predictor, tiny_models: Path) -> None:
     manifest = json.loads((tiny_models / MANIFEST_FILE).read_text())
-    assert predictor.model_version == manifest["model_version"]
+    assert manifest["format_version"] == 2
+    assert predictor.model_version == manifest["model_version"] == "tiny-early"
     assert predictor.feature_config.max_agents == manifest["feature_config"]["max_agents"]
-    assert predictor.num_modes == 6 and predictor.hidden == 32
+    assert predictor.num_modes == 6 and predictor.hidden == predictor.manifest.hidden == 16
     assert predictor.future_steps == 40
 
 
@@ -96,7 +107,9 @@ def test_default_uses_env_var(tiny_models: Path, monkeypatch: pytest.MonkeyPatch
     assert default_models_dir() == tiny_models
     assert Predictor.default() is Predictor.default()
     monkeypatch.delenv(MODELS_ENV_VAR)
-    assert default_models_dir() == REPO_ROOT / "models"
+    shipped = default_models_dir()
+    assert shipped.parts[-2:] == ("cbp_prio", "shipped_model")
+    assert (shipped / MANIFEST_FILE).is_file() and (shipped / ENCODER_FILE).is_file()
 
 
 # ---------------------------------------------------------------------- inference
@@ -104,7 +117,7 @@ def test_encode_and_predict_shapes(predictor: Predictor) -> None:
     scene = synthetic_scene(10, seed=3, num_invalid=2)
     enc = predictor.encode(scene)
     assert enc.num_agents == 8 and enc.ego_id == scene.ego_id
-    assert enc.agent_emb.shape == (1, 8, 32)
+    assert enc.agent_emb.shape == (1, 8, 16)
     assert set(enc.invalid_ids.tolist()) | set(enc.ids.tolist()) == set(scene.ids.tolist())
     others = enc.ids[1:4]
     plans = scene.current_xy[scene.ego_index] + np.arange(1, 41)[:, None] * np.array([1.5, 0.0])
@@ -225,3 +238,138 @@ def test_select_works_without_torch(tiny_models: Path) -> None:
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["4", "(3,", "4)", "(1,", "11)"]
+
+
+# ---------------------------------------------------------------------- goldens
+def _golden() -> dict[str, np.ndarray]:
+    with np.load(GOLDEN_DIR / "outputs.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.mark.parametrize("index", [0, 1, 2], ids=["10_agents_2_invalid", "6_agents", "30_agents_beyond_cap"])
+def test_outputs_match_the_goldens(predictor: Predictor, index: int) -> None:
+    """The committed tiny model reproduces its golden outputs (graphs, mode queries, MI) within stated tolerances."""
+    gold = {k.split("/", 1)[1]: v for k, v in _golden().items() if k.startswith(f"{index}/")}
+    scene = load_scene(GOLDEN_DIR / f"scene_{index}.npz")
+    enc = predictor.encode(scene)
+    np.testing.assert_allclose(enc.agent_emb, gold["agent_emb"], atol=GOLDEN_ATOL)
+    n = gold["marginal_logits"].shape[0]
+    marginal = predictor.marginal(enc, np.arange(n))
+    modes = predictor.mode_queries(enc, marginal=marginal[0])
+    cond = predictor.conditional(enc, 0, modes.xy, np.arange(1, n))
+    np.testing.assert_allclose(modes.weights, gold["mode_weights"], atol=GOLDEN_ATOL)
+    for name, g in (("marginal", marginal), ("cond", cond)):
+        for f in ("logits", "means", "log_sigmas", "rho"):
+            np.testing.assert_allclose(getattr(g, f), gold[f"{name}_{f}"], atol=GOLDEN_ATOL, err_msg=f"{name}_{f}")
+    sel = cbp_prio.select(scene, 4, predictor=predictor)
+    assert sel.selected_ids.tolist() == gold["select_ids"].tolist()
+    got = np.array([sel.scores[int(i)] for i in gold["score_ids"]])
+    np.testing.assert_allclose(got, gold["scores"], rtol=GOLDEN_MI_RTOL, atol=GOLDEN_MI_ATOL)
+
+
+# ---------------------------------------------------------------------- task-level calls
+def test_task_calls_equal_the_raw_query_head_call(predictor: Predictor) -> None:
+    scene = synthetic_scene(9, seed=21)
+    enc = predictor.encode(scene)
+    F, A = predictor.future_steps, enc.num_agents
+    idx = np.array([3, 1, 5])
+    raw = predictor.predict_ego_frame(enc, np.zeros((1, F, 2)), np.array([MARGINAL]), idx)[0]
+    np.testing.assert_array_equal(predictor.marginal(enc, idx).means, raw.means)
+    assert predictor.marginal(enc).batch_shape == (A,)
+    modes = predictor.mode_queries(enc, k=6)
+    top = predictor.marginal(enc)[0].top_k(6)
+    np.testing.assert_array_equal(modes.xy, top.means.astype(np.float64))
+    np.testing.assert_allclose(modes.weights.sum(), 1.0, atol=1e-12)
+    assert np.all(np.diff(modes.weights) <= 0) and modes.agent_index == 0
+    both = predictor.conditional_and_marginal(enc, 0, modes.xy, idx)
+    raw2 = predictor.predict_ego_frame(
+        enc, np.concatenate([np.zeros((1, F, 2)), modes.xy]), np.array([MARGINAL] + [0] * 6), idx
+    )
+    assert both.conditional.batch_shape == (6, 3) and both.marginal.batch_shape == (3,)
+    np.testing.assert_array_equal(both.marginal.means, raw2[0].means)
+    np.testing.assert_array_equal(both.conditional.means, raw2[1:].means)
+    # separate conditional call: same rows up to float32 batching noise; the query matters
+    cond = predictor.conditional(enc, 0, modes.xy, idx)
+    np.testing.assert_allclose(cond.means, both.conditional.means, atol=1e-4)
+    assert np.abs(cond.means - both.marginal.means[None]).max() > 1e-3
+    # modes of another agent, from a marginal already predicted
+    other = ModeQueries.of(predictor.marginal(enc, [2])[0], 2, k=3)
+    assert other.xy.shape == (3, F, 2) and other.agent_index == 2
+
+
+def test_task_calls_reject_bad_arguments(predictor: Predictor) -> None:
+    enc = predictor.encode(synthetic_scene(6, seed=22))
+    F = predictor.future_steps
+    with pytest.raises(SceneError, match="query_index"):
+        predictor.conditional(enc, 99, np.zeros((1, F, 2)), [1])
+    with pytest.raises(SceneError, match="query_xy_ego"):
+        predictor.conditional(enc, 0, np.zeros((1, F - 1, 2)), [1])
+    with pytest.raises(SceneError, match=r"\[0, 6\)"):
+        predictor.marginal(enc, [6])
+    with pytest.raises(SceneError, match="N >= 1"):
+        predictor.marginal(enc, [])
+
+
+# ---------------------------------------------------------------------- defect 1: huge finite inputs
+def test_huge_velocities_are_a_scene_error_naming_the_field() -> None:
+    kwargs = synthetic_scene(5, seed=23).to_arrays()
+    kwargs["history_velocity"] = np.asarray(kwargs["history_velocity"]) * 1e30
+    with pytest.raises(SceneError, match="history_velocity"):
+        Scene(**kwargs)
+
+
+def test_agent_far_from_the_ego_is_a_scene_error(predictor: Predictor) -> None:
+    scene = synthetic_scene(5, seed=24)
+    kwargs = {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in scene.to_arrays().items()}
+    other = (scene.ego_index + 1) % scene.num_agents
+    kwargs["history_xy"][other] += 5 * MAX_DISTANCE_M
+    far = Scene(**kwargs)
+    with pytest.raises(SceneError, match=rf"history_xy: agent id {int(scene.ids[other])} .* from the ego"):
+        cbp_prio.select(far, 2, predictor=predictor)
+
+
+@pytest.mark.parametrize("value", [1e300, 1e30, MAX_DISTANCE_M * 2])
+def test_plans_far_away_are_a_scene_error_naming_the_argument(predictor: Predictor, value: float) -> None:
+    scene = synthetic_scene(8, seed=25)
+    sel = cbp_prio.select(scene, 3, predictor=predictor)
+    plans = np.repeat(sel.marginals.means[:1, 0].astype(np.float64), 2, axis=0)
+    plans[1, 7] = value
+    with pytest.raises(SceneError, match="ego_plans: query 1 step 7"):
+        cbp_prio.predict_conditional(scene, sel, plans, predictor=predictor)
+    with pytest.raises(SceneError, match="ego_plans: query 1 step 7"):
+        cbp_prio.influence(scene, plans, predictor=predictor)
+    enc = predictor.encode(scene)
+    with pytest.raises(SceneError, match="queries.xy: query 1 step 7"):
+        predictor.predict(enc, Queries.for_agent(scene.ego_id, plans), enc.ids[1:3])
+    with pytest.raises(SceneError, match="query_xy_ego"):
+        predictor.conditional(enc, 0, plans - enc.frame.origin_xy, [1])
+    ok = plans.copy()
+    ok[1, 7] = ok[1, 6]
+    assert np.isfinite(cbp_prio.predict_conditional(scene, sel, ok, predictor=predictor).means).all()
+
+
+# ---------------------------------------------------------------------- defect 5: ids vs the MARGINAL marker
+def test_uint64_ids_beyond_int64_are_refused() -> None:
+    kwargs = synthetic_scene(3, seed=26).to_arrays()
+    kwargs["ids"] = np.array([2**64 - 1, 2**63, 5], dtype=np.uint64)
+    with pytest.raises(SceneError, match="ids"):
+        Scene(**kwargs)
+
+
+def test_agent_id_minus_one_is_an_agent_not_the_marginal_marker(predictor: Predictor) -> None:
+    scene = synthetic_scene(6, seed=27)
+    kwargs = scene.to_arrays()
+    ids = np.array(kwargs["ids"])
+    ids[scene.ego_index] = MARGINAL  # the ego's real id is -1
+    scene = Scene(**dict(kwargs, ids=ids))
+    enc = predictor.encode(scene)
+    assert enc.ego_id == MARGINAL
+    sel = cbp_prio.select(scene, 2, predictor=predictor)
+    plans = np.repeat(sel.marginals.means[:1, 0].astype(np.float64), 3, axis=0) + np.arange(3)[:, None, None]
+    cond = predictor.predict(enc, Queries.for_agent(MARGINAL, plans), sel.selected_ids)
+    marg = predictor.predict(enc, Queries.marginal(predictor.future_steps, 3), sel.selected_ids)
+    assert np.abs(cond.means - marg.means).max() > 1e-3  # conditioned on agent -1, not read as marginal
+    via_plans = cbp_prio.predict_conditional(scene, sel, plans, predictor=predictor)
+    np.testing.assert_allclose(via_plans.means, cond.means, atol=1e-6)
+    with pytest.raises(SceneError, match="is_marginal"):
+        predictor.predict(enc, Queries(plans, np.full(3, MARGINAL), np.zeros(2, bool)), sel.selected_ids)

@@ -1,4 +1,4 @@
-"""`cbp_prio.select`, `predict_conditional`, `influence` and the ``select`` command on the tiny model."""
+"""`select`, `predict_conditional`, `influence` and the ``select`` command on the committed tiny model (no torch)."""
 
 from __future__ import annotations
 
@@ -19,13 +19,13 @@ from cbp_prio.scene import Scene, SceneError, save_scene
 from cbp_prio.selection import STRATEGIES, TIMING_KEYS, Selection, register_strategy
 from cbp_prio.sources.synthetic import synthetic_scene
 
+pytestmark = pytest.mark.runtime
+
 
 @pytest.fixture(scope="session")
-def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny untrained model exported once per session (shared with the other runtime tests)."""
-    from export.testing import tiny_models_dir
-
-    return tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_model")
+def tiny_models(tiny_model_dir: Path) -> Path:
+    """The committed tiny model (tests/data/tiny_model; torch-free)."""
+    return tiny_model_dir
 
 
 @pytest.fixture(scope="session")
@@ -196,19 +196,6 @@ def test_hybrid_keeps_an_agent_close_to_the_ego_path(predictor: Predictor) -> No
     assert sel.selected_ids.tolist() == [int(scene.ids[close])]
     mi = cbp_prio.select(scene, 1, strategy="mi", predictor=predictor)
     assert dict(mi.scores) == dict(sel.scores)  # hybrid reports MI scores
-
-
-def test_query_blind_model_scores_zero(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """A model that ignores the query (fusion "none") has MI ~ 0 for every agent: the conditionals and
-    the marginal they are compared with come from the same predicted set, so only the query differs."""
-    from export.testing import tiny_models_dir
-
-    blind = Predictor.load(tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_blind", fusion="none"))
-    scene = synthetic_scene(12, seed=15)
-    sel = cbp_prio.select(scene, 3, predictor=blind)
-    assert max(abs(v) for v in sel.scores.values()) < 1e-2
-    kl, _ = cbp_prio.influence(scene, np.repeat(sel.marginals.means[:1, 0], 2, axis=0), predictor=blind)
-    assert np.abs(kl).max() < 1e-2
 
 
 # ---------------------------------------------------------------------- planner API

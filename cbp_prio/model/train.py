@@ -8,6 +8,7 @@ checkpoints and the metrics log.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -21,8 +22,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from cbp_prio.errors import ModelFileError
 from cbp_prio.features import ENCODER_INPUTS
-from cbp_prio.io_utils import atomic_path
+from cbp_prio.io_utils import atomic_path, sha256_bytes
+from cbp_prio.manifest import MANIFEST_FILE, read_manifest
 from cbp_prio.model.config import ExperimentConfig
 from cbp_prio.model.data import FeatureArrays, sample_batch
 from cbp_prio.model.losses import closest_mode_nll, overlap_loss
@@ -231,21 +234,49 @@ def build_model(config: ExperimentConfig) -> CBPModel:
     return CBPModel(config.model, config.features)
 
 
-def load_model(path: str | os.PathLike[str]) -> tuple[CBPModel, ExperimentConfig, dict[str, Any]]:
-    """Load a `model.pt` or `checkpoint.pt`.
+def load_model(
+    path: str | os.PathLike[str], expected_sha256: str | None = None
+) -> tuple[CBPModel, ExperimentConfig, dict[str, Any]]:
+    """Load a `model.pt` or `checkpoint.pt` safely: tensors and plain data only, hash checked where known.
+
+    The file is read with ``torch.load(weights_only=True)`` (a crafted pickle cannot run code). Its
+    sha256 must equal ``expected_sha256`` when given, else the ``checkpoint.sha256`` of a
+    ``manifest.json`` beside it that names this file (a models folder, e.g. the shipped model).
 
     Args:
         path: the file, or a run/models folder holding ``model.pt``.
+        expected_sha256: hex sha256 the file must have (None: from a manifest beside it, if any).
 
     Returns:
         The model in eval mode, its config, and the file's metadata dict.
+
+    Raises:
+        FileNotFoundError: no such checkpoint.
+        ModelFileError: the hash does not match, or the file is not a loadable weights-only checkpoint.
     """
     p = Path(path)
     if p.is_dir():
         p = p / MODEL_NAME
     if not p.exists():
         raise FileNotFoundError(f"{p}: no model checkpoint")
-    blob = torch.load(p, map_location="cpu", weights_only=False)
+    data = p.read_bytes()
+    expected, source = expected_sha256, "the expected sha256"
+    beside = p.parent / MANIFEST_FILE
+    if expected is None and beside.is_file():
+        manifest = read_manifest(p.parent)
+        if manifest.checkpoint is not None and manifest.checkpoint.file == p.name:
+            expected, source = manifest.checkpoint.sha256, f"checkpoint.sha256 of {beside}"
+    digest = sha256_bytes(data)
+    if expected is not None and digest != expected:
+        raise ModelFileError(
+            f"{p}: sha256 {digest[:16]}... does not match {source} {expected[:16]}... (corrupt or replaced checkpoint)"
+        )
+    try:
+        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises UnpicklingError / RuntimeError for disallowed or corrupt content
+        raise ModelFileError(f"{p}: not a weights-only checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(blob, dict) or "config" not in blob or "model" not in blob:
+        raise ModelFileError(f"{p}: not a cbp-prio checkpoint (needs 'config' and 'model' entries)")
     config = ExperimentConfig.from_dict(blob["config"])
     model = CBPModel(config.model, config.features)
     model.load_state_dict(blob["model"])

@@ -1,4 +1,4 @@
-"""The ONNX export: manifest contract, onnxruntime-vs-torch parity, loud failure, checkpoint copy."""
+"""The ONNX export (torch side): manifest contract, parity, loud failure, checkpoint copy and safe loading."""
 
 from __future__ import annotations
 
@@ -42,17 +42,19 @@ def torch_model(tiny_models: Path):  # type: ignore[no-untyped-def]
 
 
 def test_manifest_contract(tiny_models: Path) -> None:
+    from cbp_prio.manifest import read_manifest
     from export.testing import TINY_EVAL, TINY_MAX_AGENTS
 
     m = json.loads((tiny_models / MANIFEST_FILE).read_text())
-    assert m["format_version"] == MODEL_FORMAT_VERSION and m["opset"] == 18
-    assert m["model_version"].startswith("cbp-")
+    assert m["format_version"] == MODEL_FORMAT_VERSION == 2 and m["opset"] == 18
+    assert m["model_version"] == "tiny-early"
     assert m["feature_config"]["max_agents"] == TINY_MAX_AGENTS
     assert {"dt_s", "history_steps", "future_steps", "position_scale_m", "velocity_scale_mps"} <= set(
         m["feature_config"]
     )
-    assert m["num_modes"] == 6 and m["hidden"] == 32
-    assert m["evaluation"] == TINY_EVAL and m["training"]["note"] == "untrained test model"
+    assert not {"dt_s", "history_steps", "future_steps", "batch_size"} & set(m)  # format 2: stated once
+    assert m["num_modes"] == 6 and m["hidden"] == 16
+    assert m["evaluation"] == TINY_EVAL and m["training"]["note"].startswith("untrained test model")
     enc, qh = m["graphs"]["encoder"], m["graphs"]["query_head"]
     assert [i["name"] for i in enc["inputs"]] == list(ENCODER_INPUTS)
     assert [o["name"] for o in enc["outputs"]] == ["agent_emb"]
@@ -68,6 +70,93 @@ def test_manifest_contract(tiny_models: Path) -> None:
     ckpt = (tiny_models / CHECKPOINT_FILE).read_bytes()
     assert hashlib.sha256(ckpt).hexdigest() == m["checkpoint"]["sha256"]
     assert {g["file"] for g in (enc, qh)} == {ENCODER_FILE, QUERY_HEAD_FILE}
+    assert read_manifest(tiny_models).to_dict() == m  # typed round trip
+
+
+def test_committed_tiny_model_is_reproducible(tiny_models: Path, tiny_model_dir: Path) -> None:
+    """`python -m export.tiny_model` rebuilds the committed test model: same seed, same checkpoint bytes."""
+    import onnx
+
+    fresh = json.loads((tiny_models / MANIFEST_FILE).read_text())
+    committed = json.loads((tiny_model_dir / MANIFEST_FILE).read_text())
+    assert fresh["checkpoint"]["sha256"] == committed["checkpoint"]["sha256"]
+    assert fresh["graphs"]["encoder"]["inputs"] == committed["graphs"]["encoder"]["inputs"]
+    assert not (tiny_model_dir / CHECKPOINT_FILE).exists()  # the committed copy has no checkpoint
+    graph = onnx.load(str(tiny_models / QUERY_HEAD_FILE))
+    assert not any(n.metadata_props for n in graph.graph.node)  # exporter debug metadata stripped
+
+
+def test_query_blind_model_scores_zero(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """A model that ignores the query (fusion "none") has MI ~ 0 for every agent: the conditionals and
+    the marginal they are compared with come from the same predicted set, so only the query differs."""
+    import cbp_prio
+    from cbp_prio.runtime import Predictor
+    from cbp_prio.sources.synthetic import synthetic_scene
+    from export.testing import tiny_models_dir
+
+    blind = Predictor.load(tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_blind", fusion="none"))
+    scene = synthetic_scene(12, seed=15)
+    sel = cbp_prio.select(scene, 3, predictor=blind)
+    assert max(abs(v) for v in sel.scores.values()) < 1e-2
+    kl, _ = cbp_prio.influence(scene, np.repeat(sel.marginals.means[:1, 0], 2, axis=0), predictor=blind)
+    assert np.abs(kl).max() < 1e-2
+
+
+# ---------------------------------------------------------------------- defect 6: safe checkpoint loading
+class _Exploit:
+    """Unpickling this runs ``os.system`` (what a crafted ``model.pt`` does under weights_only=False)."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[object, tuple[str]]:
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_load_model_refuses_code_in_a_checkpoint(tmp_path: Path) -> None:
+    import torch
+
+    from cbp_prio.errors import ModelFileError
+    from cbp_prio.model.train import load_model
+
+    marker = tmp_path / "pwned"
+    crafted = tmp_path / CHECKPOINT_FILE
+    torch.save({"config": {}, "model": {}, "meta": _Exploit(marker)}, crafted)
+    with pytest.raises(ModelFileError, match=r"model\.pt: not a weights-only checkpoint"):
+        load_model(crafted)
+    assert not marker.exists()
+
+
+def test_load_model_checks_the_manifest_sha256(tiny_models: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from cbp_prio.errors import ModelFileError
+    from cbp_prio.model.train import load_model
+
+    models = tmp_path / "models"
+    shutil.copytree(tiny_models, models)
+    model, config, _ = load_model(models)  # matches its manifest
+    assert config.model.hidden == 16
+    data = bytearray((models / CHECKPOINT_FILE).read_bytes())
+    data[-100] ^= 0xFF
+    (models / CHECKPOINT_FILE).write_bytes(bytes(data))
+    with pytest.raises(ModelFileError, match=r"checkpoint\.sha256 of .*manifest\.json"):
+        load_model(models / CHECKPOINT_FILE)
+    with pytest.raises(ModelFileError, match="the expected sha256"):
+        load_model(tiny_models / CHECKPOINT_FILE, expected_sha256="0" * 64)
+
+
+def test_shipped_checkpoint_matches_its_manifest() -> None:
+    from cbp_prio.model.train import load_model
+    from cbp_prio.runtime import default_models_dir
+
+    shipped = default_models_dir()
+    if not (shipped / CHECKPOINT_FILE).is_file():
+        pytest.skip("the shipped checkpoint is only in the source tree")
+    _, config, _ = load_model(shipped / CHECKPOINT_FILE)  # sha256 checked against the shipped manifest
+    assert config.features.future_steps == 40
 
 
 def test_onnx_matches_torch_on_all_cases(tiny_models: Path, torch_model, av2_scenario_dir: Path) -> None:  # type: ignore[no-untyped-def]
@@ -119,7 +208,7 @@ def test_export_command_copies_checkpoint_and_fails_with_nonzero_exit(
         return onnx.load(str(tiny_models / (ENCODER_FILE if "agent_history" in inputs else QUERY_HEAD_FILE)))
 
     monkeypatch.setattr(ox, "_export_one", reuse)  # the real export runs in the session fixture
-    ckpt = tiny_models.parent / "ckpt" / CHECKPOINT_FILE
+    ckpt = tiny_models / CHECKPOINT_FILE
     out = tmp_path / "models"
     assert main(["--checkpoint", str(ckpt), "--out", str(out), "--no-verify", "--av2", str(tmp_path / "none")]) == 0
     assert (out / CHECKPOINT_FILE).read_bytes() == ckpt.read_bytes()

@@ -1,0 +1,200 @@
+"""``python -m export.tiny_model --out tests/data``: the tiny random models and golden outputs the torch-free tests use.
+
+Writes, reproducibly (fixed torch seed, fixed scenes):
+
+- ``<out>/tiny_model/``: a random (untrained) CBP model, hidden `TINY_HIDDEN`, early fusion, agent
+  cap `TINY_MAX_AGENTS`, exported and verified against torch like the shipped model (graphs +
+  manifest; the checkpoint is not kept);
+- ``<out>/golden/scene_<i>.npz`` (`cbp_prio.save_scene`) and ``<out>/golden/outputs.npz``: per scene
+  the encoder output, the marginals of the first `GOLDEN_AGENTS` agents, their conditionals given
+  the ego's top-6 modes, and the ``select`` ids and scores of every candidate, computed with
+  `cbp_prio.runtime.Predictor` on the written graphs. The tests compare against them with
+  `GOLDEN_ATOL` / `GOLDEN_MI_RTOL`.
+
+Needs torch (the ``train`` extra); the tests that read the result need only numpy + onnxruntime.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+
+from cbp_prio.config import FeatureConfig
+from cbp_prio.io_utils import atomic_path
+from cbp_prio.manifest import CHECKPOINT_FILE
+from cbp_prio.runtime import Predictor
+from cbp_prio.scene import Scene, save_scene
+from cbp_prio.sources.synthetic import synthetic_scene
+
+TINY_MAX_AGENTS: Final = 24
+"""Agent cap of the tiny models' features (small, so tests can exceed it cheaply)."""
+TINY_HIDDEN: Final = 16
+GOLDEN_AGENTS: Final = 3
+"""Agents (ego included) whose mixtures are stored per golden scene (keeps the files small)."""
+TINY_SEED: Final = 0
+"""torch seed of the random weights."""
+TINY_EVAL: Final = {"conditional": {"wade6": 1.5}, "marginal": {"wade6": 1.7}, "scenes": 3}
+"""The stand-in ``cbp-prio evaluate`` output stored in the tiny manifests (they are untrained)."""
+GOLDEN_SCENES: Final = ((10, 3, 2), (6, 4, 0), (30, 5, 1))
+"""(agents, seed, agents not valid now) of the golden scenes (the last exceeds the agent cap)."""
+GOLDEN_BUDGET: Final = 4
+GOLDEN_ATOL: Final = 1e-4
+"""Absolute tolerance of graph outputs against the goldens (float32 across CPUs / onnxruntime builds)."""
+GOLDEN_MI_RTOL: Final = 1e-3
+"""Relative tolerance of MI scores against the goldens (seeded estimator; float32 inputs)."""
+GOLDEN_MI_ATOL: Final = 1e-6
+
+
+def tiny_config(fusion: str = "early") -> object:
+    """The tiny model's experiment config.
+
+    Args:
+        fusion: the query fusion (`cbp_prio.model.config.Fusion` value).
+
+    Returns:
+        An `cbp_prio.model.config.ExperimentConfig`.
+    """
+    from cbp_prio.model.config import ExperimentConfig, Fusion, ModelConfig
+
+    return ExperimentConfig(
+        model=ModelConfig(hidden=TINY_HIDDEN, lstm_hidden=8, heads=2, encoder_blocks=1, fusion=Fusion(fusion)),
+        features=FeatureConfig(max_agents=TINY_MAX_AGENTS),
+    )
+
+
+def write_tiny_model(out: Path, fusion: str, keep_checkpoint: bool = False, verify: bool = True) -> Path:
+    """Build, save and export one tiny random model.
+
+    Args:
+        out: the models folder to write (replaced).
+        fusion: the query fusion.
+        keep_checkpoint: keep ``model.pt`` in ``out`` (torch tests); the committed test models drop it.
+        verify: run the export's onnxruntime-vs-torch verification.
+
+    Returns:
+        ``out``.
+    """
+    import torch
+
+    from cbp_prio.model.train import build_model
+    from export.onnx_export import export_model
+
+    config = tiny_config(fusion)
+    torch.manual_seed(TINY_SEED)
+    model = build_model(config)  # type: ignore[arg-type]
+    with tempfile.TemporaryDirectory() as tmp:
+        ckpt = Path(tmp) / CHECKPOINT_FILE
+        torch.save(
+            {
+                "config": config.to_dict(),  # type: ignore[attr-defined]
+                "model": model.state_dict(),
+                "meta": {"steps": 0, "train_scenes": 0, "note": f"untrained test model (torch seed {TINY_SEED})"},
+            },
+            ckpt,
+        )
+        eval_json = Path(tmp) / "eval.json"
+        eval_json.write_text(json.dumps(TINY_EVAL))
+        if out.exists():
+            shutil.rmtree(out)
+        export_model(ckpt, out, eval_json=eval_json, verify=verify, model_version=f"tiny-{fusion}")
+    if not keep_checkpoint:
+        (out / CHECKPOINT_FILE).unlink(missing_ok=True)
+    return out
+
+
+def golden_scenes() -> list[Scene]:
+    """The golden scenes (`GOLDEN_SCENES`).
+
+    Returns:
+        The scenes.
+    """
+    return [synthetic_scene(a, seed=s, num_invalid=n) for a, s, n in GOLDEN_SCENES]
+
+
+def golden_outputs(predictor: Predictor, scene: Scene) -> dict[str, np.ndarray]:
+    """The outputs the golden test compares, for one scene.
+
+    Args:
+        predictor: the tiny model.
+        scene: a golden scene.
+
+    Returns:
+        name -> array: ``agent_emb`` (1, A, D); ``marginal_<field>`` (n, ...) of the first
+        n = min(`GOLDEN_AGENTS`, A) agents; ``cond_<field>`` (6, n - 1, ...) of agents 1..n-1 given the
+        ego's top-6 modes; ``mode_weights`` (6,); ``select_ids`` (B,) and
+        ``score_ids`` / ``scores`` (A - 1,) of ``select(scene, GOLDEN_BUDGET)``.
+    """
+    from cbp_prio.selection import select
+
+    enc = predictor.encode(scene)
+    n = min(GOLDEN_AGENTS, enc.num_agents)
+    marginal = predictor.marginal(enc, np.arange(n))
+    modes = predictor.mode_queries(enc, marginal=marginal[0])
+    cond = predictor.conditional(enc, 0, modes.xy, np.arange(1, n))
+    sel = select(scene, GOLDEN_BUDGET, predictor=predictor)
+    ids = np.array(sorted(sel.scores), dtype=np.int64)
+    out: dict[str, np.ndarray] = {"agent_emb": enc.agent_emb, "mode_weights": modes.weights}
+    for name, g in (("marginal", marginal), ("cond", cond)):
+        out[f"{name}_logits"] = g.logits
+        out[f"{name}_means"] = g.means
+        out[f"{name}_log_sigmas"] = g.log_sigmas
+        out[f"{name}_rho"] = g.rho
+    out["select_ids"] = np.asarray(sel.selected_ids, dtype=np.int64)
+    out["score_ids"] = ids
+    out["scores"] = np.array([sel.scores[int(i)] for i in ids])
+    return out
+
+
+def write_golden(out: Path, models_dir: Path) -> Path:
+    """Write the golden scenes and outputs of a models folder.
+
+    Args:
+        out: the golden folder (replaced).
+        models_dir: the tiny model.
+
+    Returns:
+        ``out``.
+    """
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    predictor = Predictor.load(models_dir)
+    arrays: dict[str, np.ndarray] = {}
+    for i, scene in enumerate(golden_scenes()):
+        save_scene(scene, out / f"scene_{i}.npz")
+        for k, v in golden_outputs(predictor, scene).items():
+            arrays[f"{i}/{k}"] = v
+    with atomic_path(out / "outputs.npz") as tmp:
+        np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Write the tiny models and goldens.
+
+    Args:
+        argv: arguments without the program name.
+
+    Returns:
+        Exit code 0.
+    """
+    parser = argparse.ArgumentParser(prog="python -m export.tiny_model", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="tests/data", help="folder receiving tiny_model/ and golden/")
+    args = parser.parse_args(argv)
+    root = Path(args.out)
+    tiny = write_tiny_model(root / "tiny_model", "early")
+    write_golden(root / "golden", tiny)
+    total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+    print(f"wrote {root}: {total / 1e3:.0f} kB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
