@@ -27,6 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("paper", "av2", "womd"),
         help="also report the leaderboard's own metrics (docs/real_data.md)",
     )
+    parser.add_argument(
+        "--targets",
+        default="pairs",
+        choices=("pairs", "designated"),
+        help="pairs: every (query, target) vehicle pair; designated: the benchmark's scored tracks of a "
+        "`cbp-prio convert` folder, marginal, once each (with --convention av2|womd)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,9 +52,14 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
-    summary = evaluate(
-        args.model, args.data, max_scenes=args.max_scenes, max_queries=args.max_queries, convention=args.convention
-    )
+    if args.targets == "designated":
+        from cbp_prio.model.designated import evaluate_designated
+
+        summary = evaluate_designated(args.model, args.data, args.convention, max_scenes=args.max_scenes)
+    else:
+        summary = evaluate(
+            args.model, args.data, max_scenes=args.max_scenes, max_queries=args.max_queries, convention=args.convention
+        )
     text = json.dumps(summary, indent=2)
     print(text)
     if args.json_out:

@@ -36,8 +36,8 @@ from cbp_prio.scene import Scene, SceneError
 SourceKind = Literal["av2", "womd"]
 SOURCE_KINDS: Final = ("av2", "womd")
 GENERATOR: Final = "cbp_prio.sources.convert"
-CONVERT_VERSION: Final = "convert-1"
-"""Bumped when the conversion of the same sources would give different scenes."""
+CONVERT_VERSION: Final = "convert-2"
+"""Bumped when the conversion of the same sources would give different scenes or index fields."""
 DEFAULT_AV2_SCENES_PER_SHARD: Final = 500
 
 

@@ -65,3 +65,31 @@ def test_tiny_model_scores_womd_records_in_both_conventions(tmp_path: Path) -> N
         # the record cut at 6 s has F = 40 with the last 2 s invalid: no vehicle is known over the
         # whole horizon, so it has no query (unlike AV2 data, whose scenes end at F = 30)
         assert s["scenes"] == 1
+
+
+def test_designated_tracks_scored_once_each_per_type(tmp_path: Path) -> None:
+    """WOMD tracks_to_predict (a vehicle and a pedestrian per record) -> per-type means and their mean."""
+    pytest.importorskip("google.protobuf")
+    pytest.importorskip("google_crc32c")
+    from model_helpers import tiny_config
+
+    from cbp_prio.model.designated import designated_ids, iter_designated, score_designated, summarise_designated
+    from cbp_prio.model.train import build_model
+    from cbp_prio.sources.convert import ConvertConfig, convert
+    from tests.sources.womd_records import CURRENT, make_scenario, write_womd
+
+    write_womd(tmp_path / "src" / "x.tfrecord", [make_scenario("a"), make_scenario("b", CURRENT + 61)])
+    convert(tmp_path / "src", tmp_path / "data", ConvertConfig("womd"), progress=False)
+    model = build_model(tiny_config()).eval()
+    scores = score_designated(model, iter_designated(tmp_path / "data", "womd"), "womd", progress=False)
+    s = summarise_designated(scores, "womd")
+    assert (s["tracks"], s["scenes"], s["not_in_features"]) == (4, 2, 0)
+    assert set(s["marginal"]["by_type"]) == {"vehicle", "pedestrian"}
+    key = "minade@3s"
+    per_type = [s["marginal"]["by_type"][t][key] for t in ("vehicle", "pedestrian")]
+    assert s["marginal"]["mean_over_types"][key] == pytest.approx(np.mean(per_type))
+    assert s["marginal"][f"{key}_rows"] == 4
+    assert s["marginal"]["minfde@8s_rows"] == 2  # the 6 s record has no truth at 8 s
+    assert designated_ids({"focal_id": 7}, "av2") == [7] and designated_ids({"focal_id": None}, "av2") == []
+    with pytest.raises(ValueError, match="av2 or womd|convention"):
+        designated_ids({}, "paper")
