@@ -146,3 +146,24 @@ def test_not_a_scenario_message(tmp_path: Path) -> None:
 def test_bad_errors_argument(womd_file: Path) -> None:
     with pytest.raises(ValueError, match="errors"):
         next(load_scenarios(womd_file, errors="ignore"))  # type: ignore[arg-type]
+
+
+def test_far_lanes_are_not_read_unless_asked(tmp_path: Path) -> None:
+    sc = make_scenario()
+    far = sc.map_features.add(id=777)
+    far.lane.type = 2
+    for x in (1000.0, 1300.0):  # 1 km from the ego, 300 m long: 10 pieces
+        far.lane.polyline.add(x=x, y=0.0)
+    long_lane = sc.map_features.add(id=778)
+    long_lane.lane.type = 2
+    for x in (-2000.0, 2000.0):  # two far points, but the segment passes the ego
+        long_lane.lane.polyline.add(x=x, y=5.0)
+    path = write_womd(tmp_path / "far.tfrecord", [sc])
+    near = next(iter_scenarios(path)).scene
+    everything = next(iter_scenarios(path, map_radius_m=None)).scene
+    assert everything.num_lanes == 4 + 10 + 134  # 4000 m lane: 134 pieces of 29.9 m
+    ego = near.current_xy[near.ego_index]
+    dist = lambda s: np.linalg.norm(s.lane_xy - ego, axis=-1).min(axis=1)  # noqa: E731
+    within = int((dist(everything) <= 200.0).sum())
+    assert within <= near.num_lanes <= within + 2  # every piece within 200 m, at most a neighbour each side more
+    assert dist(near).max() <= 200.0 + 30.0 and (near.lane_xy[..., 0] < 900.0).all()  # far lane 777 gone

@@ -15,7 +15,8 @@ A WOMD ``scenario/`` file is a TFRecord file (`cbp_prio.sources.womd.tfrecord`) 
   valid history step for agents not seen at the current step);
 - lane centre lines (``MapFeature.lane``) of the types in ``lane_types`` (default: all but bike
   lanes) are cut into pieces of at most ``lane_segment_m`` with ``lane_points`` points each
-  (`cbp_prio.geometry.resample_polyline`); a lane with neither left nor right boundaries is in an
+  (`cbp_prio.geometry.resample_polyline`), those within ``map_radius_m`` (200 m) of the ego's
+  current position; a lane with neither left nor right boundaries is in an
   intersection (``lane_is_intersection``); road lines, road edges and crosswalks are not read (the
   `Scene` has no field for them);
 - traffic signals at the current step (``dynamic_map_states[current_time_index]``) give each lane
@@ -48,6 +49,9 @@ WOMD_STEP_HZ: Final = 10
 """Sampling rate of WOMD tracks."""
 WOMD_TIMESTAMP_TOLERANCE_S: Final = 1e-3
 """Largest deviation of a timestamp step from 1/10 s accepted."""
+WOMD_MAP_RADIUS_M: Final = 200.0
+"""Lane pieces with no point within this distance of the ego's current position are not read (WOMD maps
+span kilometres; the features keep lanes within `FeatureConfig.lane_radius_m`, 80 m by default)."""
 DEFAULT_LANE_TYPES: Final = frozenset({LaneType.UNDEFINED, LaneType.FREEWAY, LaneType.SURFACE_STREET})
 """Lane types read by default (bike lanes are left out: the model predicts road traffic)."""
 SIGNAL_TO_TL_STATE: Final[Mapping[SignalState, TrafficLightState]] = {
@@ -119,6 +123,7 @@ def scenario_to_scene(
     config: FeatureConfig | None = None,
     *,
     lane_types: frozenset[LaneType] = DEFAULT_LANE_TYPES,
+    map_radius_m: float | None = WOMD_MAP_RADIUS_M,
     source: str | os.PathLike[str] = "scenario",
     record_index: int = 0,
 ) -> WomdScenario:
@@ -129,6 +134,8 @@ def scenario_to_scene(
         config: feature configuration (default `FeatureConfig()`); ``dt_s`` (a multiple of 0.1 s),
             ``history_steps``, ``future_steps``, ``lane_segment_m`` and ``lane_points`` are used.
         lane_types: lane types read.
+        map_radius_m: lane pieces farther than this from the ego's current position are left
+            out (None: the whole map).
         source: the file, for metadata and messages.
         record_index: the record's position, for metadata and messages.
 
@@ -142,13 +149,18 @@ def scenario_to_scene(
     config = FeatureConfig() if config is None else config
     where = f"{source}: record {record_index}"
     try:
-        return _convert(scenario, config, lane_types, Path(source), record_index)
+        return _convert(scenario, config, lane_types, map_radius_m, Path(source), record_index)
     except SceneError as e:
         raise SceneError(f"{where}: {e}") from e
 
 
 def _convert(
-    sc: Any, config: FeatureConfig, lane_types: frozenset[LaneType], source: Path, record_index: int
+    sc: Any,
+    config: FeatureConfig,
+    lane_types: frozenset[LaneType],
+    map_radius_m: float | None,
+    source: Path,
+    record_index: int,
 ) -> WomdScenario:
     stride = _stride(config)
     times = np.asarray(sc.timestamps_seconds, dtype=np.float64)
@@ -201,7 +213,8 @@ def _convert(
         bad = int(keep[np.flatnonzero((size_lw <= 0).any(axis=1))[0]])
         raise SceneError(f"tracks[{bad}]: non-positive length/width {state[bad, H - 1, 5:7].tolist()}")
 
-    lane_xy, lane_junction, lane_feature = _lanes(sc, config, lane_types)
+    ego_xy = state[sdc, H - 1, 0:2]
+    lane_xy, lane_junction, lane_feature = _lanes(sc, config, lane_types, ego_xy, map_radius_m)
     tl_of_feature = _signals(sc, cur, T)
     lane_tl = np.array(
         [int(tl_of_feature.get(f, TrafficLightState.NONE)) for f in lane_feature.tolist()], dtype=np.int64
@@ -242,9 +255,13 @@ def _convert(
 
 
 def _lanes(
-    sc: Any, config: FeatureConfig, lane_types: frozenset[LaneType]
+    sc: Any,
+    config: FeatureConfig,
+    lane_types: frozenset[LaneType],
+    ego_xy: NDArrayFloat64,
+    radius_m: float | None,
 ) -> tuple[NDArrayFloat64, np.ndarray[Any, np.dtype[np.bool_]], NDArrayInt]:
-    """Lane pieces (L, P, 2), their junction flag (L,) and the MapFeature id (L,) each comes from."""
+    """Lane pieces (L, P, 2) near the ego, their junction flag (L,) and the MapFeature id (L,) of each."""
     wanted = {int(t) for t in lane_types}
     pieces: list[NDArrayFloat64] = []
     junction: list[bool] = []
@@ -257,8 +274,14 @@ def _lanes(
         if not np.isfinite(pts).all():
             raise SceneError(f"map_features: lane {feat.id} has a non-finite point")
         in_junction = len(lane.left_boundaries) == 0 and len(lane.right_boundaries) == 0
-        for piece in resample_polyline(pts, config.lane_segment_m, config.lane_points):
-            pieces.append(piece)
+        rel = pts - ego_xy
+        if radius_m is not None and rel.shape[0] > 0:
+            # a point of a segment lies within half the segment's length of one of its ends
+            half_seg = 0.5 * float(np.linalg.norm(np.diff(rel, axis=0), axis=1).max(initial=0.0))
+            if float(np.hypot(rel[:, 0], rel[:, 1]).min()) > radius_m + half_seg:
+                continue
+        for piece in resample_polyline(rel, config.lane_segment_m, config.lane_points, within_m=radius_m):
+            pieces.append(piece + ego_xy)
             junction.append(in_junction)
             feature.append(int(feat.id))
     if not pieces:
@@ -288,6 +311,7 @@ def iter_scenarios(
     errors: ErrorPolicy = "raise",
     *,
     lane_types: frozenset[LaneType] = DEFAULT_LANE_TYPES,
+    map_radius_m: float | None = WOMD_MAP_RADIUS_M,
 ) -> Iterator[WomdScenario]:
     """The records of one WOMD TFRecord file with their metadata, in file order.
 
@@ -297,6 +321,7 @@ def iter_scenarios(
         errors: ``"raise"``: a damaged or malformed record raises; ``"skip"``: it is left out (a
             warning names it) and the rest of the file is read.
         lane_types: lane types read.
+        map_radius_m: lane pieces farther than this from the ego are left out (None: all).
 
     Yields:
         One `WomdScenario` per readable record.
@@ -322,7 +347,9 @@ def iter_scenarios(
                 msg = scenario_cls.FromString(record)
             except DecodeError as e:
                 raise SceneError(f"{p}: record {index}: not a Scenario message ({e})") from e
-            item = scenario_to_scene(msg, config, lane_types=lane_types, source=p, record_index=index)
+            item = scenario_to_scene(
+                msg, config, lane_types=lane_types, map_radius_m=map_radius_m, source=p, record_index=index
+            )
         except SceneError as e:
             if errors == "raise":
                 raise
