@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 EXTRAS := train,sim,planner,plots,av2,womd,ray,dev
 
-.PHONY: install demo test lint pytest clean-venv
+.PHONY: install demo test lint pytest test-runtime clean-venv
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -26,7 +26,28 @@ lint: $(STAMP)
 pytest: $(STAMP)
 	$(PY) -m pytest
 
-test: lint pytest
+# Torch-free job: its own venv with only the runtime dependencies (numpy, onnxruntime) + pytest + hypothesis;
+# the package is installed NON-editable and the `runtime`-marked tests run from a copy of tests/ (so the
+# installed package, not the source tree, is imported). conftest refuses the run if torch is importable.
+RVENV ?= .venv-runtime
+RPY := $(abspath $(RVENV))/bin/python
+RSTAMP := $(RVENV)/.installed-stamp
+RUNTIME_WORK := out/test-runtime
+RUNTIME_TESTS := tests/test_runtime.py tests/test_selection.py tests/test_manifest.py
+
+$(RSTAMP): pyproject.toml
+	python3 -m venv $(RVENV)
+	$(RPY) -m pip install --quiet --upgrade pip
+	$(RPY) -m pip install --quiet "setuptools>=77" wheel "pytest>=8" "hypothesis>=6.100" .
+	touch $(RSTAMP)
+
+test-runtime: $(RSTAMP)
+	$(RPY) -m pip install --quiet --no-deps --no-build-isolation --force-reinstall .
+	rm -rf $(RUNTIME_WORK) && mkdir -p $(RUNTIME_WORK)
+	cp -r tests pyproject.toml $(RUNTIME_WORK)/
+	cd $(RUNTIME_WORK) && CBP_PRIO_RUNTIME_ONLY=1 OMP_NUM_THREADS=1 $(RPY) -m pytest -p no:cacheprovider -m runtime $(RUNTIME_TESTS)
+
+test: lint pytest test-runtime
 
 clean-venv:
-	rm -rf $(VENV)
+	rm -rf $(VENV) $(RVENV)

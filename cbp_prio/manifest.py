@@ -374,6 +374,8 @@ class Manifest:
         checkpoint: the source checkpoint, or None.
         verification: the export's parity check.
         exporter: tool versions used by the export.
+        extra_graphs: other ``graphs.<key>`` entries (optional graphs such as a fused select graph),
+            kept verbatim as JSON; the runtime's two graphs are ``encoder`` and ``query_head``.
         format_version: always `MODEL_FORMAT_VERSION` once parsed.
     """
 
@@ -391,6 +393,7 @@ class Manifest:
     checkpoint: CheckpointSpec | None = None
     verification: Verification = Verification(0.0)
     exporter: Mapping[str, Any] = field(default_factory=dict)
+    extra_graphs: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     format_version: int = MODEL_FORMAT_VERSION
 
     def graphs(self) -> dict[str, GraphSpec]:
@@ -471,6 +474,7 @@ class Manifest:
             checkpoint=checkpoint,
             verification=Verification(ver.number("means_tolerance_m"), cases),
             exporter=r.mapping("exporter") or {},
+            extra_graphs={k: graphs.mapping(k) or {} for k in graphs.obj if k not in GRAPH_KEYS},
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -484,7 +488,10 @@ class Manifest:
             "model_version": self.model_version,
             "created_utc": self.created_utc,
             "opset": self.opset,
-            "graphs": {k: g.to_dict() for k, g in self.graphs().items()},
+            "graphs": {
+                **{k: g.to_dict() for k, g in self.graphs().items()},
+                **{k: dict(v) for k, v in self.extra_graphs.items()},
+            },
             "dynamic_axes": dict(DYNAMIC_AXES),
             "feature_config": dataclasses.asdict(self.feature_config),
             "num_modes": self.num_modes,

@@ -6,6 +6,7 @@ it); tests that need it are skipped with a message when it is absent.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,21 @@ TINY_MODEL_DIR = TEST_DATA / "tiny_model"
 """The committed tiny random model (graphs + manifest; `python -m export.tiny_model` rewrites it)."""
 GOLDEN_DIR = TEST_DATA / "golden"
 """Golden scenes and outputs of the tiny model (`export.tiny_model`)."""
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """With ``CBP_PRIO_RUNTIME_ONLY=1`` (``make test-runtime``), refuse to run unless torch is absent and
+    ``cbp_prio`` is the installed package (not the source tree)."""
+    if os.environ.get("CBP_PRIO_RUNTIME_ONLY") != "1":
+        return
+    import importlib.util
+
+    import cbp_prio
+
+    if importlib.util.find_spec("torch") is not None:
+        raise pytest.UsageError("CBP_PRIO_RUNTIME_ONLY=1 but torch is importable: this job must run without torch")
+    if "site-packages" not in Path(cbp_prio.__file__).parts:
+        raise pytest.UsageError(f"CBP_PRIO_RUNTIME_ONLY=1 but cbp_prio comes from {cbp_prio.__file__}, not an install")
 
 
 def make_scene_kwargs() -> dict[str, Any]:

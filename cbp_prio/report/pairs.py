@@ -51,7 +51,7 @@ from cbp_prio.features import SceneFeatures
 from cbp_prio.geometry import wrap_angle
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, kl_matrix, mutual_information
-from cbp_prio.runtime import MARGINAL, EncodedScene, Predictor, Queries
+from cbp_prio.runtime import EncodedScene, ModeQueries, Predictor, Queries
 from cbp_prio.scene import Scene
 
 SIGNALISED: Final = frozenset({int(TrafficLightState.GREEN), int(TrafficLightState.YELLOW), int(TrafficLightState.RED)})
@@ -655,7 +655,7 @@ def score_scene(
     if agents.queries.size == 0 or agents.targets.size < 2 or f.future_xy is None or f.future_valid is None:
         return PairTable.empty()
     rng = scene_rng(config, ref.key)
-    marginal_all = predictor.predict_ego_frame(enc, np.zeros((1, F, 2)), np.array([MARGINAL]), agents.predicted)[0]
+    marginal_all = predictor.marginal(enc, agents.predicted)
     lane, signal, junction = lane_signals(scene, f, config)
     speed_change, final_dir = future_motion(f, float(predictor.feature_config.dt_s))
     xy = f.agent_xy.astype(np.float64)
@@ -667,14 +667,11 @@ def score_scene(
         if tgt.size == 0:
             continue
         col = int(np.searchsorted(agents.predicted, q))
-        top = marginal_all[col].top_k(config.top_modes)
-        modes, weights = top.means.astype(np.float64), top.mode_probs()
-        nq = modes.shape[0]
-        q_xy = np.concatenate([np.zeros((1, F, 2)), modes, fut[q][None]])
-        q_agent = np.array([MARGINAL] + [q] * (nq + 1), dtype=np.int64)
-        out = predictor.predict_ego_frame(enc, q_xy, q_agent, tgt)  # (1 + nq + 1, T)
-        marg, conds, given_gt = out[0], out[1 : 1 + nq], out[1 + nq]
-        mi = mutual_information(weights, conds, marg, config.num_samples, rng, config.estimator)
+        modes = ModeQueries.of(marginal_all[col], q, config.top_modes)
+        nq = modes.xy.shape[0]
+        out = predictor.conditional_and_marginal(enc, q, np.concatenate([modes.xy, fut[q][None]]), tgt)
+        marg, conds, given_gt = out.marginal, out.conditional[:nq], out.conditional[nq]
+        mi = mutual_information(modes.weights, conds, marg, config.num_samples, rng, config.estimator)
         kl = kl_matrix(given_gt.reshape((1, tgt.size)), marg, config.num_samples, rng, config.estimator)[0]
         truth, valid = fut[tgt], f.future_valid[tgt]
         wm = metrics.weighted_ade(marg, truth, valid, config.top_modes)
@@ -774,7 +771,9 @@ def pair_prediction(
     dt_s = float(predictor.feature_config.dt_s)
     world_future = enc.frame.to_world(metrics.extend_constant_velocity(f.future_xy[q], horizon, dt_s))
     queries = Queries(
-        np.stack([np.zeros_like(world_future), world_future]), np.array([MARGINAL, query_id], dtype=np.int64)
+        np.stack([np.zeros_like(world_future), world_future]),
+        np.array([query_id, query_id], dtype=np.int64),
+        is_marginal=np.array([True, False]),
     )
     out = predictor.predict(enc, queries, ids)
     col = int(np.flatnonzero(ids == target_id)[0])

@@ -31,7 +31,7 @@ import numpy as np
 from cbp_prio import metrics
 from cbp_prio.array_types import NDArrayFloat64, NDArrayInt
 from cbp_prio.config import TOP_MODES
-from cbp_prio.runtime import MARGINAL, Predictor
+from cbp_prio.runtime import Predictor
 from cbp_prio.scene import Scene
 
 STRATEGIES: Final = ("mi", "distance", "hybrid")
@@ -109,8 +109,7 @@ def _ego_wade(predictor: Predictor, scene: Scene, predict_ids: NDArrayInt | None
         index = np.arange(enc.num_agents, dtype=np.int64)
     else:
         index = np.concatenate([[0], enc.indices_of(predict_ids)]).astype(np.int64)
-    F = predictor.future_steps
-    gmm = predictor.predict_ego_frame(enc, np.zeros((1, F, 2)), np.array([MARGINAL]), index)[0, 0]
+    gmm = predictor.marginal(enc, index)[0]
     return float(metrics.weighted_ade(gmm, truth, valid, TOP_MODES))
 
 
@@ -139,9 +138,8 @@ def prune_scene(predictor: Predictor, scene: Scene, config: PruningConfig = Prun
         return None
     truth = f.future_xy[0].astype(np.float64)  # ego frame; pruned scenes share the ego pose
     valid = f.future_valid[0]
-    F = predictor.future_steps
     full_index = np.arange(min(enc.num_agents, config.full_predicted), dtype=np.int64)
-    full = predictor.predict_ego_frame(enc, np.zeros((1, F, 2)), np.array([MARGINAL]), full_index)[0, 0]
+    full = predictor.marginal(enc, full_index)[0]
     base = float(metrics.weighted_ade(full, truth, valid, TOP_MODES))
     budget = max(config.budgets)
     delta: dict[tuple[str, str], NDArrayFloat64] = {}
@@ -160,7 +158,7 @@ def prune_scene(predictor: Predictor, scene: Scene, config: PruningConfig = Prun
             pruned = subset_scene(scene, keep.tolist())
             removed[b] = _ego_wade(predictor, pruned, None, truth, valid) - base
             index = np.concatenate([[0], enc.indices_of(keep)]).astype(np.int64)
-            g = predictor.predict_ego_frame(enc, np.zeros((1, F, 2)), np.array([MARGINAL]), index)[0, 0]
+            g = predictor.marginal(enc, index)[0]
             context[b] = float(metrics.weighted_ade(g, truth, valid, TOP_MODES)) - base
         delta[("removed", strategy)] = removed
         delta[("context", strategy)] = context

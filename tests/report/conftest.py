@@ -1,4 +1,4 @@
-"""Fixtures of the report tests: the tiny exported model and a tiny two-shard data folder."""
+"""Fixtures of the report tests: the committed tiny model and a tiny two-shard data folder."""
 
 from __future__ import annotations
 
@@ -14,11 +14,9 @@ SCENES_PER_SHARD = 3
 
 
 @pytest.fixture(scope="session")
-def report_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The tiny untrained model (`export.testing`), exported once per session (same folder as other tests)."""
-    from export.testing import tiny_models_dir
-
-    return tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_model")
+def report_models(tiny_model_dir: Path) -> Path:
+    """The committed tiny random model (tests/data/tiny_model; no torch needed)."""
+    return tiny_model_dir
 
 
 @pytest.fixture(scope="session")
