@@ -106,3 +106,10 @@ def test_av2_fixture_through_cli(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert sorted(names[i] for i in meta["scored_ids"]) == ["138951", "139344"]  # + category 2
     assert same_scene(scene, load_scenario(AV2_SCENARIO_DIR))
     assert main(["convert", "--from", "womd", str(AV2_SCENARIO_DIR), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_workers_give_the_same_shards(womd_dir: Path, tmp_path: Path) -> None:
+    one = convert(womd_dir, tmp_path / "w1", ConvertConfig("womd"), workers=1, progress=False)
+    two = convert(womd_dir, tmp_path / "w2", ConvertConfig("womd"), workers=2, progress=False)
+    assert [s["sha256"] for s in one["shards"]] == [s["sha256"] for s in two["shards"]]
+    assert one["shards"] == two["shards"]
