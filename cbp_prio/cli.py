@@ -21,6 +21,7 @@ from typing import Final
 COMMANDS: Final[dict[str, str]] = {
     "generate": "cbp_prio.sources.sumo.cli",
     "counterfactuals": "cbp_prio.sources.sumo.counterfactual_cli",
+    "causal-bench": "cbp_prio.causal.bench_cli",
     "show": "cbp_prio.viz.cli",
     "train": "cbp_prio.model.train_cli",
     "evaluate": "cbp_prio.model.evaluate_cli",

@@ -65,3 +65,19 @@ def scenario(tmp_path_factory: pytest.TempPathFactory) -> dict[int, tuple[Scene,
     return {int(s.ids[0]): (s, r) for (s, _), r in zip(pairs, records, strict=True)}
 
 
+
+
+@pytest.fixture(scope="session")
+def cf_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small counterfactual folder (seed 2008: a roundabout; 4 scenes, 3 removals each)."""
+    pytest.importorskip("libsumo")
+    from cbp_prio.sources.sumo.counterfactual import CounterfactualConfig, generate_counterfactuals
+    from cbp_prio.sources.sumo.generate import GenerateConfig
+
+    cfg = CounterfactualConfig(
+        base=GenerateConfig(scenes=4, seed=2008, shard_size=4, warmup_s=30.0, cut=CutConfig(egos_per_cut=2)),
+        interventions=InterventionConfig(max_removals=3),
+    )
+    out = tmp_path_factory.mktemp("cf-bench") / "data"
+    assert generate_counterfactuals(out, cfg, workers=1, progress=False)["complete"]
+    return out

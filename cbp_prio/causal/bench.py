@@ -1,0 +1,517 @@
+"""``causal-bench``: score the model's interactivity against counterfactual ground truth (onnxruntime only).
+
+Inputs: a counterfactual folder (`cbp_prio.sources.sumo.counterfactual`) and a models folder. Per
+scene, with the labels of `cbp_prio.causal.labels` on the *labelled pairs* (ego, j) (the agents with a
+removal branch, that the model keeps):
+
+- ``ranking``: each strategy orders the labelled agents: ``mi``, ``distance``, ``hybrid`` (the
+  orders of `cbp_prio.select` with a budget covering every agent) and ``influence`` (the KL of
+  `cbp_prio.influence` of each agent, averaged over the scene's simulated ego plans, ties broken by
+  distance). Against each label (``reacts_to_ego``, ``affects_ego``, ``either``): AUROC and average
+  precision per scene (scenes with both classes / with a positive), precision@N and recall@N for
+  N in 1, 2, 4, 8 per scene (recall over scenes with a positive), each averaged over scenes with
+  its standard error.
+- ``interventional``: for every (ego plan, agent) where the plan moved the agent by more than the
+  reacts threshold: wADE^6 and minADE^6 against the agent's *counterfactual* future of (a) the
+  marginal, (b) the prediction conditioned on the ego plan as simulated, (c) the prediction
+  conditioned on the *factual* ego future (a wrong-query control); and the endpoint shift: predicted
+  = distance between the mixture means of (b) and (c) at the last step valid in both futures,
+  simulated = distance between the counterfactual and factual positions at that step;
+  ``endpoint_shift_ratio`` = mean predicted / mean simulated. Also per intervention kind.
+- ``non_causal_invariance`` (the CausalAgents test): the labelled agents that neither react nor
+  affect (non-causal) are removed from the scene; the ego and the reacting agents are predicted
+  again (marginals) and the mean absolute change of their minADE^6 against the factual future is
+  reported (``remove_non_causal_m``), against removing the same number of causal agents (chosen at
+  random among the causal ones; ``remove_causal_m``; the evaluated agents then exclude those removed)
+  and against removing that same (matched) number of non-causal agents (``remove_non_causal_matched_m``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from cbp_prio import metrics
+from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
+from cbp_prio.causal.labels import LabelThresholds, SceneLabels, iter_labels, label_stats
+from cbp_prio.config import TOP_MODES
+from cbp_prio.gmm import TrajectoryGMM
+from cbp_prio.runtime import EncodedScene, Predictor
+from cbp_prio.scene import Scene
+from cbp_prio.selection import influence, select
+from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, CounterfactualRecord, Intervention
+
+STRATEGIES: Final = ("mi", "distance", "hybrid", "influence")
+LABELS: Final = ("reacts_to_ego", "affects_ego", "either")
+AT_N: Final = (1, 2, 4, 8)
+
+
+def auroc(scores: NDArrayFloat, positive: NDArrayBool) -> float:
+    """Area under the ROC curve (Mann-Whitney, ties counted half).
+
+    Args:
+        scores: (n,) higher = more likely positive.
+        positive: (n,) labels.
+
+    Returns:
+        AUROC; NaN unless both classes occur.
+    """
+    s, y = np.asarray(scores, dtype=np.float64), np.asarray(positive, dtype=bool)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    order = np.argsort(s, kind="stable")
+    ranks = np.empty(s.shape[0])
+    sorted_s = s[order]
+    i = 0
+    while i < s.shape[0]:  # average ranks over ties
+        j = i
+        while j + 1 < s.shape[0] and sorted_s[j + 1] == sorted_s[i]:
+            j += 1
+        ranks[order[i : j + 1]] = 0.5 * (i + j) + 1.0
+        i = j + 1
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def average_precision(order: NDArrayInt, positive: NDArrayBool) -> float:
+    """Average precision of a ranking.
+
+    Args:
+        order: (n,) item indices, best first.
+        positive: (n,) labels of the items.
+
+    Returns:
+        Mean over the positives of the precision at their rank; NaN without positives.
+    """
+    hits = np.asarray(positive, dtype=bool)[order]
+    if not hits.any():
+        return math.nan
+    prec = np.cumsum(hits) / np.arange(1, hits.shape[0] + 1)
+    return float(prec[hits].mean())
+
+
+def _ranks_to_scores(order: NDArrayInt) -> NDArrayFloat:
+    """Best first order -> scores in (0, 1] (1 = best), comparable across scenes."""
+    n = order.shape[0]
+    s = np.empty(n)
+    s[order] = 1.0 - np.arange(n) / max(n, 1)
+    return s
+
+
+@dataclass
+class _Acc:
+    """Per-scene metric values and pooled ROC points, accumulated over scenes."""
+
+    auroc: list[float] = field(default_factory=list)
+    ap: list[float] = field(default_factory=list)
+    p_at: dict[int, list[float]] = field(default_factory=lambda: {n: [] for n in AT_N})
+    r_at: dict[int, list[float]] = field(default_factory=lambda: {n: [] for n in AT_N})
+    pooled_scores: list[float] = field(default_factory=list)
+    pooled_labels: list[bool] = field(default_factory=list)
+
+    def add(self, order: NDArrayInt, positive: NDArrayBool) -> None:
+        scores = _ranks_to_scores(order)
+        self.auroc.append(auroc(scores, positive))
+        self.ap.append(average_precision(order, positive))
+        n_pos = int(positive.sum())
+        for n in AT_N:
+            top = positive[order[:n]]
+            self.p_at[n].append(float(top.mean()) if top.size else math.nan)
+            self.r_at[n].append(float(top.sum() / n_pos) if n_pos else math.nan)
+        self.pooled_scores += scores.tolist()
+        self.pooled_labels += positive.tolist()
+
+    def summary(self) -> dict[str, Any]:
+        def ms(v: list[float]) -> tuple[float, float]:
+            return metrics.mean_and_se(np.asarray(v, dtype=np.float64))
+
+        out: dict[str, Any] = {}
+        out["auroc"], out["auroc_se"] = ms(self.auroc)
+        out["average_precision"], out["average_precision_se"] = ms(self.ap)
+        for key, src in (("precision_at", self.p_at), ("recall_at", self.r_at)):
+            out[key] = {str(n): ms(src[n])[0] for n in AT_N}
+            out[key + "_se"] = {str(n): ms(src[n])[1] for n in AT_N}
+        out["scenes_auroc"] = int(np.isfinite(self.auroc).sum())
+        out["pooled_auroc"] = auroc(np.asarray(self.pooled_scores), np.asarray(self.pooled_labels, dtype=bool))
+        return out
+
+
+@dataclass
+class _Pair:
+    kind: str
+    wade: tuple[float, float, float]  # marginal, conditional intervened, conditional factual
+    minade: tuple[float, float, float]
+    predicted_shift_m: float
+    simulated_shift_m: float
+
+
+def _plan_xy(record: CounterfactualRecord, b: int, dt_s: float) -> NDArrayFloat:
+    """(F, 2) the ego's future in branch b, continued at constant velocity after it leaves the network."""
+    valid = record.future_valid[b, 0]
+    n = int(np.argmin(valid)) if not valid.all() else valid.shape[0]
+    return metrics.extend_constant_velocity(record.future_xy[b, 0].astype(np.float64), max(n, 1), dt_s)
+
+
+def _mean_xy(gmm: TrajectoryGMM) -> NDArrayFloat:
+    """(..., F, 2) mixture mean."""
+    return np.einsum("...k,...kfd->...fd", gmm.mode_probs().astype(np.float64), gmm.means.astype(np.float64))
+
+
+def _strategy_orders(scene: Scene, lab_idx: NDArrayInt, predictor: Predictor, record: CounterfactualRecord,
+                     labels: SceneLabels, seed: int) -> dict[str, NDArrayInt]:
+    """Order (best first) of the labelled agents (positions into ``lab_idx``) per strategy."""
+    ids = scene.ids[lab_idx]
+    orders: dict[str, NDArrayInt] = {}
+    for strategy in ("mi", "distance", "hybrid"):
+        sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed)
+        pos = {int(i): k for k, i in enumerate(sel.selected_ids)}
+        rank = np.asarray([pos.get(int(i), len(pos)) for i in ids], dtype=np.float64)
+        orders[strategy] = np.lexsort((labels.distance_m[lab_idx], rank)).astype(np.int64)
+    plans = np.flatnonzero(np.isin(record.kind, [int(k) for k in EGO_PLANS]))
+    xy = np.stack([_plan_xy(record, int(b), scene.dt_s) for b in plans])
+    kl, kl_ids = influence(scene, xy, predictor, agent_ids=ids, seed=seed)
+    score = dict(zip(kl_ids.tolist(), kl.mean(axis=0).tolist(), strict=True))
+    s = np.asarray([score[int(i)] for i in ids])
+    orders["influence"] = np.lexsort((labels.distance_m[lab_idx], -s)).astype(np.int64)
+    return orders
+
+
+def _interventional(scene: Scene, enc: EncodedScene, predictor: Predictor, record: CounterfactualRecord,
+                    labels: SceneLabels, thresholds: LabelThresholds) -> list[_Pair]:
+    assert scene.future_xy is not None and scene.future_valid is not None
+    reacting = np.flatnonzero(labels.reacts_to_ego & np.isin(scene.ids, enc.ids))
+    plans = np.flatnonzero(np.isin(record.kind, [int(k) for k in EGO_PLANS]))
+    if reacting.size == 0 or plans.size == 0:
+        return []
+    fact_ego = metrics.extend_constant_velocity(scene.future_xy[scene.ego_index].astype(np.float64),
+                                                scene.future_xy.shape[1], scene.dt_s)
+    queries = np.stack([fact_ego] + [_plan_xy(record, int(b), scene.dt_s) for b in plans])
+    index = enc.indices_of(scene.ids[reacting])
+    out = predictor.conditional_and_marginal(enc, 0, enc.frame.to_ego(queries), index)
+    cond = Predictor.to_world(enc, out.conditional)  # (1 + P, N)
+    marg = Predictor.to_world(enc, out.marginal)  # (N,)
+    cond_mean = _mean_xy(cond)  # (1 + P, N, F, 2)
+    pairs = []
+    for p, b in enumerate(plans):
+        moved = np.nan_to_num(labels.plan_displacement_m[p, reacting], nan=0.0) > thresholds.reacts_m
+        for n in np.flatnonzero(moved):
+            j = int(reacting[n])
+            truth, valid = record.future_xy[b, j].astype(np.float64), record.future_valid[b, j]
+            both = valid & scene.future_valid[j]
+            if not both.any():
+                continue
+            t = int(np.flatnonzero(both)[-1])
+            sims = float(np.linalg.norm(truth[t] - scene.future_xy[j, t]))
+            pred_shift = float(np.linalg.norm(cond_mean[1 + p, n, t] - cond_mean[0, n, t]))
+            gm = [marg[n], cond[1 + p, n], cond[0, n]]
+            pairs.append(_Pair(
+                kind=Intervention(int(record.kind[b])).name.lower(),
+                wade=tuple(float(metrics.weighted_ade(g, truth, valid, TOP_MODES)) for g in gm),  # type: ignore[arg-type]
+                minade=tuple(float(metrics.min_ade(g, truth, valid, TOP_MODES)) for g in gm),  # type: ignore[arg-type]
+                predicted_shift_m=pred_shift,
+                simulated_shift_m=sims,
+            ))
+    return pairs
+
+
+def _marginal_minade(predictor: Predictor, scene: Scene, ids: NDArrayInt) -> NDArrayFloat:
+    """(N,) minADE^6 of the marginals of ``ids`` (ego first) against the scene's factual future."""
+    assert scene.future_xy is not None and scene.future_valid is not None
+    enc = predictor.encode(scene)
+    gmm = Predictor.to_world(enc, predictor.marginal(enc, enc.indices_of(ids)))
+    rows = np.asarray([scene.index_of(int(i)) for i in ids], dtype=np.int64)
+    return metrics.min_ade(gmm, scene.future_xy[rows].astype(np.float64), scene.future_valid[rows], TOP_MODES)
+
+
+def _invariance(scene: Scene, enc: EncodedScene, predictor: Predictor, labels: SceneLabels,
+                rng: np.random.Generator) -> dict[str, list[float]] | None:
+    from cbp_prio.report.pruning import subset_scene
+
+    kept = np.isin(scene.ids, enc.ids)
+    evaluated = np.flatnonzero(kept & labels.reacts_to_ego)
+    non_causal = np.flatnonzero(labels.labelled & ~labels.either)
+    causal = np.flatnonzero(labels.labelled & labels.either)
+    if non_causal.size == 0:
+        return None
+    ego_id = scene.ego_id
+    eval_ids = np.concatenate([[ego_id], scene.ids[evaluated]]).astype(np.int64)
+    base = dict(zip(eval_ids.tolist(), _marginal_minade(predictor, scene, eval_ids).tolist(), strict=True))
+
+    def change(removed: NDArrayInt) -> list[float]:
+        gone = set(scene.ids[removed].tolist())
+        keep = [int(i) for i in scene.ids if int(i) not in gone and int(i) != ego_id]
+        ids = np.asarray([i for i in eval_ids.tolist() if i not in gone], dtype=np.int64)
+        after = _marginal_minade(predictor, subset_scene(scene, keep), ids)
+        return [float(a - base[int(i)]) for i, a in zip(ids.tolist(), after.tolist(), strict=True)]
+
+    out = {"non_causal": change(non_causal)}
+    n = min(non_causal.size, causal.size)
+    if n:
+        out["causal"] = change(rng.choice(causal, size=n, replace=False))
+        out["non_causal_matched"] = change(rng.choice(non_causal, size=n, replace=False))
+    return out
+
+
+@dataclass(frozen=True)
+class BenchResult:
+    """What `run_bench` returns.
+
+    Attributes:
+        summary: the JSON object (top-level keys of the issue).
+        roc: strategy -> label -> (pooled within-scene rank scores, labels) for the ROC figure.
+        shifts: (M, 2) predicted and simulated endpoint shifts of the interventional pairs [m].
+    """
+
+    summary: dict[str, Any]
+    roc: dict[str, dict[str, tuple[NDArrayFloat, NDArrayBool]]]
+    shifts: NDArrayFloat
+
+
+def run_bench(
+    data_dir: str | os.PathLike[str],
+    predictor: Predictor,
+    thresholds: LabelThresholds = LabelThresholds(),  # noqa: B008 - frozen
+    max_scenes: int | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> BenchResult:
+    """Run the benchmark.
+
+    Args:
+        data_dir: a counterfactual folder.
+        predictor: the model.
+        thresholds: label thresholds.
+        max_scenes: use at most this many scenes (index order).
+        seed: seed of the MI/KL estimates and of the random removals.
+        progress: show a progress bar.
+
+    Returns:
+        The result.
+    """
+    from tqdm import tqdm
+
+    from cbp_prio.sources.shards import load_index
+
+    total = int(sum(r["num_scenes"] for r in load_index(data_dir)["shards"]))
+    total = min(total, max_scenes) if max_scenes is not None else total
+    acc = {s: {lab: _Acc() for lab in LABELS} for s in STRATEGIES}
+    pairs: list[_Pair] = []
+    inv: dict[str, list[float]] = {"non_causal": [], "causal": [], "non_causal_matched": []}
+    inv_scenes = 0
+    num_pairs = scenes = 0
+    rng = np.random.default_rng(seed)
+    bar = tqdm(total=total, unit="scene", disable=not progress)
+    for scene, record, lab in iter_labels(data_dir, thresholds):
+        if scenes >= total:
+            break
+        scenes += 1
+        bar.update(1)
+        enc = predictor.encode(scene)
+        lab_idx = np.flatnonzero(lab.labelled & np.isin(scene.ids, enc.ids))
+        num_pairs += int(lab_idx.size)
+        if lab_idx.size:
+            orders = _strategy_orders(scene, lab_idx, predictor, record, lab, seed)
+            for s, order in orders.items():
+                for name in LABELS:
+                    acc[s][name].add(order, getattr(lab, name)[lab_idx])
+        pairs += _interventional(scene, enc, predictor, record, lab, thresholds)
+        ch = _invariance(scene, enc, predictor, lab, rng)
+        if ch is not None:
+            inv_scenes += 1
+            for k, v in ch.items():
+                inv[k] += v
+    bar.close()
+    summary = {
+        "ranking": {s: {name: acc[s][name].summary() for name in LABELS} for s in STRATEGIES},
+        "interventional": _interventional_summary(pairs),
+        "non_causal_invariance": _invariance_summary(inv, inv_scenes),
+        "pairs": num_pairs,
+        "scenes": scenes,
+        "label_stats": label_stats(data_dir, thresholds, max_scenes=scenes),
+        "model_version": predictor.model_version,
+        "thresholds": {"reacts_m": thresholds.reacts_m, "affects_m": thresholds.affects_m},
+    }
+    roc = {s: {name: (np.asarray(acc[s][name].pooled_scores), np.asarray(acc[s][name].pooled_labels, dtype=bool))
+               for name in LABELS} for s in STRATEGIES}
+    shifts = np.asarray([[p.predicted_shift_m, p.simulated_shift_m] for p in pairs]).reshape(-1, 2)
+    return BenchResult(summary=summary, roc=roc, shifts=shifts)
+
+
+_ROLES: Final = ("marginal", "conditional_intervened", "conditional_factual")
+
+
+def _pair_block(pairs: list[_Pair]) -> dict[str, Any]:
+    def ms(values: Iterable[float]) -> tuple[float, float]:
+        return metrics.mean_and_se(np.asarray(list(values), dtype=np.float64))
+
+    out: dict[str, Any] = {"pairs": len(pairs)}
+    for key, get in (("wade6", lambda p: p.wade), ("minade6", lambda p: p.minade)):
+        g: Callable[[_Pair], tuple[float, float, float]] = get
+        out[key] = {role: ms(g(p)[i] for p in pairs)[0] for i, role in enumerate(_ROLES)}
+        out[key + "_se"] = {role: ms(g(p)[i] for p in pairs)[1] for i, role in enumerate(_ROLES)}
+    pred = np.asarray([p.predicted_shift_m for p in pairs], dtype=np.float64)
+    sim = np.asarray([p.simulated_shift_m for p in pairs], dtype=np.float64)
+    out["predicted_endpoint_shift_m"] = float(pred.mean()) if pred.size else math.nan
+    out["simulated_endpoint_shift_m"] = float(sim.mean()) if sim.size else math.nan
+    out["endpoint_shift_ratio"] = float(pred.mean() / sim.mean()) if sim.size and sim.mean() > 0 else math.nan
+    return out
+
+
+def _interventional_summary(pairs: list[_Pair]) -> dict[str, Any]:
+    out = _pair_block(pairs)
+    kinds = sorted({p.kind for p in pairs})
+    out["by_kind"] = {k: _pair_block([p for p in pairs if p.kind == k]) for k in kinds}
+    return out
+
+
+def _invariance_summary(inv: dict[str, list[float]], scenes: int) -> dict[str, Any]:
+    out: dict[str, Any] = {"scenes": scenes}
+    for key, name in (("non_causal", "remove_non_causal"), ("causal", "remove_causal"),
+                      ("non_causal_matched", "remove_non_causal_matched")):
+        v = np.asarray(inv[key], dtype=np.float64)
+        m, se = metrics.mean_and_se(np.abs(v))
+        out[f"{name}_m"], out[f"{name}_se"] = m, se
+        out[f"{name}_signed_m"] = metrics.mean_and_se(v)[0]
+        out[f"{name}_agents"] = int(v.size)
+    return out
+
+
+# ------------------------------------------------------------------------------- report page
+
+
+def write_figures(result: BenchResult, out_dir: Path, stem: str) -> list[Path]:
+    """ROC curves per strategy (one panel per label) and the endpoint-shift scatter.
+
+    Args:
+        result: from `run_bench`.
+        out_dir: folder of the page.
+        stem: file name prefix.
+
+    Returns:
+        The PNG paths.
+    """
+    from cbp_prio.report.figures import new_figure, save_figure
+
+    fig, axes = new_figure(12.0, 4.0, ncols=len(LABELS))
+    for ax, name in zip(axes, LABELS, strict=True):
+        for s in STRATEGIES:
+            scores, y = result.roc[s][name]
+            fpr, tpr = _roc_curve(scores, y)
+            auc = result.summary["ranking"][s][name]["pooled_auroc"]
+            ax.plot(fpr, tpr, label=f"{s} (pooled AUROC {auc:.3f})")
+        ax.plot([0, 1], [0, 1], color="0.7", lw=0.8, ls=":")
+        ax.set_title(name)
+        ax.set_xlabel("false positive rate")
+        ax.set_ylabel("true positive rate")
+        ax.legend(fontsize=7, loc="lower right")
+    roc_path = save_figure(fig, out_dir / f"{stem}_roc.png")
+    fig, axes = new_figure(5.0, 4.5)
+    ax = axes[0]
+    sh = result.shifts
+    if sh.size:
+        ax.scatter(sh[:, 1], sh[:, 0], s=6, alpha=0.4)
+        hi = float(max(sh.max(), 1.0))
+        ax.plot([0, hi], [0, hi], color="0.5", lw=0.8, ls=":", label="predicted = simulated")
+        ax.legend(fontsize=8)
+    ax.set_xlabel("simulated endpoint shift [m]")
+    ax.set_ylabel("predicted endpoint shift [m]")
+    ratio = result.summary["interventional"]["endpoint_shift_ratio"]
+    ax.set_title(f"ego interventions, reacting pairs (ratio of means {ratio:.3f})")
+    shift_path = save_figure(fig, out_dir / f"{stem}_endpoint_shift.png")
+    return [roc_path, shift_path]
+
+
+def _roc_curve(scores: NDArrayFloat, positive: NDArrayBool) -> tuple[NDArrayFloat, NDArrayFloat]:
+    if scores.size == 0 or positive.all() or not positive.any():
+        return np.asarray([0.0, 1.0]), np.asarray([0.0, 1.0])
+    order = np.argsort(-scores, kind="stable")
+    y = positive[order]
+    tpr = np.concatenate([[0.0], np.cumsum(y) / y.sum()])
+    fpr = np.concatenate([[0.0], np.cumsum(~y) / (~y).sum()])
+    return fpr, tpr
+
+
+def _f(x: Any, digits: int = 3) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
+
+
+def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) -> str:
+    """The benchmark's markdown page.
+
+    Args:
+        summary: `BenchResult.summary`.
+        figures: the figure files (linked by name).
+        command: the command that produced it (quoted on the page).
+
+    Returns:
+        Markdown text.
+    """
+    ls = summary["label_stats"]
+    lines = [
+        f"# Causal benchmark: model `{summary['model_version']}`",
+        "",
+        f"Produced by `{command}`. {summary['scenes']} scenes, {summary['pairs']} labelled (ego, agent) pairs; "
+        f"thresholds reacts {summary['thresholds']['reacts_m']:g} m, affects {summary['thresholds']['affects_m']:g} m. "
+        "Definitions: `cbp_prio/causal/labels.py`, `cbp_prio/causal/bench.py` module docstrings.",
+        "",
+        f"Labels: reacts to ego {_f(ls['reacts_to_ego_fraction'])}, affects ego {_f(ls['affects_ego_fraction'])}, "
+        f"either {_f(ls['either_fraction'])} of the pairs. Sanity: the in-lane follower within 30 m reacts to a hard "
+        f"brake in {_f(ls['sanity']['follower_brake_react_fraction'])} of {ls['sanity']['follower_cases']} cases; "
+        f"far probes (> 150 m, diverging route) react in {_f(ls['sanity']['far_probe_react_fraction'])} of "
+        f"{ls['sanity']['far_probe_cases']}; the placebo removal moves {_f(ls['sanity']['placebo_moved_fraction'])} "
+        f"of {ls['sanity']['placebo_cases']} labelled agents by more than the threshold (the labels' noise floor). "
+        f"Labelling rate of the run that made the folder: {_f(ls['rate_scenes_per_min'], 1)} scenes/min.",
+        "",
+        "## Ranking (per scene, mean ± s.e.)",
+        "",
+        "| strategy | label | AUROC | AP | P@1 | P@4 | R@4 | R@8 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for s, per in summary["ranking"].items():
+        for name, m in per.items():
+            lines.append(
+                f"| {s} | {name} | {_f(m['auroc'])} ± {_f(m['auroc_se'])} | {_f(m['average_precision'])} ± "
+                f"{_f(m['average_precision_se'])} | {_f(m['precision_at']['1'])} | {_f(m['precision_at']['4'])} | "
+                f"{_f(m['recall_at']['4'])} | {_f(m['recall_at']['8'])} |")
+    iv = summary["interventional"]
+    lines += [
+        "",
+        f"## Interventional accuracy ({iv['pairs']} (plan, reacting agent) pairs; truth = the counterfactual future)",
+        "",
+        "| prediction | wADE⁶ [m] | minADE⁶ [m] |",
+        "|---|---|---|",
+    ]
+    for role in _ROLES:
+        lines.append(f"| {role} | {_f(iv['wade6'][role])} ± {_f(iv['wade6_se'][role])} | "
+                     f"{_f(iv['minade6'][role])} ± {_f(iv['minade6_se'][role])} |")
+    lines += [
+        "",
+        f"Endpoint shift: predicted {_f(iv['predicted_endpoint_shift_m'], 2)} m vs simulated "
+        f"{_f(iv['simulated_endpoint_shift_m'], 2)} m (ratio {_f(iv['endpoint_shift_ratio'])}).",
+        "",
+        "| intervention | pairs | wADE⁶ marginal | cond. intervened | cond. factual | shift ratio |",
+        "|---|---|---|---|---|---|",
+    ]
+    for kind, b in iv["by_kind"].items():
+        lines.append(f"| {kind} | {b['pairs']} | {_f(b['wade6']['marginal'])} | "
+                     f"{_f(b['wade6']['conditional_intervened'])} | {_f(b['wade6']['conditional_factual'])} | "
+                     f"{_f(b['endpoint_shift_ratio'])} |")
+    nc = summary["non_causal_invariance"]
+    lines += [
+        "",
+        f"## Non-causal invariance (CausalAgents test; {nc['scenes']} scenes)",
+        "",
+        "| removed | agents evaluated | mean abs. change of minADE⁶ [m] | signed |",
+        "|---|---|---|---|",
+    ]
+    for name in ("remove_non_causal", "remove_non_causal_matched", "remove_causal"):
+        lines.append(f"| {name.replace('remove_', '')} | {nc[name + '_agents']} | {_f(nc[name + '_m'])} ± "
+                     f"{_f(nc[name + '_se'])} | {_f(nc[name + '_signed_m'])} |")
+    lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figures] + [""]
+    return "\n".join(lines)

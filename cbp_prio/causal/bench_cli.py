@@ -1,0 +1,82 @@
+"""``cbp-prio causal-bench``: score MI, distance, hybrid and influence against counterfactual SUMO ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import sys
+from pathlib import Path
+from typing import Any, Final
+
+HELP: Final = "score interactivity (mi, distance, hybrid, influence) against counterfactual SUMO labels"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the subcommand's options.
+
+    Args:
+        parser: the subcommand parser.
+    """
+    from cbp_prio.causal.labels import add_threshold_arguments
+
+    parser.add_argument("--data", type=Path, required=True, help="counterfactual folder (cbp-prio counterfactuals)")
+    parser.add_argument("--model", type=Path, default=None, help="models folder (default: the shipped model)")
+    parser.add_argument("--json", type=Path, required=True, help="output JSON")
+    parser.add_argument("--markdown", type=Path, default=None,
+                        help="markdown page with tables and figures (default: the JSON path with .md)")
+    parser.add_argument("--max-scenes", type=int, default=None, help="use at most this many scenes")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the MI/KL estimates and random removals")
+    add_threshold_arguments(parser)
+    parser.add_argument("--no-figures", action="store_true", help="skip the figures (no matplotlib needed)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    return x
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark and write the JSON and the markdown page.
+
+    Args:
+        args: parsed options.
+
+    Returns:
+        Exit code.
+    """
+    from cbp_prio.causal.bench import markdown_page, run_bench, write_figures
+    from cbp_prio.causal.labels import format_label_stats, thresholds_from_args
+    from cbp_prio.io_utils import write_json_atomic, write_text_atomic
+    from cbp_prio.runtime import Predictor, default_models_dir
+
+    if args.max_scenes is not None and args.max_scenes <= 0:
+        raise SystemExit("--max-scenes must be positive")
+    predictor = Predictor.load(args.model if args.model is not None else default_models_dir())
+    result = run_bench(args.data, predictor, thresholds_from_args(args), max_scenes=args.max_scenes,
+                       seed=args.seed, progress=not args.no_progress)
+    summary = _clean(result.summary)
+    write_json_atomic(args.json, summary)
+    md = args.markdown if args.markdown is not None else args.json.with_suffix(".md")
+    figures = [] if args.no_figures else write_figures(result, md.parent, md.stem)
+    command = "cbp-prio causal-bench " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    write_text_atomic(md, markdown_page(result.summary, figures, command))
+    print(format_label_stats(result.summary["label_stats"]))
+    rk = result.summary["ranking"]
+    for label in ("reacts_to_ego", "affects_ego", "either"):
+        print(f"AUROC {label}: " + ", ".join(f"{s} {rk[s][label]['auroc']:.3f}" for s in rk))
+    iv = result.summary["interventional"]
+    print("interventional wADE6: " + json.dumps({k: round(v, 3) for k, v in iv["wade6"].items()})
+          + f", endpoint shift ratio {iv['endpoint_shift_ratio']:.3f} over {iv['pairs']} pairs")
+    nc = result.summary["non_causal_invariance"]
+    print(f"non-causal invariance: remove non-causal {nc['remove_non_causal_m']:.3f} m, "
+          f"remove causal {nc['remove_causal_m']:.3f} m")
+    print(f"wrote {args.json} and {md}")
+    return 0

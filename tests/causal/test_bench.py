@@ -1,0 +1,74 @@
+"""causal-bench: ranking metrics exactly, and the command on the committed tiny model (JSON keys, page, figures)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbp_prio.causal.bench import auroc, average_precision
+
+TINY_MODEL = Path(__file__).resolve().parents[1] / "data" / "tiny_model"
+
+
+@pytest.mark.parametrize(
+    ("scores", "labels", "want"),
+    [
+        ([3.0, 2.0, 1.0], [1, 0, 0], 1.0),
+        ([1.0, 2.0, 3.0], [1, 0, 0], 0.0),
+        ([1.0, 1.0, 1.0, 1.0], [1, 0, 1, 0], 0.5),  # ties count half
+        ([0.9, 0.8, 0.7, 0.1], [1, 0, 1, 0], 0.75),
+        ([1.0, 2.0], [1, 1], math.nan),
+    ],
+    ids=["perfect", "reversed", "all-tied", "one-swap", "one-class"],
+)
+def test_auroc(scores: list[float], labels: list[int], want: float) -> None:
+    got = auroc(np.asarray(scores), np.asarray(labels, dtype=bool))
+    assert (math.isnan(got) and math.isnan(want)) or got == pytest.approx(want)
+
+
+def test_average_precision() -> None:
+    pos = np.asarray([True, False, True, False])
+    assert average_precision(np.asarray([0, 2, 1, 3]), pos) == pytest.approx(1.0)
+    assert average_precision(np.asarray([1, 0, 3, 2]), pos) == pytest.approx((1 / 2 + 2 / 4) / 2)
+    assert math.isnan(average_precision(np.asarray([0, 1]), np.asarray([False, False])))
+
+
+def test_causal_bench_on_the_tiny_model(cf_folder: Path, tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    from cbp_prio.causal import bench_cli
+
+    out = tmp_path / "bench.json"
+    parser = argparse.ArgumentParser()
+    bench_cli.add_arguments(parser)
+    args = parser.parse_args(["--data", str(cf_folder), "--model", str(TINY_MODEL), "--json", str(out),
+                              "--no-progress"])
+    assert bench_cli.run(args) == 0
+    res = json.loads(out.read_text())
+    assert set(res) >= {"ranking", "interventional", "non_causal_invariance", "pairs", "scenes", "label_stats",
+                        "model_version"}
+    assert res["scenes"] == 4 and res["pairs"] > 0
+    for strategy in ("mi", "distance", "hybrid", "influence"):
+        for label in ("reacts_to_ego", "affects_ego", "either"):
+            m = res["ranking"][strategy][label]
+            assert "auroc" in m and "average_precision" in m
+            assert set(m["precision_at"]) == set(m["recall_at"]) == {"1", "2", "4", "8"}
+            p4 = m["precision_at"]["4"]
+            assert p4 is None or 0.0 <= p4 <= 1.0
+    iv = res["interventional"]
+    assert set(iv["wade6"]) == {"marginal", "conditional_intervened", "conditional_factual"}
+    assert "endpoint_shift_ratio" in iv and iv["pairs"] >= 0
+    nc = res["non_causal_invariance"]
+    assert "remove_non_causal_m" in nc and "remove_causal_m" in nc
+    ls = res["label_stats"]
+    assert 0.0 <= ls["reacts_to_ego_fraction"] <= 1.0 and 0.0 <= ls["affects_ego_fraction"] <= 1.0
+    assert ls["rate_scenes_per_min"] > 0
+    assert res["model_version"]
+    page = out.with_suffix(".md").read_text()
+    assert "| mi | reacts_to_ego |" in page
+    assert (tmp_path / "bench_roc.png").stat().st_size > 1000
+    assert (tmp_path / "bench_endpoint_shift.png").stat().st_size > 1000
