@@ -1,6 +1,7 @@
 """Deployment export: a checkpoint -> ``cbp_encoder.onnx``, ``cbp_query_head.onnx``, ``manifest.json``.
 
-Run ``python -m export --checkpoint models/model.pt --out models``. Needs torch, onnx and onnxscript
+Run ``python -m export --checkpoint RUN/model.pt --out cbp_prio/shipped_model`` from the repository root
+(``export`` is a repo-level tool, not part of the installed wheel). Needs torch, onnx and onnxscript
 (the ``train`` extra); the runtime that reads the result (`cbp_prio.runtime`) needs neither.
 """
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce the shipped model and its Table I from scratch on this CPU (about 2 hours on 2 cores):
 # data -> four fusion variants trained with the same budget -> Table I -> ship the best (late-fusion)
-# variant into models/ -> ONNX export verified against torch.
+# variant into cbp_prio/shipped_model/ -> ONNX export verified against torch.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -24,6 +24,5 @@ import json
 rows = json.load(open("reports/table1.json"))
 json.dump(rows["late"], open("reports/eval_shipped.json", "w"), indent=2)
 PYEOF
-mkdir -p models
-cp runs/table1/late/model.pt models/model.pt  # late fusion: best wADE, minADE and conditional gain of the four here
-$PY -m export --checkpoint models/model.pt --out models --eval-json reports/eval_shipped.json --data data/test
+# late fusion: best wADE, minADE and conditional gain of the four here; the export copies model.pt beside the graphs
+$PY -m export --checkpoint runs/table1/late/model.pt --out cbp_prio/shipped_model --eval-json reports/eval_shipped.json --data data/test
