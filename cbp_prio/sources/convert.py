@@ -125,10 +125,10 @@ def _unit_scenes(sources: Sequence[Path], config: ConvertConfig) -> tuple[list[S
             scene = load_scenario(folder, config.features)
             meta.append({"scenario_id": folder.name, "source": folder.name} | av2_scored_tracks(folder, scene))
             scenes.append(scene)
-        except (SceneError, FileNotFoundError, OSError) as e:
+        except (OSError, ValueError) as e:  # SceneError, a missing file, corrupt parquet (ArrowInvalid) or JSON
             if config.errors == "raise":
                 raise SceneError(f"{folder}: {e}") from e
-            skipped.append(f"{folder}: {e}")
+            skipped.append(f"{folder}: {type(e).__name__}: {e}")
     return scenes, meta, skipped
 
 

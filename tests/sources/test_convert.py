@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -113,3 +115,18 @@ def test_workers_give_the_same_shards(womd_dir: Path, tmp_path: Path) -> None:
     two = convert(womd_dir, tmp_path / "w2", ConvertConfig("womd"), workers=2, progress=False)
     assert [s["sha256"] for s in one["shards"]] == [s["sha256"] for s in two["shards"]]
     assert one["shards"] == two["shards"]
+
+
+@pytest.mark.skipif(not AV2_SCENARIO_DIR.is_dir(), reason="AV2 fixture ../shared/fixtures/av2 absent")
+def test_av2_corrupt_folder_skipped_without_torch(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("pyarrow")
+    monkeypatch.setitem(sys.modules, "torch", None)  # convert is deployment-side: no torch
+    src = tmp_path / "av2"
+    shutil.copytree(AV2_SCENARIO_DIR, src / "good")
+    shutil.copytree(AV2_SCENARIO_DIR, src / "bad")
+    next((src / "bad").glob("scenario_*.parquet")).write_bytes(b"not a parquet file")
+    with pytest.raises(SceneError, match="bad"):
+        convert(src, tmp_path / "strict", ConvertConfig("av2"), progress=False)
+    index = convert(src, tmp_path / "lenient", ConvertConfig("av2", errors="skip"), progress=False)
+    assert index["summary"]["num_scenes"] == 1 and index["shards"][0]["sources"] == ["bad", "good"]
+    assert len(index["skipped"]) == 1 and "bad" in index["skipped"][0]

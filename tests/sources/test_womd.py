@@ -167,3 +167,11 @@ def test_far_lanes_are_not_read_unless_asked(tmp_path: Path) -> None:
     within = int((dist(everything) <= 200.0).sum())
     assert within <= near.num_lanes <= within + 2  # every piece within 200 m, at most a neighbour each side more
     assert dist(near).max() <= 200.0 + 30.0 and (near.lane_xy[..., 0] < 900.0).all()  # far lane 777 gone
+
+
+def test_history_only_record_as_in_the_test_split(tmp_path: Path) -> None:
+    """WOMD's testing split stops at the current step: the scene loads with every future step invalid."""
+    path = write_womd(tmp_path / "testing.tfrecord", [make_scenario("t", num_steps=CURRENT + 1)])
+    (item,) = list(iter_scenarios(path))
+    assert item.scene.future_valid is not None and not item.scene.future_valid.any()
+    assert item.record_steps == 11 and item.scene.history_valid[0].all()
