@@ -20,7 +20,7 @@ from typing import Final
 
 COMMANDS: Final[dict[str, str]] = {
     "generate": "cbp_prio.sources.sumo.cli",
-    "counterfactuals": "cbp_prio.sources.sumo.counterfactual_cli",
+    "counterfactuals": "cbp_prio.causal.counterfactuals_cli",
     "causal-bench": "cbp_prio.causal.bench_cli",
     "show": "cbp_prio.viz.cli",
     "train": "cbp_prio.model.train_cli",
