@@ -27,6 +27,7 @@ from typing import Final
 import numpy as np
 
 from cbp_prio.config import FeatureConfig
+from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, mutual_information
 from cbp_prio.io_utils import atomic_path
 from cbp_prio.manifest import CHECKPOINT_FILE
 from cbp_prio.runtime import Predictor
@@ -128,8 +129,10 @@ def golden_outputs(predictor: Predictor, scene: Scene) -> dict[str, np.ndarray]:
     Returns:
         name -> array: ``agent_emb`` (1, A, D); ``marginal_<field>`` (n, ...) of the first
         n = min(`GOLDEN_AGENTS`, A) agents; ``cond_<field>`` (6, n - 1, ...) of agents 1..n-1 given the
-        ego's top-6 modes; ``mode_weights`` (6,); ``select_ids`` (B,) and
-        ``score_ids`` / ``scores`` (A - 1,) of ``select(scene, GOLDEN_BUDGET)``.
+        ego's top-6 modes; ``mode_weights`` (6,); ``select_ids`` (B,) of
+        ``select(scene, GOLDEN_BUDGET)``; ``score_ids`` / ``scores`` (A - 1,): the reference MI of every
+        candidate (`cbp_prio.interactivity` defaults, seed 0, the ego's top-6 modes of its all-agents
+        marginal), whatever estimator ``select`` defaults to.
     """
     from cbp_prio.selection import select
 
@@ -139,7 +142,14 @@ def golden_outputs(predictor: Predictor, scene: Scene) -> dict[str, np.ndarray]:
     modes = predictor.mode_queries(enc, marginal=marginal[0])
     cond = predictor.conditional(enc, 0, modes.xy, np.arange(1, n))
     sel = select(scene, GOLDEN_BUDGET, predictor=predictor)
-    ids = np.array(sorted(sel.scores), dtype=np.int64)
+    cand = np.arange(1, enc.num_agents)
+    ego = predictor.mode_queries(enc, marginal=predictor.marginal(enc)[0])
+    both = predictor.conditional_and_marginal(enc, 0, ego.xy, cand)
+    mi = mutual_information(
+        ego.weights, both.conditional, both.marginal, DEFAULT_NUM_SAMPLES, np.random.default_rng(0), DEFAULT_ESTIMATOR
+    )
+    by_id = dict(zip(enc.ids[cand].tolist(), mi.tolist(), strict=True))
+    ids = np.array(sorted(by_id), dtype=np.int64)
     out: dict[str, np.ndarray] = {"agent_emb": enc.agent_emb, "mode_weights": modes.weights}
     for name, g in (("marginal", marginal), ("cond", cond)):
         out[f"{name}_logits"] = g.logits
@@ -148,7 +158,7 @@ def golden_outputs(predictor: Predictor, scene: Scene) -> dict[str, np.ndarray]:
         out[f"{name}_rho"] = g.rho
     out["select_ids"] = np.asarray(sel.selected_ids, dtype=np.int64)
     out["score_ids"] = ids
-    out["scores"] = np.array([sel.scores[int(i)] for i in ids])
+    out["scores"] = np.array([by_id[int(i)] for i in ids])
     return out
 
 

@@ -19,6 +19,7 @@ import pytest
 
 import cbp_prio
 from cbp_prio.gmm import TrajectoryGMM
+from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, mutual_information
 from cbp_prio.runtime import (
     ENCODER_FILE,
     MANIFEST_FILE,
@@ -261,10 +262,17 @@ def test_outputs_match_the_goldens(predictor: Predictor, index: int) -> None:
     for name, g in (("marginal", marginal), ("cond", cond)):
         for f in ("logits", "means", "log_sigmas", "rho"):
             np.testing.assert_allclose(getattr(g, f), gold[f"{name}_{f}"], atol=GOLDEN_ATOL, err_msg=f"{name}_{f}")
+    # the reference MI (seeded stratified estimator, the goldens' select scores) from the task-level calls
+    cand = np.arange(1, enc.num_agents)
+    queries = predictor.mode_queries(enc, marginal=predictor.marginal(enc)[0])
+    out = predictor.conditional_and_marginal(enc, 0, queries.xy, cand)
+    rng = np.random.default_rng(0)
+    mi = mutual_information(queries.weights, out.conditional, out.marginal, DEFAULT_NUM_SAMPLES, rng, DEFAULT_ESTIMATOR)
+    by_id = dict(zip(enc.ids[cand].tolist(), mi.tolist(), strict=True))
+    got = np.array([by_id[int(i)] for i in gold["score_ids"]])
+    np.testing.assert_allclose(got, gold["scores"], rtol=GOLDEN_MI_RTOL, atol=GOLDEN_MI_ATOL)
     sel = cbp_prio.select(scene, 4, predictor=predictor)
     assert sel.selected_ids.tolist() == gold["select_ids"].tolist()
-    got = np.array([sel.scores[int(i)] for i in gold["score_ids"]])
-    np.testing.assert_allclose(got, gold["scores"], rtol=GOLDEN_MI_RTOL, atol=GOLDEN_MI_ATOL)
 
 
 # ---------------------------------------------------------------------- task-level calls
