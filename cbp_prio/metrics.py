@@ -16,8 +16,8 @@ our numbers can and cannot be compared with published ones):
   is the one with the smallest displacement at the *last* step (not the last valid one; rows whose
   truth is missing there are not scored); minADE^6, minFDE^6, miss @ 2 m and brier-minFDE^6 =
   minFDE^6 + (1 - p_best)^2 are all taken for that mode.
-- `womd_metrics` (Waymo Open Motion): at 3, 5 and 8 s, minADE (each mode's mean error over the
-  valid steps up to the horizon, minimum over modes), minFDE (at the horizon step; not scored where
+- `womd_metrics` (Waymo Open Motion): at 3, 5 and 8 s, minADE (each mode's mean error over WOMD's
+  2 Hz instants up to the horizon, minimum over modes), minFDE (at the horizon step; not scored where
   the truth is missing there) and miss rate with lateral / longitudinal thresholds in the
   ground-truth heading frame scaled by the current speed (`WOMD_MISS_THRESHOLDS`,
   `womd_speed_scale`).
@@ -296,6 +296,34 @@ WOMD_SCALE_LOWER: Final = 0.5
 """Threshold scale at low speed."""
 WOMD_SCALE_UPPER: Final = 1.0
 """Threshold scale at high speed."""
+WOMD_PREDICTION_HZ: Final = 2.0
+"""WOMD scores predictions at 2 Hz (0.5 s, 1.0 s, ...): minADE averages over these instants."""
+
+
+def _at_times(
+    x: NDArrayFloat, valid: NDArrayBool, times_s: NDArrayFloat, dt_s: float
+) -> tuple[NDArrayFloat, NDArrayBool]:
+    """Linear interpolation of a step series (step i at time (i + 1) dt) at other times after the current one.
+
+    Args:
+        x: (..., F, 2) values at the model steps.
+        valid: (..., F) their validity (broadcastable to ``x``'s leading shape).
+        times_s: (J,) times in (0, F dt] [s].
+        dt_s: step length [s].
+
+    Returns:
+        (..., J, 2) interpolated values and (..., J) validity (both neighbouring steps valid; on a
+        step, that step).
+    """
+    pos = np.asarray(times_s, dtype=np.float64) / dt_s - 1.0
+    near = np.round(pos)
+    on_step = np.abs(pos - near) < 1e-6
+    lo = np.where(on_step, near, np.floor(pos)).astype(np.int64)
+    hi = np.where(on_step, near, np.ceil(pos)).astype(np.int64)
+    w = np.where(on_step, 0.0, pos - lo)[:, None]
+    out = (1.0 - w) * x[..., lo, :] + w * x[..., hi, :]
+    v = np.asarray(valid, dtype=bool)
+    return out, v[..., lo] & v[..., hi]
 
 
 def womd_speed_scale(speed_mps: NDArrayFloat) -> NDArrayFloat:
@@ -327,8 +355,10 @@ def womd_metrics(
 ) -> dict[str, NDArrayFloat]:
     """Waymo Open Motion metrics per row at each measurement time of ``thresholds``.
 
-    At horizon T (step index of ``horizon_s``): ``minADE@T = min_k mean_{t<=T, valid} ||s_t - mu_kt||``
-    (NaN without a valid step up to T); ``minFDE@T = min_k ||s_T - mu_kT||`` and the miss
+    At horizon T: ``minADE@T = min_k mean_{t<=T, valid} ||s_t - mu_kt||`` over WOMD's 2 Hz instants
+    t = 0.5 s, 1.0 s, ..., T (model steps and truth linearly interpolated between the neighbouring
+    5 Hz steps at the half seconds; an instant is valid where both neighbours are; NaN without a
+    valid instant); ``minFDE@T = min_k ||s_T - mu_kT||`` and the miss
     indicator are scored only where the truth is valid at T. A mode hits when its error at T,
     rotated into the ground-truth heading frame at T, has ``|lateral| <= lateral_m * scale`` and
     ``|longitudinal| <= longitudinal_m * scale`` with ``scale = womd_speed_scale(current speed)``;
@@ -362,9 +392,13 @@ def womd_metrics(
         v = v_all[..., :T]
         err = top.means[..., :T, :] - x_all[..., None, :T, :]  # (..., K, T, 2)
         d = np.where(v[..., None, :], np.linalg.norm(err, axis=-1), 0.0)
-        count = v.sum(axis=-1)
+        times = np.arange(1, int(round(th.horizon_s * WOMD_PREDICTION_HZ)) + 1) / WOMD_PREDICTION_HZ
+        mu_j, _ = _at_times(top.means, v_all[..., None, :], times, dt_s)  # (..., K, J, 2)
+        x_j, v_j = _at_times(x_all, v_all, times, dt_s)  # (..., J, 2), (..., J)
+        d_j = np.where(v_j[..., None, :], np.linalg.norm(mu_j - x_j[..., None, :, :], axis=-1), 0.0)
+        count = v_j.sum(axis=-1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            ade = np.where(count > 0, d.sum(axis=-1).min(axis=-1) / np.maximum(count, 1), np.nan)
+            ade = np.where(count > 0, d_j.sum(axis=-1).min(axis=-1) / np.maximum(count, 1), np.nan)
         at_t = v[..., -1]
         c, s_ = np.cos(heading[..., T - 1]), np.sin(heading[..., T - 1])
         e = err[..., -1, :]  # (..., K, 2)

@@ -121,14 +121,28 @@ def test_womd_min_ade_and_fde_take_separate_modes_and_valid_steps() -> None:
     valid = np.ones(40, dtype=bool)
     heading, speed = np.zeros(40), np.array(11.0)
     m = womd_metrics(g, truth, valid, heading, speed)
-    assert m["minade@3s"] == pytest.approx(0.2)
+    assert m["minade@3s"] == pytest.approx(3.0 / 6)  # 2 Hz instants 0.5, 1.0, ..., 3.0 s: B is off at 3.0 only
     assert m["minfde@3s"] == pytest.approx(1.0)
-    assert m["minade@8s"] == pytest.approx(3.0 / 40)
-    valid[14] = False  # truth missing at 3 s: FDE / miss not scored there, ADE over the other 14 steps
+    assert m["minade@8s"] == pytest.approx(3.0 / 16)
+    valid[14] = False  # truth missing at 3 s: FDE / miss not scored there, ADE over the other 5 instants
     m = womd_metrics(g, truth, valid, heading, speed)
     assert math.isnan(float(m["minfde@3s"])) and math.isnan(float(m["miss_rate@3s"]))
     assert m["minade@3s"] == pytest.approx(0.0)
     assert m["minfde@5s"] == pytest.approx(0.0)
+
+
+def test_womd_ade_interpolates_to_2hz_instants() -> None:
+    truth = line(40)
+    mean = truth.copy()
+    mean[1] += [0.0, 2.0]  # 0.4 s
+    mean[2] += [0.0, 4.0]  # 0.6 s -> 0.5 s interpolated: 3 m off; 1.0 s (step 4) exact
+    g = gmm_of(mean[None], [1.0])
+    valid = np.ones(40, dtype=bool)
+    m = womd_metrics(g, truth, valid, np.zeros(40), np.array(11.0))
+    assert m["minade@3s"] == pytest.approx(3.0 / 6)
+    valid[1] = False  # 0.5 s needs both neighbours
+    m = womd_metrics(g, truth, valid, np.zeros(40), np.array(11.0))
+    assert m["minade@3s"] == pytest.approx(0.0)
 
 
 def test_heading_from_path() -> None:
