@@ -175,3 +175,16 @@ def test_history_only_record_as_in_the_test_split(tmp_path: Path) -> None:
     (item,) = list(iter_scenarios(path))
     assert item.scene.future_valid is not None and not item.scene.future_valid.any()
     assert item.record_steps == 11 and item.scene.history_valid[0].all()
+
+
+def test_fields_outside_the_subset_are_ignored(tmp_path: Path) -> None:
+    """Full WOMD records carry fields this schema does not declare (lidar, road edges, ...): they parse."""
+    base = make_scenario("u").SerializeToString()
+    # MapFeature 555 with road_edge (field 5, not declared) = {type: 1}, as raw bytes of map_features (field 8)
+    feature = b"\x08" + bytes([0xAB, 0x04]) + b"\x2a\x02\x08\x01"  # id = 555 (varint), field 5 of length 2
+    raw = base + b"\x42" + bytes([len(feature)]) + feature + b"\x62\x03abc"  # + field 12 (lidar) bytes
+    path = write_records(tmp_path / "full.tfrecord", [raw])
+    (item,) = list(iter_scenarios(path))
+    plain = next(iter_scenarios(write_womd(tmp_path / "plain.tfrecord", [make_scenario("u")])))
+    assert item.scene.num_lanes == plain.scene.num_lanes == 4
+    np.testing.assert_array_equal(item.scene.lane_xy, plain.scene.lane_xy)
