@@ -167,7 +167,12 @@ class Scene:
         return int(hits[0])
 
     def to_arrays(self) -> dict[str, Any]:
-        """All fields that are not None, as a dict suitable for ``Scene(**d)``."""
+        """All fields that are not None, as a dict suitable for ``Scene(**d)``.
+
+        Returns:
+            Field name -> value; the arrays are the scene's own read-only arrays (copy one before
+            editing it: ``d["history_xy"] = d["history_xy"].copy()``).
+        """
         return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
 
 
