@@ -58,15 +58,27 @@ def command_help(module_name: str) -> str:
     Raises:
         CommandModuleError: the module cannot be found or has no module-level ``HELP = "..."``.
     """
-    spec = importlib.util.find_spec(module_name)
-    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
-        raise CommandModuleError(f"{module_name}: command module not found")
-    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"), filename=spec.origin)
+    source = _module_source(module_name)
+    tree = ast.parse(source.read_text(encoding="utf-8"), filename=str(source))
     for node in tree.body:
         target, value = _assignment(node)
         if target == "HELP" and isinstance(value, ast.Constant) and isinstance(value.value, str):
             return value.value
-    raise CommandModuleError(f"{spec.origin}: no module-level HELP string literal")
+    raise CommandModuleError(f"{source}: no module-level HELP string literal")
+
+
+def _module_source(module_name: str) -> Path:
+    """The ``.py`` file of a module; inside this package found by path, so no parent package is imported."""
+    head, _, rest = module_name.partition(".")
+    if head == __package__ and rest:
+        path = Path(__file__).resolve().parent.joinpath(*rest.split(".")).with_suffix(".py")
+        if path.is_file():
+            return path
+        raise CommandModuleError(f"{module_name}: command module not found ({path} missing)")
+    spec = importlib.util.find_spec(module_name)
+    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
+        raise CommandModuleError(f"{module_name}: command module not found")
+    return Path(spec.origin)
 
 
 def _assignment(node: ast.stmt) -> tuple[str | None, ast.expr | None]:

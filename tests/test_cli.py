@@ -31,8 +31,9 @@ def test_command_help_reads_the_literal_without_importing() -> None:
     code = (
         "import sys\n"
         "from cbp_prio.cli import COMMANDS, command_help\n"
+        "before = set(sys.modules)\n"
         "[command_help(m) for m in COMMANDS.values()]\n"
-        "loaded = sorted(m for m in COMMANDS.values() if m in sys.modules)\n"
+        "loaded = sorted(m for m in set(sys.modules) - before if m.startswith('cbp_prio'))\n"
         "heavy = sorted(m for m in ('torch', 'matplotlib', 'libsumo', 'casadi') if m in sys.modules)\n"
         "print(loaded, heavy)\n"
     )
