@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Final
@@ -180,55 +181,91 @@ def run(args: argparse.Namespace) -> int:
     Returns:
         Exit code (2 on bad input).
     """
-    from cbp_prio.io_utils import write_json_atomic
-    from cbp_prio.report.mining import score_scenes
-    from cbp_prio.report.pairs import PairConfig, PairTable, iter_scene_refs, spread_indices
+    from cbp_prio.report.pairs import PairConfig
     from cbp_prio.runtime import ModelFileError, Predictor
     from cbp_prio.sources.shards import ShardError, load_index
 
-    out = Path(args.out)
     show = not args.no_progress
     config = PairConfig(max_queries=args.max_queries, max_targets=args.max_targets, seed=args.seed)
     try:
         predictor = Predictor.load(args.model, threads=args.threads) if args.model else Predictor.default(args.threads)
         records = load_index(args.data)["shards"]
         shards = parse_shards(args.shards)
-    except (ModelFileError, ShardError, ValueError) as e:
+        if args.merge:
+            table, info = merge_parts(list(args.merge))
+        else:
+            table, info = score_shards(predictor, args, records, shards, config, show)
+    except (ModelFileError, ShardError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.merge:
-        try:
-            parts = collect_parts(list(args.merge))
-            tables = [PairTable.read_csv(p) for p in parts]
-        except (FileNotFoundError, ValueError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        merged = PairTable.concat(tables)
-        if len(merged):  # the same shard merged twice: keep the first copy of each pair
-            keys = [
-                f"{s}|{q}|{t}" for s, q, t in zip(merged["scene"], merged["query_id"], merged["target_id"], strict=True)
-            ]
-            _, first = np.unique(np.asarray(keys), return_index=True)
-            merged = merged.take(np.sort(first))
-        summary = finalize(
-            merged,
-            out,
-            args.top,
-            predictor,
-            args.data,
-            config,
-            {"merged_from": [str(p) for p in parts], "progress": show},
-        )
-        print(json.dumps({k: summary[k] for k in ("pairs", "scenes", "correlated_rule_pairs")}))
-        return 0
+    summary = finalize(table, Path(args.out), args.top, predictor, args.data, config, {**info, "progress": show})
+    print(json.dumps({k: summary[k] for k in ("pairs", "scenes", "correlated_rule_pairs")}))
+    return 0
 
-    chosen = list(range(len(records))) if shards is None else shards
+
+def merge_parts(folders: Sequence[str]) -> tuple[Any, dict[str, Any]]:
+    """The pair tables of earlier (partial) runs as one table, each pair once.
+
+    Args:
+        folders: output folders of ``cbp-prio mine`` runs (their per-shard CSVs are collected).
+
+    Returns:
+        ``(table, info)``: the merged `PairTable` (the first copy of a pair merged twice) and the
+        ``merged_from`` entry of ``mine.json``.
+
+    Raises:
+        FileNotFoundError: a folder holds no part.
+        ValueError: a part is not a pair table.
+    """
+    from cbp_prio.report.pairs import PairTable
+
+    parts = collect_parts(list(folders))
+    merged = PairTable.concat([PairTable.read_csv(p) for p in parts])
+    if len(merged):  # the same shard merged twice: keep the first copy of each pair
+        keys = [
+            f"{s}|{q}|{t}" for s, q, t in zip(merged["scene"], merged["query_id"], merged["target_id"], strict=True)
+        ]
+        _, first = np.unique(np.asarray(keys), return_index=True)
+        merged = merged.take(np.sort(first))
+    return merged, {"merged_from": [str(p) for p in parts]}
+
+
+def score_shards(
+    predictor: Any,
+    args: argparse.Namespace,
+    records: Sequence[Mapping[str, Any]],
+    shards: Sequence[int] | None,
+    config: Any,
+    show: bool,
+) -> tuple[Any, dict[str, Any]]:
+    """Score the chosen shards, one resumable part (CSV + meta JSON) per shard.
+
+    Args:
+        predictor: the predictor.
+        args: parsed arguments (``out``, ``data``, ``max_scenes``, ``force``).
+        records: the data index's shard records.
+        shards: shard numbers to score (None = all).
+        config: the `PairConfig`.
+        show: progress bars.
+
+    Returns:
+        ``(table, info)``: every part's pairs and the run's entries of ``mine.json`` (data, shards,
+        resumed shards, model version).
+
+    Raises:
+        ValueError: a shard number is out of range.
+    """
+    from cbp_prio.io_utils import write_json_atomic
+    from cbp_prio.report.mining import score_scenes
+    from cbp_prio.report.pairs import PairTable, iter_scene_refs, spread_indices
+
+    chosen = list(range(len(records))) if shards is None else list(shards)
     bad = [s for s in chosen if s >= len(records)]
     if bad:
-        print(f"error: --shards {bad} out of range ({len(records)} shards)", file=sys.stderr)
-        return 2
+        raise ValueError(f"--shards {bad} out of range ({len(records)} shards)")
     quota = [int(p.size) for p in spread_indices([int(records[s]["num_scenes"]) for s in chosen], args.max_scenes)]
     settings = {"config": asdict(config), "model_version": predictor.model_version}
+    out = Path(args.out)
     tables = []
     done: list[str] = []
     for s, q in zip(chosen, quota, strict=True):
@@ -248,21 +285,10 @@ def run(args: argparse.Namespace) -> int:
         part.write_csv(csv_path)
         write_json_atomic(meta_path, meta)  # written last: its presence marks the shard as finished
         tables.append(part)
-    table = PairTable.concat(tables)
-    summary = finalize(
-        table,
-        out,
-        args.top,
-        predictor,
-        args.data,
-        config,
-        {
-            "data": str(args.data),
-            "shards": [str(records[s]["file"]) for s in chosen],
-            "resumed": done,
-            "model_version": predictor.model_version,
-            "progress": show,
-        },
-    )
-    print(json.dumps({k: summary[k] for k in ("pairs", "scenes", "correlated_rule_pairs")}))
-    return 0
+    info = {
+        "data": str(args.data),
+        "shards": [str(records[s]["file"]) for s in chosen],
+        "resumed": done,
+        "model_version": predictor.model_version,
+    }
+    return PairTable.concat(tables), info

@@ -46,83 +46,87 @@ def evaluate_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
         One dict per target: ``name``, ``met`` (True, False or None when not measurable),
         ``value`` (the measured number as text) and ``detail``.
     """
-    out = []
+    return [_fusion_target(results), _spearman_target(results), *_pruning_targets(results.get("pruning"))]
+
+
+def _fusion_target(results: Mapping[str, Any]) -> dict[str, Any]:
+    """Early fusion vs the non-conditional model (Table I), or why it cannot be judged."""
+    name = "early fusion >= 10% lower wADE^6 than non-conditional (Table I)"
     table = results.get("table1")
     if table and "early" in table and "none" in table:
         early = float(table["early"]["conditional"]["wade6"])
         none = float(table["none"]["conditional"]["wade6"])
         red = 1.0 - early / none
-        out.append(
-            _target(
-                "early fusion >= 10% lower wADE^6 than non-conditional (Table I)",
-                red >= FUSION_TARGET,
-                f"{100 * red:.1f}%",
-                f"early fusion {early:.3f} m vs non-conditional {none:.3f} m (the early-fusion model's own "
-                f"marginal: {_f(table['early'].get('marginal', {}).get('wade6'))} m)",
-            )
+        return _target(
+            name,
+            red >= FUSION_TARGET,
+            f"{100 * red:.1f}%",
+            f"early fusion {early:.3f} m vs non-conditional {none:.3f} m (the early-fusion model's own "
+            f"marginal: {_f(table['early'].get('marginal', {}).get('wade6'))} m)",
         )
-    else:
-        pairs = results.get("pairs", {})
-        red = pairs.get("conditional_wade6_reduction")
-        out.append(
-            _target(
-                "early fusion >= 10% lower wADE^6 than non-conditional (Table I)",
-                None,
-                "Table I missing",
-                f"{results.get('table1_source', 'reports/table1.json')} not found; the shipped model's own "
-                "conditional vs marginal wADE^6 "
-                f"reduction on the report's pairs is {_f(100 * red if red is not None else None, 1)}% "
-                "(not the Table I comparison of two models)",
-            )
-        )
-    rho = results.get("spearman", {}).get("mi_delta_wade")
-    out.append(
-        _target(
-            "Spearman(MI, ΔwADE) > 0.3",
-            None if rho is None or not math.isfinite(float(rho)) else float(rho) > SPEARMAN_TARGET,
-            _f(rho),
-            f"over {results.get('pairs', {}).get('count', 0):,} (query, target) pairs",
-        )
+    red = results.get("pairs", {}).get("conditional_wade6_reduction")
+    return _target(
+        name,
+        None,
+        "Table I missing",
+        f"{results.get('table1_source', 'reports/table1.json')} not found; the shipped model's own "
+        "conditional vs marginal wADE^6 "
+        f"reduction on the report's pairs is {_f(100 * red if red is not None else None, 1)}% "
+        "(not the Table I comparison of two models)",
     )
-    pruning = results.get("pruning")
-    if pruning and pruning.get("scenes", 0) > 0:
-        budgets = list(pruning["budgets"])
-        ctx = pruning["context"].get("mi")
-        if ctx is not None:
-            rows = [(n, m, s) for n, m, s in zip(budgets, ctx["mean"], ctx["se"], strict=True) if n >= CONTEXT_FROM_N]
-            ok = all(math.isfinite(m) and m <= 2.0 * (s if math.isfinite(s) else 0.0) for _, m, s in rows)
-            strict = all(math.isfinite(m) and m <= 0.0 for _, m, _ in rows)
-            worst = max(rows, key=lambda r: r[1]) if rows else (0, float("nan"), float("nan"))
-            out.append(
-                _target(
-                    "context with the top >= 3 MI agents no worse than predicting everything",
-                    ok,
-                    f"worst N={worst[0]}: {_f(worst[1])} ± {_f(worst[2])} m",
-                    "met = for every N >= 3 the mean ego ΔwADE (kept as context minus full) is <= 0 or within "
-                    f"2 standard errors of 0; strictly <= 0 for all N >= 3: {'yes' if strict else 'no'}",
-                )
+
+
+def _spearman_target(results: Mapping[str, Any]) -> dict[str, Any]:
+    """Rank correlation of MI with ΔwADE over all pairs."""
+    rho = results.get("spearman", {}).get("mi_delta_wade")
+    return _target(
+        "Spearman(MI, ΔwADE) > 0.3",
+        None if rho is None or not math.isfinite(float(rho)) else float(rho) > SPEARMAN_TARGET,
+        _f(rho),
+        f"over {results.get('pairs', {}).get('count', 0):,} (query, target) pairs",
+    )
+
+
+def _pruning_targets(pruning: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    """The two pruning targets (MI context no worse than everything; MI beats distance when removing)."""
+    if not (pruning and pruning.get("scenes", 0) > 0):
+        return [_target("pruning targets", None, "no scene qualified", "see the pruning section")]
+    out = []
+    budgets = list(pruning["budgets"])
+    ctx = pruning["context"].get("mi")
+    if ctx is not None:
+        rows = [(n, m, s) for n, m, s in zip(budgets, ctx["mean"], ctx["se"], strict=True) if n >= CONTEXT_FROM_N]
+        ok = all(math.isfinite(m) and m <= 2.0 * (s if math.isfinite(s) else 0.0) for _, m, s in rows)
+        strict = all(math.isfinite(m) and m <= 0.0 for _, m, _ in rows)
+        worst = max(rows, key=lambda r: r[1]) if rows else (0, float("nan"), float("nan"))
+        out.append(
+            _target(
+                "context with the top >= 3 MI agents no worse than predicting everything",
+                ok,
+                f"worst N={worst[0]}: {_f(worst[1])} ± {_f(worst[2])} m",
+                "met = for every N >= 3 the mean ego ΔwADE (kept as context minus full) is <= 0 or within "
+                f"2 standard errors of 0; strictly <= 0 for all N >= 3: {'yes' if strict else 'no'}",
             )
-        rem = pruning["removed"]
-        if "mi" in rem and "distance" in rem:
-            idx = [i for i, n in enumerate(budgets) if n <= MI_BEATS_DISTANCE_UP_TO]
-            mi = [rem["mi"]["mean"][i] for i in idx]
-            dist = [rem["distance"]["mean"][i] for i in idx]
-            wins = [a < b for a, b in zip(mi, dist, strict=True)]
-            text = ", ".join(f"N={budgets[i]}: {_f(a)} vs {_f(b)}" for i, a, b in zip(idx, mi, dist, strict=True))
-            ctx_all = pruning["context"]
-            if "mi" in ctx_all and "distance" in ctx_all:
-                ctx_wins = sum(ctx_all["mi"]["mean"][i] < ctx_all["distance"]["mean"][i] for i in idx)
-                text += f"; kept as context (Fig. 4b) MI wins {ctx_wins}/{len(idx)}"
-            out.append(
-                _target(
-                    "MI beats distance for N up to 4 (agents removed, Fig. 4a)",
-                    all(wins) if wins else None,
-                    f"{sum(wins)}/{len(wins)} budgets",
-                    f"mean ego ΔwADE [m], MI vs distance: {text}",
-                )
+        )
+    rem = pruning["removed"]
+    if "mi" in rem and "distance" in rem:
+        idx = [i for i, n in enumerate(budgets) if n <= MI_BEATS_DISTANCE_UP_TO]
+        mi = [rem["mi"]["mean"][i] for i in idx]
+        dist = [rem["distance"]["mean"][i] for i in idx]
+        wins = [a < b for a, b in zip(mi, dist, strict=True)]
+        text = ", ".join(f"N={budgets[i]}: {_f(a)} vs {_f(b)}" for i, a, b in zip(idx, mi, dist, strict=True))
+        ctx_all = pruning["context"]
+        if "mi" in ctx_all and "distance" in ctx_all:
+            ctx_wins = sum(ctx_all["mi"]["mean"][i] < ctx_all["distance"]["mean"][i] for i in idx)
+            text += f"; kept as context (Fig. 4b) MI wins {ctx_wins}/{len(idx)}"
+        out.append(
+            _target(
+                "MI beats distance for N up to 4 (agents removed, Fig. 4a)",
+                all(wins) if wins else None,
+                f"{sum(wins)}/{len(wins)} budgets",
+                f"mean ego ΔwADE [m], MI vs distance: {text}",
             )
-    else:
-        out.append(_target("pruning targets", None, "no scene qualified", "see the pruning section"))
+        )
     return out
 
 
