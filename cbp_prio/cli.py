@@ -29,6 +29,7 @@ COMMANDS: Final[dict[str, str]] = {
     "select": "cbp_prio.commands.select",
     "bench-mi": "cbp_prio.bench.mi",
     "bench-select": "cbp_prio.bench.select",
+    "select-agreement": "cbp_prio.bench.select_agreement",
     "fuzz": "cbp_prio.bench.fuzz",
     "report": "cbp_prio.report.cli",
     "mine": "cbp_prio.report.mine_cli",

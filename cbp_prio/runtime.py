@@ -47,6 +47,7 @@ import numpy as np
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
 from cbp_prio.config import TOP_MODES, FeatureConfig
 from cbp_prio.errors import ModelFileError
+from cbp_prio.fast_select import SELECT_KEY, FusedSelect, load_select_graph
 from cbp_prio.features import ENCODER_INPUTS, EgoFrame, SceneFeatures, build_features, stack_features
 from cbp_prio.gmm import RHO_LIMIT, TrajectoryGMM
 from cbp_prio.io_utils import sha256_bytes
@@ -400,6 +401,7 @@ class Predictor:
         num_modes: K.
         hidden: D.
         source: the folder loaded, or None for sessions passed in directly.
+        fused: the folder's fused select graph (``graphs.select``, `cbp_prio.fast_select`), or None.
     """
 
     def __init__(
@@ -408,6 +410,7 @@ class Predictor:
         encoder: GraphSession,
         query_head: GraphSession,
         source: Path | None = None,
+        fused: FusedSelect | None = None,
     ) -> None:
         """Wrap two graph sessions (normally via `load`; tests and benchmarks pass their own).
 
@@ -416,6 +419,7 @@ class Predictor:
             encoder: runs the encoder graph.
             query_head: runs the query-head graph.
             source: where they came from, for messages.
+            fused: the optional fused select graph (`cbp_prio.fast_select`), None when absent.
 
         Raises:
             ModelFileError: a malformed manifest, or one that disagrees with the runtime's constants.
@@ -427,6 +431,7 @@ class Predictor:
         self.source = source
         self._encoder = encoder
         self._query_head = query_head
+        self.fused = fused
         self.feature_config: FeatureConfig = parsed.feature_config
         self.num_modes = parsed.num_modes
         self.hidden = parsed.hidden
@@ -490,7 +495,13 @@ class Predictor:
                 raise ModelFileError(f"{path}: onnxruntime cannot load the graph ({e})") from e
             check_session_io(key, spec, session, path, where)
             sessions[key] = session
-        predictor = cls(manifest, sessions["encoder"], sessions["query_head"], source=root)
+        entry = manifest.extra_graphs.get(SELECT_KEY)
+        fused = None if entry is None else load_select_graph(root, entry, threads)
+        if fused is not None and fused.model_version not in ("", manifest.model_version):
+            raise ModelFileError(
+                f"{fused.where}: model version {fused.model_version!r} is not the manifest's {manifest.model_version!r}"
+            )
+        predictor = cls(manifest, sessions["encoder"], sessions["query_head"], source=root, fused=fused)
         if warm_up:
             predictor._warm_up()
         return predictor

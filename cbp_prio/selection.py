@@ -16,6 +16,12 @@ interactivity score (Method section), with the ego as query agent:
    (`cbp_prio.interactivity.mutual_information`, its default estimator, seeded: deterministic);
 4. one marginal call predicting only the selected agents, returned in the world frame.
 
+With ``SelectionConfig.fast`` (the default) the KL in step 3 is the closed-form variational
+approximation over all F steps, and when the models folder has the fused select graph
+(``graphs.select``, `cbp_prio.fast_select`) steps 1-4 and the encoder are ONE onnxruntime run
+(``timings_ms["fused"]``); ``SelectionConfig.reference()`` is the sampled full-precision estimate
+(``stratified_cv``, 16 samples) on the staged calls. Their agreement is measured in docs/runtime.md.
+
 Strategies live in a registry (`STRATEGIES`, `register_strategy`): ``mi``, ``distance`` (the
 nearest agents now, the usual heuristic) and ``hybrid`` (agents that come within
 ``SelectionConfig.hybrid_radius_m`` of the ego's most likely marginal mode at the same time step,
@@ -40,14 +46,17 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat, NDArrayInt
 from cbp_prio.config import TOP_MODES
-from cbp_prio.features import SceneFeatures
+from cbp_prio.fast_select import KL_NAME, FusedResult
+from cbp_prio.features import SceneFeatures, stack_features
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, kl_matrix, mutual_information
 from cbp_prio.runtime import EncodedScene, Predictor, check_trajectories
 from cbp_prio.scene import Scene, SceneError
 
-TIMING_KEYS: Final = ("encode", "ego_marginal", "conditionals", "mi", "final", "total")
-"""Keys of `Selection.timings_ms` (stages a strategy does not need are 0)."""
+TIMING_KEYS: Final = ("encode", "fused", "ego_marginal", "conditionals", "mi", "final", "total")
+"""Keys of `Selection.timings_ms` (stages a call does not run are 0; ``fused`` is the one run of the fused graph)."""
+FUSED_STRATEGIES: Final = ("mi", "hybrid")
+"""Strategies the fused select graph serves (`SelectionConfig.fast`)."""
 
 
 @dataclass(frozen=True)
@@ -60,12 +69,28 @@ class SelectionConfig:
         estimator: KL estimator name (`cbp_prio.interactivity.ESTIMATORS`).
         hybrid_radius_m: ``hybrid`` gives priority to agents whose most likely marginal mode comes
             this close to the ego's most likely mode at the same time step (current step included).
+        fast: the fast MI (default): the closed-form variational KL over all F steps
+            (`cbp_prio.interactivity` ``"variational"``), computed with everything else of
+            ``mi``/``hybrid`` in ONE run of the models folder's fused select graph
+            (`cbp_prio.fast_select`); a folder without that graph runs the same estimator on the
+            staged graph calls. False: the reference estimate, ``estimator`` with ``num_samples``
+            samples, on the staged calls (`reference`). Agreement of the two: docs/runtime.md.
     """
 
     top_modes: int = TOP_MODES
     num_samples: int = DEFAULT_NUM_SAMPLES
     estimator: str = DEFAULT_ESTIMATOR
     hybrid_radius_m: float = 3.0
+    fast: bool = True
+
+    @staticmethod
+    def reference() -> SelectionConfig:
+        """The full-precision estimator: ``stratified_cv`` with 16 samples over all F steps, staged calls.
+
+        Returns:
+            The config.
+        """
+        return SelectionConfig(num_samples=DEFAULT_NUM_SAMPLES, estimator=DEFAULT_ESTIMATOR, fast=False)
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,6 +175,8 @@ class _Context:
         config: SelectionConfig,
         seed: int,
         timings: dict[str, float],
+        marginal: TrajectoryGMM | None = None,
+        mi: NDArrayFloat | None = None,
     ) -> None:
         self.predictor = predictor
         self.encoded = encoded
@@ -157,8 +184,8 @@ class _Context:
         self.seed = seed
         self.timings = timings
         self.candidates = np.arange(1, encoded.num_agents, dtype=np.int64)  # agent-axis indices
-        self._marginal: TrajectoryGMM | None = None
-        self._mi: NDArrayFloat | None = None
+        self._marginal = marginal  # given when the fused graph computed them
+        self._mi = mi
 
     def distance_m(self) -> NDArrayFloat:
         """(C,) current distance of each candidate to the ego [m]."""
@@ -182,8 +209,9 @@ class _Context:
             self.timings["conditionals"] += _ms(t0)
             t0 = time.perf_counter()
             rng = np.random.default_rng(self.seed)
+            estimator = KL_NAME if self.config.fast else self.config.estimator
             self._mi = mutual_information(
-                ego.weights, out.conditional, out.marginal, self.config.num_samples, rng, self.config.estimator
+                ego.weights, out.conditional, out.marginal, self.config.num_samples, rng, estimator
             )
             self.timings["mi"] += _ms(t0)
         return self._mi
@@ -321,9 +349,15 @@ def select(
             timings_ms=timings,
             **common,
         )
-    encoded = pred.encode(scene, feats)
-    timings["encode"] = _ms(t0)
-    ctx = _Context(pred, encoded, config, int(seed), timings)
+    fused = _fused_run(pred, scene, feats, strategy, config, n_budget, timings)
+    if fused is None:
+        encoded = pred.encode(scene, feats)
+        timings["encode"] = _ms(t0)
+        ctx = _Context(pred, encoded, config, int(seed), timings)
+    else:
+        encoded, res = fused
+        timings["encode"] = _ms(t0) - timings["fused"]
+        ctx = _Context(pred, encoded, config, int(seed), timings, marginal=res.marginal, mi=res.scores)
     order, scores = strategy_fn(ctx)
     if not np.all(np.isfinite(scores)):
         raise FloatingPointError(f"strategy {strategy!r} produced non-finite scores")
@@ -332,7 +366,9 @@ def select(
     context = np.array([i for i in ctx.candidates.tolist() if i not in chosen_set], dtype=np.int64)
     if chosen.size:
         t0 = time.perf_counter()
-        marginals = pred.to_world(encoded, pred.marginal(encoded, chosen))
+        rows = None if fused is None else _fused_final_rows(fused[1].order + 1, chosen)
+        final = pred.marginal(encoded, chosen) if fused is None or rows is None else fused[1].final[rows]
+        marginals = pred.to_world(encoded, final)
         timings["final"] = _ms(t0)
     else:
         marginals = pred.empty_gmm((0,))
@@ -346,6 +382,46 @@ def select(
         encoded=encoded,
         **common,
     )
+
+
+def _fused_run(
+    pred: Predictor,
+    scene: Scene,
+    feats: SceneFeatures,
+    strategy: str,
+    config: SelectionConfig,
+    budget: int,
+    timings: dict[str, float],
+) -> tuple[EncodedScene, FusedResult] | None:
+    """One run of the fused select graph when the call can use it (else None: the staged path runs).
+
+    Raises:
+        SceneError: the graph produced non-finite outputs (inputs beyond what float32 holds).
+    """
+    graph = pred.fused
+    if not config.fast or graph is None or strategy not in FUSED_STRATEGIES or graph.top_modes != config.top_modes:
+        return None
+    inputs = stack_features([feats])
+    t0 = time.perf_counter()
+    res = graph.run(inputs, max(1, min(budget, feats.num_agents - 1)))
+    timings["fused"] = _ms(t0)
+    for name, value in (("agent_emb", res.agent_emb), ("marginal", res.marginal.means), ("final", res.final.means)):
+        if not np.isfinite(value).all():
+            raise SceneError(f"scene: the fused select graph produced non-finite {name} (inputs beyond float32)")
+    ids = scene.ids[feats.agent_index].astype(np.int64)
+    return EncodedScene(scene=scene, features=feats, inputs=inputs, agent_emb=res.agent_emb, ids=ids), res
+
+
+def _fused_final_rows(graph_chosen: NDArrayInt, chosen: NDArrayInt) -> NDArrayInt | None:
+    """Rows of the fused graph's final marginal in ``chosen``'s order, or None when it chose another set.
+
+    The graph ranks by MI alone; `select` breaks exact ties by distance and ``hybrid`` ranks
+    differently, so the sets can differ, and then the final marginal is predicted again.
+    """
+    if graph_chosen.shape != chosen.shape or set(graph_chosen.tolist()) != set(chosen.tolist()):
+        return None
+    row = {int(c): i for i, c in enumerate(graph_chosen.tolist())}
+    return np.array([row[int(c)] for c in chosen.tolist()], dtype=np.int64)
 
 
 def _encoded_for(scene: Scene, predictor: Predictor, selection: Selection | None) -> EncodedScene:

@@ -1,0 +1,154 @@
+"""The fused select graph (export/select_graph.py + cbp_prio/fast_select.py): same answers as the staged path.
+
+The fused graph must select what the staged path (encoder + three query-head calls + the numpy
+variational KL) selects, with the same scores and marginals up to float32 rounding; a tampered or
+missing graph file is refused; the closed-form KL in torch equals the numpy estimator exactly in
+float64. Needs torch (the graph is exported from a tiny random model per fusion).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import cbp_prio  # noqa: E402
+from cbp_prio.errors import ModelFileError  # noqa: E402
+from cbp_prio.fast_select import SELECT_FILE, FusedSelect  # noqa: E402
+from cbp_prio.gmm import TrajectoryGMM  # noqa: E402
+from cbp_prio.interactivity import kl_matrix  # noqa: E402
+from cbp_prio.runtime import Predictor  # noqa: E402
+from cbp_prio.selection import SelectionConfig  # noqa: E402
+from cbp_prio.sources.synthetic import synthetic_scene  # noqa: E402
+from export.select_graph import add_to_models_dir, variational_kl  # noqa: E402
+from export.tiny_model import TINY_MAX_AGENTS, write_tiny_model  # noqa: E402
+
+STAGED_VARIATIONAL = SelectionConfig(fast=False, estimator="variational")
+
+
+@pytest.fixture(scope="module", params=["late", "early"])
+def fused_models(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp(f"fused_{request.param}") / "models"
+    write_tiny_model(out, request.param, keep_checkpoint=True, verify=False)
+    add_to_models_dir(out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def predictor(fused_models: Path) -> Predictor:
+    return Predictor.load(fused_models)
+
+
+SCENES = {
+    "2_agents": (2, 0),
+    "3_agents": (3, 0),
+    "12_agents_2_invalid": (12, 2),
+    "cap_plus_5": (TINY_MAX_AGENTS + 5, 1),
+}
+
+
+@pytest.mark.parametrize("strategy", ["mi", "hybrid"])
+@pytest.mark.parametrize("budget", [0, 1, 4, 50])
+@pytest.mark.parametrize("scene_key", list(SCENES), ids=list(SCENES))
+def test_fused_select_equals_the_staged_path(predictor: Predictor, scene_key: str, budget: int, strategy: str) -> None:
+    agents, invalid = SCENES[scene_key]
+    scene = synthetic_scene(agents, seed=agents, num_invalid=invalid)
+    fused = cbp_prio.select(scene, budget, strategy=strategy, predictor=predictor)
+    staged = cbp_prio.select(scene, budget, strategy=strategy, predictor=predictor, config=STAGED_VARIATIONAL)
+    assert fused.timings_ms["fused"] > 0.0 and staged.timings_ms["fused"] == 0.0
+    assert fused.timings_ms["conditionals"] == 0.0 and staged.timings_ms["conditionals"] > 0.0
+    assert fused.selected_ids.tolist() == staged.selected_ids.tolist()
+    assert fused.context_ids.tolist() == staged.context_ids.tolist()
+    assert set(fused.scores) == set(staged.scores)
+    for i, s in staged.scores.items():
+        assert fused.scores[i] == pytest.approx(s, rel=2e-3, abs=1e-5), i
+    np.testing.assert_allclose(fused.marginals.means, staged.marginals.means, atol=1e-4)
+    np.testing.assert_allclose(fused.marginals.log_sigmas, staged.marginals.log_sigmas, atol=1e-4)
+
+
+def test_fused_encoding_is_reused_by_predict_conditional(predictor: Predictor) -> None:
+    scene = synthetic_scene(10, seed=4)
+    sel = cbp_prio.select(scene, 3, predictor=predictor)
+    assert sel.timings_ms["fused"] > 0.0 and sel.encoded is not None
+    ego = scene.current_xy[scene.ego_index]
+    plans = ego + np.linspace(2.0, 9.0, 5)[:, None, None] * (np.arange(1, 41)[None, :, None] * 0.2) * [1.0, 0.0]
+    cached = cbp_prio.predict_conditional(scene, sel, plans, predictor=predictor)
+    np.testing.assert_allclose(sel.encoded.agent_emb, predictor.encode(scene).agent_emb, atol=1e-5)
+    fresh = cbp_prio.predict_conditional(synthetic_scene(10, seed=4), sel, plans, predictor=predictor)
+    np.testing.assert_allclose(cached.means, fresh.means, atol=1e-4)
+
+
+def test_folder_without_the_graph_runs_the_same_estimator_staged(fused_models: Path, tmp_path: Path) -> None:
+    plain = tmp_path / "plain"
+    shutil.copytree(fused_models, plain)
+    manifest = json.loads((plain / "manifest.json").read_text())
+    del manifest["graphs"]["select"]
+    (plain / "manifest.json").write_text(json.dumps(manifest))
+    (plain / SELECT_FILE).unlink()
+    pred = Predictor.load(plain)
+    assert pred.fused is None
+    scene = synthetic_scene(9, seed=2)
+    sel = cbp_prio.select(scene, 4, predictor=pred)
+    staged = cbp_prio.select(scene, 4, predictor=pred, config=STAGED_VARIATIONAL)
+    assert sel.timings_ms["fused"] == 0.0
+    assert dict(sel.scores) == dict(staged.scores)
+
+
+def test_reference_config_runs_the_sampled_estimator(predictor: Predictor) -> None:
+    scene = synthetic_scene(9, seed=2)
+    ref = cbp_prio.select(scene, 4, predictor=predictor, config=SelectionConfig.reference())
+    other_seed = cbp_prio.select(scene, 4, predictor=predictor, config=SelectionConfig.reference(), seed=5)
+    assert ref.timings_ms["fused"] == 0.0 and ref.timings_ms["mi"] > 0.0
+    assert dict(ref.scores) != dict(other_seed.scores)  # sampled: the seed matters; the fast path has no seed
+
+
+@pytest.mark.parametrize("damage", ["flip_byte", "missing"])
+def test_damaged_graph_is_refused(fused_models: Path, tmp_path: Path, damage: str) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(fused_models, bad)
+    path = bad / SELECT_FILE
+    if damage == "missing":
+        path.unlink()
+    else:
+        data = bytearray(path.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        path.write_bytes(bytes(data))
+    with pytest.raises(ModelFileError, match=SELECT_FILE):
+        Predictor.load(bad)
+    with pytest.raises(ModelFileError, match=SELECT_FILE):
+        FusedSelect.load(bad)
+
+
+def test_fused_run_rejects_bad_slots(predictor: Predictor) -> None:
+    assert predictor.fused is not None
+    enc = predictor.encode(synthetic_scene(5, seed=1))
+    for slots in (0, 5):
+        with pytest.raises(ValueError, match="slots"):
+            predictor.fused.run(enc.inputs, slots)
+
+
+def _random_gmm(rng: np.random.Generator, batch: tuple[int, ...], K: int = 4, F: int = 7) -> TrajectoryGMM:
+    return TrajectoryGMM(
+        rng.normal(0.0, 1.0, batch + (K,)),
+        rng.normal(0.0, 3.0, batch + (K, F, 2)),
+        rng.normal(0.0, 0.5, batch + (K, F, 2)),
+        rng.uniform(-0.9, 0.9, batch + (K, F)),
+    )
+
+
+def test_variational_kl_equals_the_numpy_estimator() -> None:
+    rng = np.random.default_rng(0)
+    p, q = _random_gmm(rng, (3, 5)), _random_gmm(rng, (5,))
+    want = kl_matrix(p, q, estimator="variational")
+
+    def t(g: TrajectoryGMM) -> tuple[object, ...]:
+        return tuple(torch.from_numpy(np.asarray(a, np.float64)) for a in (g.logits, g.means, g.log_sigmas, g.rho))
+
+    got = variational_kl(t(p), t(q)).numpy()  # type: ignore[arg-type]
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    assert np.all(np.abs(got) > 1e-3)  # a non-trivial comparison (not all zeros)
