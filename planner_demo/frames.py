@@ -99,8 +99,8 @@ def save_frames(
         Line2D([], [], color="navy", lw=2.6, label="chosen plan (dots: 1 s)"),
         Line2D([], [], color="tab:red", ls="--", label="predicted modes (alpha = prob.)"),
         Polygon(np.zeros((3, 2)), fc="royalblue", ec="navy", label="ego"),
-        Polygon(np.zeros((3, 2)), fc="tab:orange", ec="darkorange", label="predicted agent"),
-        Polygon(np.zeros((3, 2)), fc="0.6", ec="0.35", label="other (context) agent"),
+        Polygon(np.zeros((3, 2)), fc="tab:orange", ec="darkorange", label="conditionally predicted agent"),
+        Polygon(np.zeros((3, 2)), fc="0.6", ec="0.35", label="other agent (cheap tier)"),
     ]
     fig.legend(handles=handles, loc="lower center", ncol=6, fontsize=9, frameon=False)
     if metrics is not None:
