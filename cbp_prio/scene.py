@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import IO, Any, Final
@@ -448,11 +449,23 @@ def read_npz_arrays(path: str | os.PathLike[str]) -> dict[str, np.ndarray[Any, A
                 member = info.filename
                 if not member.endswith(".npy"):
                     raise SceneError(f"{p}: unexpected member {member!r} (expected .npy arrays only)")
+                if info.flag_bits & 0x1 or info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                    raise SceneError(f"{p}: member {member!r} is encrypted or uses an unsupported compression")
                 with zf.open(info) as fh:
                     out[member[:-4]] = _read_npy_member(fh, info)
     except SceneError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, ValueError, KeyError, OSError, TypeError) as e:
+    except (
+        zipfile.BadZipFile,
+        zipfile.LargeZipFile,
+        zlib.error,
+        NotImplementedError,  # zipfile: unsupported zip version or feature
+        EOFError,
+        ValueError,
+        KeyError,
+        OSError,
+        TypeError,
+    ) as e:
         where = "" if member == "(zip directory)" else f" member {member!r}"
         raise SceneError(f"{p}:{where} unreadable ({type(e).__name__}: {e})") from e
     return out

@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import cbp_prio
 import cbp_prio.scene as scene_mod
@@ -555,6 +557,17 @@ def _npz_without(name: str) -> Callable[[bytes], bytes]:
     return edit
 
 
+def _recompressed(compression: int) -> Callable[[bytes], bytes]:
+    def edit(data: bytes) -> bytes:
+        out = io.BytesIO()
+        with zipfile.ZipFile(io.BytesIO(data)) as src, zipfile.ZipFile(out, "w", compression=compression) as dst:
+            for info in src.infolist():
+                dst.writestr(info.filename, src.read(info))
+        return out.getvalue()
+
+    return edit
+
+
 # defect 8: (id, edit of the file bytes, message pattern after the file name)
 BAD_FILE_CASES: list[tuple[str, Callable[[bytes], bytes], str]] = [
     ("empty", lambda data: b"", r"unreadable \(BadZipFile"),
@@ -563,6 +576,11 @@ BAD_FILE_CASES: list[tuple[str, Callable[[bytes], bytes], str]] = [
     ("not-a-zip", lambda data: b"\x93NUMPY" + data[:100], r"unreadable \(BadZipFile"),
     ("incomplete-no-history_xy", _npz_without("history_xy"), r"history_xy: missing from file"),
     ("incomplete-no-format", _npz_without("format_version"), r"format_version: missing"),
+    (
+        "bzip2-members",
+        _recompressed(zipfile.ZIP_BZIP2),
+        r"member 'format_version\.npy' is encrypted or uses an unsupported",
+    ),
 ]
 
 
@@ -598,6 +616,38 @@ def test_a_header_claiming_a_huge_array_is_refused_before_allocating(tmp_path: P
         load_scene(bad)
 
 
+def test_a_compressed_scene_file_reads(tmp_path: Path, small_scene: Scene) -> None:
+    np.savez_compressed(tmp_path / "z.npz", **scene_to_npz_dict(small_scene))  # type: ignore[arg-type]
+    _assert_scenes_equal(load_scene(tmp_path / "z.npz"), small_scene)
+
+
 def test_missing_scene_file_is_file_not_found(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="nope.npz"):
         load_scene(tmp_path / "nope.npz")
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    cut=st.floats(0.0, 1.0),
+    flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(0, 255)), max_size=8),
+)
+def test_damaged_scene_files_give_a_scene_or_a_scene_error(
+    tmp_path_factory: pytest.TempPathFactory,
+    scene_kwargs_factory: Callable[[], dict[str, Any]],
+    cut: float,
+    flips: list[tuple[float, int]],
+) -> None:
+    folder = tmp_path_factory.mktemp("damaged")
+    good = save_scene(Scene(**scene_kwargs_factory()), folder / "good.npz").read_bytes()
+    data = bytearray(good[: max(0, int(len(good) * cut)) if cut < 1.0 else len(good)])
+    for where, value in flips:
+        if data:
+            data[min(len(data) - 1, int(where * len(data)))] = value
+    bad = folder / "bad.npz"
+    bad.write_bytes(bytes(data))
+    try:
+        scene = load_scene(bad)
+    except SceneError as e:
+        assert str(bad) in str(e)
+    else:
+        assert isinstance(scene, Scene)

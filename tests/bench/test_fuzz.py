@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbp_prio.bench.fuzz import ATTACKS, PLAN_ATTACKS, FuzzReport, Outcome, fuzz_example, gmm_is_finite, run_fuzz
@@ -22,7 +22,7 @@ def predictor(tiny_model_dir: Path) -> Predictor:
     return Predictor.load(tiny_model_dir)
 
 
-@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=500, deadline=None)
 @given(
     seed=st.integers(0, 2**32 - 1),
     attack=st.sampled_from(sorted(ATTACKS)),
