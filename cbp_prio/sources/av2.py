@@ -161,9 +161,10 @@ def _read_tracks(parquet_path: Path) -> dict[str, np.ndarray[Any, Any]]:
 
     try:
         table = pq.read_table(parquet_path)
+        names = table.column_names  # decodes the schema's names: a damaged one is a UnicodeDecodeError
     except (pa.ArrowException, OSError, ValueError) as e:
         raise SceneError(f"{parquet_path}: unreadable parquet ({type(e).__name__}: {e})") from e
-    missing = [c for c in _COLUMNS if c not in table.column_names]
+    missing = [c for c in _COLUMNS if c not in names]
     if missing:
         raise SceneError(f"{parquet_path.name}: missing columns {missing}")
     out: dict[str, np.ndarray[Any, Any]] = {}

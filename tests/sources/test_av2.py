@@ -510,6 +510,14 @@ def _truncate_file(name: str, keep: float) -> Any:
     return edit
 
 
+def _replace_bytes(name: str, old: bytes, new: bytes) -> Any:
+    def edit(folder: Path) -> None:
+        path = folder / name
+        path.write_bytes(path.read_bytes().replace(old, new))
+
+    return edit
+
+
 # (id, edit of the scenario folder, SceneError pattern): each names the file and what is wrong
 BAD_FOLDER_CASES: list[tuple[str, Any, str]] = [
     (
@@ -557,6 +565,11 @@ BAD_FOLDER_CASES: list[tuple[str, Any, str]] = [
         "parquet-empty",
         _truncate_file("scenario_synthetic.parquet", 0.0),
         r"scenario_synthetic\.parquet: unreadable parquet",
+    ),
+    (
+        "parquet-column-name-not-utf8",
+        _replace_bytes("scenario_synthetic.parquet", b"position_x", b"position\xafx"),
+        r"scenario_synthetic\.parquet: unreadable parquet \(UnicodeDecodeError",
     ),
     (
         "ego-now-nan",
