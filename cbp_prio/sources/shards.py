@@ -182,7 +182,9 @@ def load_index(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
         The index.
 
     Raises:
-        ShardError: the index is missing or not a valid index (message names the file).
+        ShardError: the index is missing or not a valid index: no ``shards`` list, or an entry
+            whose ``file`` is not a plain file name inside the folder or whose ``num_scenes`` is not
+            a non-negative int (message names the file).
     """
     path = Path(data_dir) / INDEX_NAME
     try:
@@ -196,6 +198,11 @@ def load_index(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
     for i, rec in enumerate(index["shards"]):
         if not isinstance(rec, dict) or "file" not in rec or "num_scenes" not in rec:
             raise ShardError(f"{path}: corrupt index (shard entry {i} lacks 'file'/'num_scenes')")
+        name, count = rec["file"], rec["num_scenes"]
+        if not isinstance(name, str) or not name or Path(name).name != name or name in (".", ".."):
+            raise ShardError(f"{path}: corrupt index (shard entry {i}: file {name!r} is not a file name in the folder)")
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise ShardError(f"{path}: corrupt index (shard entry {i}: num_scenes {count!r} is not a count)")
     return index
 
 
@@ -214,9 +221,7 @@ def list_shards(data_dir: str | os.PathLike[str]) -> list[Path]:
     return [Path(data_dir) / rec["file"] for rec in load_index(data_dir)["shards"]]
 
 
-def iter_scenes(
-    data_dir: str | os.PathLike[str], shards: Sequence[int] | None = None
-) -> Iterator[Scene]:
+def iter_scenes(data_dir: str | os.PathLike[str], shards: Sequence[int] | None = None) -> Iterator[Scene]:
     """Iterate over the scenes of a data folder, shard by shard.
 
     Args:

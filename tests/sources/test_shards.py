@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -125,3 +126,27 @@ def test_iter_scenes_missing_shard(tmp_path: Path) -> None:
     write_index(tmp_path, {"shards": [{"file": shard_name(0), "num_scenes": 1}]})
     with pytest.raises(ShardError, match=shard_name(0)):
         list(iter_scenes(tmp_path))
+
+
+@pytest.mark.parametrize(
+    ("entry", "pattern"),
+    [
+        pytest.param(
+            {"file": "../outside.npz", "num_scenes": 1}, r"file '\.\./outside\.npz' is not a file name", id="parent-dir"
+        ),
+        pytest.param({"file": "/etc/passwd", "num_scenes": 1}, r"file '/etc/passwd' is not a file name", id="absolute"),
+        pytest.param(
+            {"file": "sub/shard.npz", "num_scenes": 1},
+            r"file 'sub/shard\.npz' is not a file name in the folder",
+            id="subfolder",
+        ),
+        pytest.param({"file": 7, "num_scenes": 1}, r"file 7 is not a file name", id="file-not-str"),
+        pytest.param({"file": "a.npz", "num_scenes": "3"}, r"num_scenes '3' is not a count", id="count-str"),
+        pytest.param({"file": "a.npz", "num_scenes": -1}, r"num_scenes -1 is not a count", id="count-negative"),
+        pytest.param({"file": "a.npz", "num_scenes": True}, r"num_scenes True is not a count", id="count-bool"),
+    ],
+)
+def test_index_entries_are_checked(tmp_path: Path, entry: dict[str, object], pattern: str) -> None:
+    (tmp_path / "index.json").write_text(json.dumps({"shards": [entry]}))
+    with pytest.raises(ShardError, match=r"index\.json: corrupt index \(shard entry 0: " + pattern):
+        load_index(tmp_path)
