@@ -33,7 +33,7 @@ RVENV ?= .venv-runtime
 RPY := $(abspath $(RVENV))/bin/python
 RSTAMP := $(RVENV)/.installed-stamp
 RUNTIME_WORK := out/test-runtime
-RUNTIME_TESTS := tests/test_runtime.py tests/test_selection.py tests/test_manifest.py
+RUNTIME_TESTS := tests/test_runtime.py tests/test_selection.py tests/test_manifest.py tests/test_geometry.py tests/test_io_utils.py
 
 $(RSTAMP): pyproject.toml
 	python3 -m venv $(RVENV)

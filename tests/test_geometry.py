@@ -11,6 +11,8 @@ from hypothesis import strategies as st
 
 from cbp_prio.geometry import resample_polyline, wrap_angle
 
+pytestmark = pytest.mark.runtime  # numpy + hypothesis only: also runs in `make test-runtime`
+
 # ---------------------------------------------------------------- wrap_angle
 
 

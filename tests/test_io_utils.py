@@ -22,6 +22,8 @@ from cbp_prio.io_utils import (
     write_text_atomic,
 )
 
+pytestmark = pytest.mark.runtime  # numpy only: also runs in `make test-runtime`
+
 
 def _leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.name.startswith(TEMP_PREFIX))
