@@ -5,7 +5,7 @@ Numpy only (part of the deployment core). Angles in radians, positions in metres
 
 from __future__ import annotations
 
-from typing import overload
+from typing import Final, overload
 
 import numpy as np
 
@@ -34,6 +34,10 @@ def wrap_angle(angle_rad: float | NDArrayFloat) -> float | NDArrayFloat:
     return float((float(angle_rad) + np.pi) % (2 * np.pi) - np.pi)
 
 
+NEAR_SEARCH_MIN_PIECES: Final = 16
+"""`resample_polyline(within_m=...)` searches for near pieces only above this many pieces."""
+
+
 def resample_polyline(
     points_xy: NDArrayFloat, segment_m: float, num_points: int, *, within_m: float | None = None
 ) -> list[NDArrayFloat64]:
@@ -43,10 +47,12 @@ def resample_polyline(
         points_xy: (M, 2) ordered points [m]; consecutive duplicates are allowed.
         segment_m: maximum piece length [m].
         num_points: points per piece.
-        within_m: when given, only the pieces whose stretch of the polyline comes within this
-            distance of the origin (0, 0) are built (plus possibly a neighbour): the same pieces,
-            in the same order, as without it, minus far ones; the work is bounded by the
-            polyline's length near the origin, not by its total length (a 1e7 m lane is cheap).
+        within_m: when given and the polyline has more than `NEAR_SEARCH_MIN_PIECES` pieces, only
+            the pieces whose stretch of the polyline comes within this distance of the origin
+            (0, 0) are built (plus possibly a neighbour): the same pieces, in the same order, as
+            without it, minus far ones; the work is bounded by the polyline's length near the
+            origin, not by its total length (a 1e7 m lane is cheap). Shorter polylines give all
+            their pieces (searching would cost more than it saves).
 
     Returns:
         List of (num_points, 2) pieces in arc-length order; empty when the polyline has no point.
@@ -62,7 +68,7 @@ def resample_polyline(
         return [np.repeat(pts[:1], num_points, axis=0)]
     n_pieces = max(1, int(np.ceil(total / segment_m - 1e-9)))
     piece_m = total / n_pieces
-    near = within_m is not None
+    near = within_m is not None and n_pieces > NEAR_SEARCH_MIN_PIECES
     index = _pieces_near_origin(pts, arc, piece_m, n_pieces, float(within_m or 0.0)) if near else np.arange(n_pieces)
     # the bounds np.linspace(0, total, n_pieces + 1) would give, for the chosen pieces only
     lo = index * piece_m
