@@ -39,6 +39,9 @@ class ModelConfig:
             to the target's constant-velocity position at the same time (time-aligned gap) and the
             query's deviation from its own constant velocity, both in the target's frame
             (issue 15; False is the shipped model's encoding).
+        query_offset_lags: number of lags (0, 1 s, 2 s, ...) of the query's along-path progress
+            deviation that each mode's along-track mean may copy with decoded gains (issue 15; 0 is
+            the shipped model's decoder).
     """
 
     hidden: int = 96
@@ -53,6 +56,7 @@ class ModelConfig:
     log_sigma_min: float = -2.0
     log_sigma_max: float = 4.0
     query_relative: bool = True
+    query_offset_lags: int = 3
 
 
 @dataclass(frozen=True)
@@ -148,7 +152,7 @@ class ExperimentConfig:
 
 
 LEGACY: dict[str, dict[str, Any]] = {
-    "model": {"query_relative": False},
+    "model": {"query_relative": False, "query_offset_lags": 0},
     "loss": {"step_mean": False},
     "train": {"queries_per_scene": 1, "ego_query_fraction": 0.0, "interacting_query_fraction": 0.0},
 }

@@ -38,6 +38,8 @@ from cbp_prio.features import AGENT_FEATURES, LANE_FEATURES
 from cbp_prio.model.config import Fusion, ModelConfig
 
 _MASK_NEG = -1e4
+QUERY_LAG_STEPS = 5
+"""Steps between the lags of the query-progress term (1 s at 5 Hz)."""
 
 
 @dataclass(frozen=True)
@@ -199,9 +201,21 @@ class CBPModel(nn.Module):
         self.register_buffer("time_s", torch.arange(1, F + 1, dtype=torch.float32) * features.dt_s)
         self.n_mean = config.poly_degree * 2
         self.n_sigma = (config.sigma_degree + 1) * 3
-        out_dim = K * (1 + self.n_mean + self.n_sigma)
+        self.n_lags = config.query_offset_lags if config.fusion != Fusion.NONE else 0
+        out_dim = K * (1 + self.n_mean + self.n_sigma + self.n_lags)
         self.decoder1 = nn.Sequential(nn.LayerNorm(D), _mlp(D, 2 * D, out_dim))
         self.decoder2 = nn.Sequential(nn.LayerNorm(D), _mlp(D, 2 * D, out_dim))
+        if self.n_lags:  # the query-progress gains start at zero: no copying until learned
+            width = 1 + self.n_mean + self.n_sigma + self.n_lags
+            gains = torch.tensor(
+                [k * width + 1 + self.n_mean + self.n_sigma + j for k in range(K) for j in range(self.n_lags)]
+            )
+            with torch.no_grad():
+                for dec in (self.decoder1, self.decoder2):
+                    last = dec[1][2]  # type: ignore[index]
+                    assert isinstance(last, nn.Linear)
+                    last.weight[gains] = 0.0
+                    last.bias[gains] = 0.0
         # GNN refinement
         self.summary_steps = 10
         self.register_buffer(
@@ -342,6 +356,7 @@ class CBPModel(nn.Module):
 
         fusion = self.config.fusion
         q_feat = None
+        progress: Tensor | None = None
         if fusion != Fusion.NONE:
             stride = self.config.query_stride
             q_pts = query_xy[:, :, stride - 1 :: stride, :]  # (B, Q, F', 2)
@@ -387,16 +402,19 @@ class CBPModel(nn.Module):
             )
             conditional = (query_agent >= 0).to(agent_emb.dtype)[:, :, None, None]
             q_feat = self.query_encoder(q_in) * conditional
+            if self.n_lags:
+                progress = self._query_progress(query_xy, q_xy, torch.gather(agent_speed, 1, q_idx))
+                progress = progress * conditional  # (B, Q, F, lags)
 
         h = tgt_emb[:, None].expand(B, Q, N, D)
         if q_feat is not None and fusion in (Fusion.EARLY, Fusion.EARLY_LATE):
             h = h + self.fuse(h + q_feat)
         raw1 = self._raw(self.decoder1, h)
-        first = self._gmm_from_raw(raw1, tgt_xy, cos, sin, tgt_speed) if with_first else None
+        first = self._gmm_from_raw(raw1, tgt_xy, cos, sin, tgt_speed, progress) if with_first else None
 
         # GNN refinement among the predicted agents: each node sees a summary of its first decoding
         probs = torch.softmax(raw1[..., 0], dim=-1)  # (B, Q, N, K)
-        local_means = self._local_means(raw1, tgt_speed, self.summary_index)  # (B, Q, N, K, S, 2)
+        local_means = self._local_means(raw1, tgt_speed, self.summary_index, progress)  # (B, Q, N, K, S, 2)
         mean_traj = (probs[..., None, None] * local_means).sum(dim=3)  # (B, Q, N, S, 2)
         node = h + self.traj_summary(torch.cat([mean_traj.reshape(B, Q, N, -1) / self.pos_scale, probs], dim=-1))
         if q_feat is not None and fusion in (Fusion.LATE, Fusion.EARLY_LATE):
@@ -418,36 +436,67 @@ class CBPModel(nn.Module):
         flat = self.gnn_norm(node.reshape(B * Q, N, D))
         key_mask = predict_valid[:, None].expand(B, Q, N).reshape(B * Q, N)
         msg, weights = self.gnn_attn(flat, flat, key_mask, bias)
-        edges_bq = edges[:, None].expand(B, Q, N, N, 5).reshape(B * Q, 1, N, N, 5)
-        agg_edges = (weights[..., None] * edges_bq).sum(dim=3)  # (B*Q, heads, N, 5)
+        # edge features averaged with the attention weights; edges do not depend on the query
+        agg_edges = torch.einsum("bqhmn,bmnc->bqhmc", weights.reshape(B, Q, heads, N, N), edges)
+        agg_edges = agg_edges.reshape(B * Q, heads, N, 5)
         msg = msg + self.edge_value(agg_edges.transpose(1, 2).reshape(B * Q, N, heads * 5))
         node = node + msg.reshape(B, Q, N, D)
         node = node + self.gnn_ff(node)
-        refined = self._gmm_from_raw(self._raw(self.decoder2, node), tgt_xy, cos, sin, tgt_speed)
+        refined = self._gmm_from_raw(self._raw(self.decoder2, node), tgt_xy, cos, sin, tgt_speed, progress)
         return refined, first
 
     def _raw(self, decoder: nn.Module, h: Tensor) -> Tensor:
         """h (B, Q, N, D) → raw decoder outputs (B, Q, N, K, 1 + mean + sigma coefficients)."""
         B, Q, N = h.shape[0], h.shape[1], h.shape[2]
-        return decoder(h).reshape(B, Q, N, self.config.num_modes, 1 + self.n_mean + self.n_sigma)
+        return decoder(h).reshape(B, Q, N, self.config.num_modes, 1 + self.n_mean + self.n_sigma + self.n_lags)
 
-    def _local_means(self, raw: Tensor, speed: Tensor, steps: Tensor) -> Tensor:
+    def _query_progress(self, query_xy: Tensor, q_xy: Tensor, q_speed: Tensor) -> Tensor:
+        """The query's along-path progress minus constant speed, lagged: (B, Q, F, lags) [m].
+
+        ``p(t) = s(t) - v t`` with ``s`` the arc length of the query path from its current
+        position; lag ``l`` (``l * QUERY_LAG_STEPS`` steps) shifts it later in time, zero before.
+        """
+        pts = torch.cat([q_xy[:, :, None, :], query_xy], dim=2)  # (B, Q, 1 + F, 2)
+        arc = torch.cumsum(torch.linalg.vector_norm(pts[:, :, 1:] - pts[:, :, :-1], dim=-1), dim=-1)
+        p = arc - q_speed[..., None] * self.time_s  # (B, Q, F)
+        F = p.shape[-1]
+        lagged = [p]
+        for lag in range(1, self.n_lags):
+            k = min(F, lag * QUERY_LAG_STEPS)
+            lagged.append(torch.cat([torch.zeros_like(p[..., :k]), p[..., : F - k]], dim=-1))
+        return torch.stack(lagged, dim=-1)
+
+    def _local_means(self, raw: Tensor, speed: Tensor, steps: Tensor, progress: Tensor | None = None) -> Tensor:
         """Mode means in each target's own frame at the given step indices: (B, Q, N, K, S, 2)."""
         B, Q, N, K = raw.shape[0], raw.shape[1], raw.shape[2], raw.shape[3]
         coeff = raw[..., 1 : 1 + self.n_mean].reshape(B, Q, N, K, self.config.poly_degree, 2)
         offsets = torch.einsum("fd,bqnkdc->bqnkfc", self.mean_basis[steps], coeff) * 10.0
         cv = speed[:, None, :, None, None] * self.time_s[steps]
-        return torch.stack([offsets[..., 0] + cv, offsets[..., 1]], dim=-1)
+        lx = offsets[..., 0] + cv
+        if progress is not None and self.n_lags:
+            s_end = 1 + self.n_mean + self.n_sigma
+            lx = lx + torch.einsum("bqnkl,bqfl->bqnkf", raw[..., s_end:], progress[:, :, steps])
+        return torch.stack([lx, offsets[..., 1]], dim=-1)
 
-    def _gmm_from_raw(self, raw: Tensor, tgt_xy: Tensor, cos: Tensor, sin: Tensor, speed: Tensor) -> GMMTensors:
-        """Raw decoder outputs → GMM in the ego frame; geometry tensors are (B, N[, 2])."""
+    def _gmm_from_raw(
+        self, raw: Tensor, tgt_xy: Tensor, cos: Tensor, sin: Tensor, speed: Tensor, progress: Tensor | None = None
+    ) -> GMMTensors:
+        """Raw decoder outputs → GMM in the ego frame; geometry tensors are (B, N[, 2]).
+
+        With ``progress`` (B, Q, F, lags) from `_query_progress`, each mode's along-track offset
+        also gets ``sum_l g_kl p_l(t)``, gains ``g`` decoded per target and mode (a follower that
+        copies its leader's slowing down, with a lag, is one linear term away).
+        """
         B, Q, N, K = raw.shape[0], raw.shape[1], raw.shape[2], raw.shape[3]
         logits = raw[..., 0]
         coeff = raw[..., 1 : 1 + self.n_mean].reshape(B, Q, N, K, self.config.poly_degree, 2)
-        s_coeff = raw[..., 1 + self.n_mean :].reshape(B, Q, N, K, self.config.sigma_degree + 1, 3)
+        s_end = 1 + self.n_mean + self.n_sigma
+        s_coeff = raw[..., 1 + self.n_mean : s_end].reshape(B, Q, N, K, self.config.sigma_degree + 1, 3)
         offsets = torch.einsum("fd,bqnkdc->bqnkfc", self.mean_basis, coeff) * 10.0
         cv = speed[:, None, :, None, None] * self.time_s  # (B, 1, N, 1, F)
         lx = offsets[..., 0] + cv
+        if progress is not None and self.n_lags:
+            lx = lx + torch.einsum("bqnkl,bqfl->bqnkf", raw[..., s_end:], progress)
         ly = offsets[..., 1]
         c = cos[:, None, :, None, None]
         s = sin[:, None, :, None, None]
