@@ -33,7 +33,8 @@ RVENV ?= .venv-runtime
 RPY := $(abspath $(RVENV))/bin/python
 RSTAMP := $(RVENV)/.installed-stamp
 RUNTIME_WORK := out/test-runtime
-RUNTIME_TESTS := tests/test_runtime.py tests/test_selection.py tests/test_manifest.py tests/test_geometry.py tests/test_io_utils.py
+RUNTIME_TESTS := tests/test_runtime.py tests/test_selection.py tests/test_manifest.py tests/test_geometry.py tests/test_io_utils.py \
+	tests/test_scene.py tests/test_features.py tests/bench/test_fuzz.py tests/sources/test_loading.py tests/sources/test_shards.py
 
 $(RSTAMP): pyproject.toml
 	python3 -m venv $(RVENV)

@@ -20,6 +20,8 @@ from cbp_prio.features import (
 )
 from cbp_prio.scene import Scene, SceneError
 
+pytestmark = pytest.mark.runtime  # numpy + onnxruntime + hypothesis only: also runs in `make test-runtime`
+
 DEG = np.pi / 180.0
 
 

@@ -27,6 +27,8 @@ from cbp_prio.scene import (
     scene_to_npz_dict,
 )
 
+pytestmark = pytest.mark.runtime  # numpy + onnxruntime + hypothesis only: also runs in `make test-runtime`
+
 Mutation = Callable[[dict[str, Any]], None]
 
 

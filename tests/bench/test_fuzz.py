@@ -16,6 +16,8 @@ from cbp_prio.cli import main
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.runtime import Predictor
 
+pytestmark = pytest.mark.runtime  # numpy + onnxruntime + hypothesis only: also runs in `make test-runtime`
+
 
 @pytest.fixture(scope="module")
 def predictor(tiny_model_dir: Path) -> Predictor:

@@ -14,6 +14,8 @@ from cbp_prio.scene import Scene, SceneError, save_scene
 from cbp_prio.sources import load_scene_from_path
 from cbp_prio.sources.shards import shard_name, write_index, write_shard
 
+pytestmark = pytest.mark.runtime  # numpy + onnxruntime + hypothesis only: also runs in `make test-runtime`
+
 
 def _scenes(small_scene: Scene, count: int) -> list[Scene]:
     """``count`` distinct scenes: the small scene shifted by i metres."""

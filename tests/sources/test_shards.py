@@ -22,6 +22,8 @@ from cbp_prio.sources.shards import (
     write_shard,
 )
 
+pytestmark = pytest.mark.runtime  # numpy + onnxruntime + hypothesis only: also runs in `make test-runtime`
+
 
 def _scene(seed: int, num_agents: int = 3, num_lanes: int = 2) -> Scene:
     rng = np.random.default_rng(seed)
