@@ -136,7 +136,11 @@ def load_scenario(scenario_dir: str | os.PathLike[str], config: FeatureConfig | 
     lane_xy, lane_is_intersection = lanes_from_map(
         log_map, segment_m=config.lane_segment_m, num_points=config.lane_points, source=map_path
     )
-    return _build_scene(tracks, lane_xy, lane_is_intersection, config, parquet_path)
+    try:
+        return _build_scene(tracks, lane_xy, lane_is_intersection, config, parquet_path)
+    except SceneError as e:  # the Scene's own checks name the field; add the file
+        message = str(e)
+        raise SceneError(message if parquet_path.name in message else f"{parquet_path}: {message}") from e
 
 
 _COLUMNS: Final = (

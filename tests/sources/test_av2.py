@@ -630,3 +630,14 @@ def test_a_long_but_plausible_boundary_still_loads(tmp_path: Path) -> None:
     lanes = {"1": _segment([(0.0, 1.0), (1500.0, 1.0)], [(0.0, -1.0), (1500.0, -1.0)], False)}
     scene = load_scenario(_write_scenario(tmp_path / "long", {"AV": ("vehicle", ALL)}, lanes))
     assert scene.num_lanes == 50  # 1500 m in pieces of 30 m
+
+
+def test_scene_check_failures_name_the_parquet(tmp_path: Path) -> None:
+    # 1,700 segments of 900 m = 51,000 pieces of 30 m: over MAX_LANES, found by the Scene's own check
+    lanes = {
+        str(i): _segment([(0.0, i + 1.0), (900.0, i + 1.0)], [(0.0, float(i)), (900.0, float(i))], False)
+        for i in range(1700)
+    }
+    folder = _write_scenario(tmp_path / "many", {"AV": ("vehicle", ALL)}, lanes)
+    with pytest.raises(SceneError, match=r"scenario_synthetic\.parquet: lane_xy: 51000 lanes exceed the cap MAX_LANES"):
+        load_scenario(folder)
