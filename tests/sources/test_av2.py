@@ -194,9 +194,9 @@ def test_other_rates_follow_the_config(av2_scenario_dir: Path) -> None:
     assert (s.history_steps, s.lane_xy.shape[1]) == (11, 8)
     assert s.dt_s == pytest.approx(0.1)
     assert s.future_xy is not None and s.future_xy.shape[1] == 60
-    with pytest.raises(SceneError, match=r"^dt_s: 0.25 s is not a multiple"):
+    with pytest.raises(SceneError, match=r"parquet: dt_s: 0.25 s is not a multiple"):
         load_scenario(av2_scenario_dir, FeatureConfig(dt_s=0.25))
-    with pytest.raises(SceneError, match=r"^history_steps: 30 steps"):
+    with pytest.raises(SceneError, match=r"parquet: history_steps: 30 steps"):
         load_scenario(av2_scenario_dir, FeatureConfig(history_steps=30))
 
 
