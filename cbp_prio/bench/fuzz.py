@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import warnings
 from collections import Counter
@@ -468,31 +469,87 @@ class FuzzReport:
             "first_nonfinite_outputs": [vars(o) for o in self.nonfinite],
         }
 
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> FuzzReport:
+        """Inverse of `to_dict` (to resume a run from its checkpoint).
 
-def run_fuzz(predictor: Predictor, examples: int, first_seed: int = 0, progress: bool = False) -> FuzzReport:
+        Args:
+            d: a `to_dict` result (as read back from JSON).
+
+        Returns:
+            The report.
+        """
+
+        def outcomes(rows: list[dict[str, Any]]) -> list[Outcome]:
+            return [Outcome(**{**row, "warnings": tuple(row.get("warnings", ()))}) for row in rows]
+
+        return FuzzReport(
+            examples=int(d["examples"]),
+            ok=int(d["ok"]),
+            rejections=Counter(d["rejections_by_kind"]),
+            errors=outcomes(d["first_other_exceptions"]),
+            nonfinite=outcomes(d["first_nonfinite_outputs"]),
+            num_errors=int(d["other_exceptions"]),
+            num_nonfinite=int(d["nonfinite_outputs"]),
+            attacks=Counter(d["examples_by_attack"]),
+            num_warned=int(d["examples_with_runtime_warnings"]),
+            warned=Counter(d["runtime_warnings_by_message"]),
+            warned_examples=dict(d["first_example_per_warning"]),
+        )
+
+
+def run_fuzz(
+    predictor: Predictor,
+    examples: int,
+    first_seed: int = 0,
+    progress: bool = False,
+    resume_from: FuzzReport | None = None,
+    checkpoint: Callable[[FuzzReport], None] | None = None,
+    checkpoint_every: int = 500,
+) -> FuzzReport:
     """Run ``examples`` fuzz examples with consecutive seeds.
 
     Args:
         predictor: the model.
-        examples: how many examples.
+        examples: how many examples in all.
         first_seed: seed of the first example (example i uses ``first_seed + i``).
         progress: show a progress bar on stderr (tqdm when installed).
+        resume_from: counts of the first ``resume_from.examples`` examples of the same run; only
+            the rest are run.
+        checkpoint: called with the counts so far every ``checkpoint_every`` examples.
+        checkpoint_every: examples between checkpoints.
 
     Returns:
         The counts.
     """
-    report = FuzzReport()
-    seeds: Any = range(first_seed, first_seed + examples)
+    report = FuzzReport() if resume_from is None else resume_from
+    seeds: Any = range(first_seed + report.examples, first_seed + examples)
     if progress:
         try:
             from tqdm import tqdm
 
-            seeds = tqdm(seeds, desc="fuzz", unit="scene", file=sys.stderr)
+            seeds = tqdm(seeds, desc="fuzz", unit="scene", file=sys.stderr, initial=report.examples, total=examples)
         except ImportError:
             pass
     for seed in seeds:
         report.add(fuzz_example(seed, predictor))
+        if checkpoint is not None and report.examples % checkpoint_every == 0:
+            checkpoint(report)
     return report
+
+
+def _resumable(path: Path | None, model_version: str, first_seed: int, examples: int) -> FuzzReport | None:
+    """The counts of an unfinished run of the same model and seed at ``path`` (None: start afresh)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+        same = saved.get("model_version") == model_version and saved.get("first_seed") == first_seed
+        if not same or saved.get("complete", True) or int(saved["examples"]) > examples:
+            return None
+        return FuzzReport.from_dict(saved)
+    except (ValueError, KeyError, TypeError, AttributeError):
+        return None  # an unreadable checkpoint is ignored: the run starts afresh and overwrites it
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -504,7 +561,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--examples", type=int, default=10_000, help="examples to run (default 10000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first example (example i: seed + i)")
     parser.add_argument("--models", default=None, help="models folder (default: the shipped model)")
-    parser.add_argument("--json", type=Path, default=None, metavar="OUT", help="write the counts as JSON to OUT")
+    parser.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        metavar="OUT",
+        help="write the counts as JSON to OUT (atomically, also every 500 examples; an unfinished OUT of the same "
+        "model and seed is resumed)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -520,12 +584,32 @@ def run(args: argparse.Namespace) -> int:
         print("error: --examples must be >= 1", file=sys.stderr)
         return 2
     predictor = Predictor.load(args.models) if args.models else Predictor.default()
-    report = run_fuzz(predictor, args.examples, args.seed, progress=True)
-    counts = report.to_dict()
-    counts["model_version"] = predictor.model_version
-    counts["first_seed"] = args.seed
+
+    def counts_of(report: FuzzReport, complete: bool) -> dict[str, Any]:
+        return {
+            **report.to_dict(),
+            "model_version": predictor.model_version,
+            "first_seed": args.seed,
+            "complete": complete,
+        }
+
+    resume = _resumable(args.json, predictor.model_version, args.seed, args.examples)
+    if resume is not None:
+        print(f"resuming {args.json} after {resume.examples} examples", file=sys.stderr)
+
+    def save(report: FuzzReport) -> None:
+        write_json_atomic(args.json, counts_of(report, False))
+
+    report = run_fuzz(
+        predictor,
+        args.examples,
+        args.seed,
+        progress=True,
+        resume_from=resume,
+        checkpoint=None if args.json is None else save,
+    )
     if args.json is not None:
-        write_json_atomic(args.json, counts)
+        write_json_atomic(args.json, counts_of(report, True))
     print(f"model {predictor.model_version}: {report.examples} examples, {report.ok} fully passed")
     print(f"SceneError rejections: {sum(report.rejections.values())}")
     for kind, n in report.rejections.most_common():

@@ -119,3 +119,31 @@ def test_fuzz_command_writes_the_counts(
     assert counts["examples"] == 30 and counts["other_exceptions"] == 0 and counts["nonfinite_outputs"] == 0
     assert counts["model_version"] == Predictor.load(tiny_model_dir).model_version
     assert "SceneError rejections" in capsys.readouterr().out
+
+
+def test_a_resumed_run_counts_like_an_uninterrupted_one(predictor: Predictor) -> None:
+    whole = run_fuzz(predictor, 40, first_seed=3).to_dict()
+    saved: list[dict[str, object]] = []
+    first = run_fuzz(predictor, 20, first_seed=3, checkpoint=lambda r: saved.append(r.to_dict()), checkpoint_every=10)
+    assert [d["examples"] for d in saved] == [10, 20]
+    restored = FuzzReport.from_dict(json.loads(json.dumps(first.to_dict())))
+    assert run_fuzz(predictor, 40, first_seed=3, resume_from=restored).to_dict() == whole
+
+
+def test_fuzz_command_resumes_an_unfinished_json(
+    tiny_model_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    predictor = Predictor.load(tiny_model_dir)
+    out = tmp_path / "fuzz.json"
+    partial = {**run_fuzz(predictor, 12, first_seed=5).to_dict(), "model_version": predictor.model_version}
+    out.write_text(json.dumps({**partial, "first_seed": 5, "complete": False}))
+    assert main(["fuzz", "--examples", "30", "--seed", "5", "--models", str(tiny_model_dir), "--json", str(out)]) == 0
+    assert "resuming" in capsys.readouterr().err
+    resumed = json.loads(out.read_text())
+    assert resumed.pop("complete") is True
+    fresh = {
+        **run_fuzz(predictor, 30, first_seed=5).to_dict(),
+        "model_version": predictor.model_version,
+        "first_seed": 5,
+    }
+    assert resumed == fresh
