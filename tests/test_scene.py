@@ -653,3 +653,23 @@ def test_damaged_scene_files_give_a_scene_or_a_scene_error(
         assert str(bad) in str(e)
     else:
         assert isinstance(scene, Scene)
+
+
+def test_mutating_the_callers_arrays_after_construction_does_not_change_select(
+    scene_kwargs: dict[str, Any], tiny_model_dir: Path
+) -> None:
+    # issue 12 defect 3: `kw["history_valid"][0, -1] = False` after Scene(**kw) made select put agent 1 in the ego slot
+    from cbp_prio.runtime import Predictor
+    from cbp_prio.selection import select
+
+    predictor = Predictor.load(tiny_model_dir)
+    kw = scene_kwargs
+    kw["ego_index"] = 0
+    scene = Scene(**kw)
+    before = select(scene, 2, predictor=predictor)
+    kw["history_valid"][0, -1] = False
+    kw["history_xy"][:] = 1e6
+    after = select(scene, 2, predictor=predictor)
+    assert after.ego_id == before.ego_id == 101
+    np.testing.assert_array_equal(after.selected_ids, before.selected_ids)
+    assert after.scores == before.scores
