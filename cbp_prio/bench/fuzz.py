@@ -1,4 +1,4 @@
-"""``cbp-prio fuzz``: random and adversarial scenes through `Scene`, `select` and `predict_conditional`.
+"""``cbp-prio fuzz``: random and adversarial scenes through `Scene`, `select`, `predict_conditional`, `influence`.
 
 Each example is drawn from one seed: a random scene around the origin (1 to 40 agents, 0 to 30
 lanes, random validity, types, sizes and motion) and one *attack* from `ATTACKS` applied to it
@@ -7,8 +7,8 @@ ids, huge or degenerate lanes, far or coincident agents, ...), then a random bud
 and random candidate ego plans (sometimes hostile too). The contract checked:
 
 - every failure is a `SceneError` (counted by kind: the stage and the field it names);
-- every output is finite: selection scores, the selected agents' marginals and the conditional
-  predictions given the plans.
+- every output is finite: selection scores, the selected agents' marginals, the conditional
+  predictions given the plans and the plans' influence (KL) on every agent.
 
 Anything else is counted as an other exception or a non-finite output, with the seed and attack
 that reproduce it (`fuzz_example(seed, predictor)`).
@@ -34,9 +34,9 @@ from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.io_utils import write_json_atomic
 from cbp_prio.runtime import Predictor
 from cbp_prio.scene import MAX_ABS_POSITION_M, MAX_SPEED_MPS, Scene, SceneError
-from cbp_prio.selection import STRATEGIES, predict_conditional, select
+from cbp_prio.selection import STRATEGIES, influence, predict_conditional, select
 
-HELP: Final = "fuzz Scene + select + predict_conditional with random and adversarial scenes; count failures"
+HELP: Final = "fuzz Scene, select, predict_conditional, influence with random and adversarial scenes; count failures"
 
 Kwargs = dict[str, Any]
 Attack = Callable[[Kwargs, np.random.Generator], None]
@@ -334,7 +334,7 @@ def _error_kind(stage: str, err: SceneError) -> str:
 
 
 def fuzz_example(seed: int, predictor: Predictor, attack: str | None = None, plan_attack: str | None = None) -> Outcome:
-    """Run one random/adversarial example through Scene, select and predict_conditional.
+    """Run one random/adversarial example through Scene, select, predict_conditional and influence.
 
     Args:
         seed: the example's seed (scene, budget, strategy, plans and, unless given, the attacks
@@ -383,9 +383,14 @@ def _run_example(seed: int, predictor: Predictor, attack: str | None, plan_attac
         ego_now = scene.current_xy[scene.ego_index]
         steps = np.arange(1, predictor.future_steps + 1)[None, :, None] * scene.dt_s
         plans = ego_now + rng.normal(0.0, 10.0, size=(num_plans, 1, 2)) * steps
-        cond = predict_conditional(scene, sel, PLAN_ATTACKS[plan_attack](plans, rng), predictor=predictor)
+        hostile_plans = PLAN_ATTACKS[plan_attack](plans, rng)
+        cond = predict_conditional(scene, sel, hostile_plans, predictor=predictor)
         if not gmm_is_finite(cond):
             return Outcome(seed, label, "nonfinite", "predict_conditional")
+        stage = "influence"
+        kl, _ = influence(scene, hostile_plans, predictor=predictor, seed=seed)
+        if not np.isfinite(kl).all():
+            return Outcome(seed, label, "nonfinite", "influence")
     except SceneError as err:
         return Outcome(seed, label, "rejected", _error_kind(stage, err), str(err))
     except Exception as err:  # noqa: BLE001  (counting every other exception is the point)

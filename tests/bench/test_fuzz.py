@@ -1,5 +1,5 @@
 """The fuzz harness (`cbp_prio.bench.fuzz`): hypothesis drives >= 500 random and adversarial scenes through
-Scene + select + predict_conditional with the committed tiny model; only SceneError, only finite outputs."""
+Scene + select + predict_conditional + influence with the committed tiny model; only SceneError, only finite outputs."""
 
 from __future__ import annotations
 
