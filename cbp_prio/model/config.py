@@ -100,6 +100,8 @@ class TrainConfig:
         ego_query_fraction: share of conditional rows whose query is the ego (the deployment query).
         interacting_query_fraction: share of the other conditional rows whose query is drawn among
             vehicles that lead, follow or cross a target (`cbp_prio.model.pairs`); the rest uniform.
+        interventional_fraction: share of every batch drawn from the interventional data
+            (counterfactual ego-plan branches); 0 trains on ordinary scenes only.
         checkpoint_every: steps between atomic checkpoints.
         log_every: steps between metrics-log lines.
         seed: seed of parameters and sampling.
@@ -117,6 +119,7 @@ class TrainConfig:
     queries_per_scene: int = 4
     ego_query_fraction: float = 0.5
     interacting_query_fraction: float = 0.5
+    interventional_fraction: float = 0.0
     checkpoint_every: int = 250
     log_every: int = 25
     seed: int = 0
@@ -154,6 +157,11 @@ class ExperimentConfig:
 LEGACY: dict[str, dict[str, Any]] = {
     "model": {"query_relative": False, "query_offset_lags": 0},
     "loss": {"step_mean": False},
-    "train": {"queries_per_scene": 1, "ego_query_fraction": 0.0, "interacting_query_fraction": 0.0},
+    "train": {
+        "queries_per_scene": 1,
+        "ego_query_fraction": 0.0,
+        "interacting_query_fraction": 0.0,
+        "interventional_fraction": 0.0,
+    },
 }
 """Values of the fields added by issue 15 that reproduce checkpoints written before them."""

@@ -236,3 +236,35 @@ def sample_batch(
     not_query = predict_index[:, None, :] != query_agent[:, :, None]  # (B, Q, N)
     out["target_valid"] = (tv[:, None] & not_query[..., None]).astype(np.float32)
     return out
+
+
+_AGENT_AXIS_KEYS = ("agent_history", "agent_history_valid", "agent_valid", "agent_xy", "agent_heading", "agent_speed")
+_LANE_AXIS_KEYS = ("lane_points", "lane_valid")
+
+
+def concat_batches(batches: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Join batches of `sample_batch` (same Q and N) along the scene axis, zero-padding A and L.
+
+    Args:
+        batches: batches, each trimmed to its own largest A and L.
+
+    Returns:
+        One batch (padding is invalid: masks are 0 there; agent indices are unchanged).
+    """
+    if len(batches) == 1:
+        return dict(batches[0])
+    A = max(b["agent_valid"].shape[1] for b in batches)
+    L = max(b["lane_valid"].shape[1] for b in batches)
+    out: dict[str, np.ndarray] = {}
+    for key in batches[0]:
+        parts = []
+        for b in batches:
+            v = b[key]
+            pad = [(0, 0)] * v.ndim
+            if key in _AGENT_AXIS_KEYS:
+                pad[1] = (0, A - v.shape[1])
+            elif key in _LANE_AXIS_KEYS:
+                pad[1] = (0, L - v.shape[1])
+            parts.append(np.pad(v, pad))
+        out[key] = np.concatenate(parts)
+    return out

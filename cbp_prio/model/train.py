@@ -27,7 +27,7 @@ from cbp_prio.features import ENCODER_INPUTS
 from cbp_prio.io_utils import atomic_path, sha256_bytes
 from cbp_prio.manifest import MANIFEST_FILE, read_manifest
 from cbp_prio.model.config import ExperimentConfig
-from cbp_prio.model.data import FeatureArrays, sample_batch
+from cbp_prio.model.data import FeatureArrays, concat_batches, sample_batch
 from cbp_prio.model.losses import closest_mode_nll, overlap_loss
 from cbp_prio.model.network import CBPModel, GMMTensors
 from cbp_prio.scene import Scene
@@ -295,6 +295,7 @@ def train(
     progress: bool = True,
     control_data: str | os.PathLike[str] | None = None,
     control_scenes: int = 64,
+    interventional_data: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Train a CBP model.
 
@@ -313,6 +314,9 @@ def train(
             kinds) are scored with `control_metrics` at every checkpoint (the ``ctrl_*`` keys of the
             metrics log): held-out scenes for learning curves, training scenes for a learnability check.
         control_scenes: how many scenes of ``control_data``.
+        interventional_data: a shard folder of counterfactual-branch scenes
+            (`cbp_prio.model.interventional`); ``config.train.interventional_fraction`` of every
+            batch is drawn from it. Keep the folder fixed for the run so ``--resume`` is exact.
 
     Returns:
         Path of ``model.pt``.
@@ -335,6 +339,12 @@ def train(
     train_scenes = data.num_scenes - n_val
     if train_scenes < 1:
         raise ValueError(f"{data_dir}: {data.num_scenes} scenes is too few to train on")
+
+    inter: FeatureArrays | None = None
+    if tc.interventional_fraction > 0:
+        if interventional_data is None:
+            raise ValueError("interventional_fraction > 0 needs interventional_data")
+        inter = FeatureArrays.load(interventional_data, config.features, progress=progress and rank == 0)
 
     model = build_model(config)
     prior: dict[str, Any] = {}
@@ -405,6 +415,8 @@ def train(
             "batch_size": tc.batch_size,
             "data_dir": str(data_dir),
             "data": trained_on,
+            "interventional_data": None if inter is None else data_summary(interventional_data or ""),
+            "interventional_scenes": None if inter is None else inter.num_scenes,
             **prior,
         }
         _atomic_torch_save(
@@ -425,7 +437,11 @@ def train(
     for step in range(start, tc.steps):
         t0 = time.perf_counter()
         rng = np.random.default_rng([tc.seed, rank, step])
-        batch = to_tensors(_batch(data, rng.integers(0, train_scenes, tc.batch_size), rng, config))
+        n_int = 0 if inter is None else int(round(tc.batch_size * tc.interventional_fraction))
+        parts = [_batch(data, rng.integers(0, train_scenes, tc.batch_size - n_int), rng, config)]
+        if inter is not None and n_int:
+            parts.append(_batch(inter, rng.integers(0, inter.num_scenes, n_int), rng, config))
+        batch = to_tensors(concat_batches(parts))
         for group in optim.param_groups:
             group["lr"] = _lr(step, config)
         loss, m = compute_loss(net, batch, config)

@@ -45,6 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the shipped model's recipe (sum-over-steps NLL, absolute query encoding, one uniform query per "
         "scene, overlap 0.1, clip 5): the control for the issue-15 recipe",
     )
+    parser.add_argument(
+        "--interventional-data", default=None, help="shard folder of counterfactual-branch scenes (kept fixed)"
+    )
+    parser.add_argument(
+        "--interventional-fraction", type=float, default=d.train.interventional_fraction, help="share of each batch"
+    )
     parser.add_argument("--control-data", default=None, help="score the evaluation controls on this folder's scenes")
     parser.add_argument("--control-scenes", type=int, default=64, help="scenes of --control-data")
     parser.add_argument("--max-scenes", type=int, default=None, help="use only the first scenes of the data")
@@ -74,6 +80,7 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
             queries_per_scene=args.queries_per_scene,
             ego_query_fraction=args.ego_query_fraction,
             interacting_query_fraction=args.interacting_query_fraction,
+            interventional_fraction=args.interventional_fraction,
         )
     return ExperimentConfig(
         model=replace(model, fusion=Fusion(args.fusion), hidden=args.hidden, num_modes=args.modes),
@@ -114,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         control_data=args.control_data,
         control_scenes=args.control_scenes,
+        interventional_data=args.interventional_data,
     )
     print(json.dumps({"model": str(path)}))
     return 0

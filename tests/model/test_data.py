@@ -1,0 +1,85 @@
+"""Batches with several query rows per scene, query sampling, batch joining, interventional mixing."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from model_helpers import following_scene, tiny_config
+
+from cbp_prio.model.data import FeatureArrays, concat_batches, sample_batch
+from cbp_prio.model.interventional import branch_scenes
+from cbp_prio.model.train import METRICS_NAME, train
+from cbp_prio.sources.shards import write_index, write_shard
+from cbp_prio.sources.sumo.counterfactual import Branch, Intervention
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    rng = np.random.default_rng(1)
+    write_shard(root / "shard-00000.npz", [following_scene(rng, int(rng.integers(3, 9))) for _ in range(30)])
+    write_index(root, {"shards": [{"file": "shard-00000.npz", "num_scenes": 30, "network_kind": "grid"}]})
+    return root
+
+
+@pytest.fixture(scope="module")
+def arrays(folder: Path) -> FeatureArrays:
+    return FeatureArrays.load(folder, tiny_config().features, workers=1, progress=False)
+
+
+def test_rows_marginal_then_conditional_and_query_masked(arrays: FeatureArrays) -> None:
+    rng = np.random.default_rng(0)
+    b = sample_batch(arrays, np.arange(8), rng, 20, 0.95, queries_per_scene=4, ego_query_fraction=1.0)
+    assert b["query_agent"].shape == (8, 4)
+    assert (b["query_agent"][:, 0] == -1).all()
+    assert (b["query_agent"][:, 1:] == 0).all()  # ego always (its future is known in these scenes)
+    assert b["target_valid"].shape == (8, 4, 20, 40)
+    ego_col = b["predict_index"] == 0
+    assert ego_col[:, 0].all()
+    assert b["target_valid"][:, 1:, 0].sum() == 0  # the ego is the query: not a target of those rows
+    assert b["target_valid"][:, 0, 0].sum() > 0  # but it is in the marginal row
+    np.testing.assert_array_equal(b["query_xy"][:, 0], 0.0)
+
+
+def test_uniform_queries_are_not_only_the_ego(arrays: FeatureArrays) -> None:
+    rng = np.random.default_rng(0)
+    b = sample_batch(arrays, np.arange(16), rng, 20, 0.95, queries_per_scene=4)
+    assert (b["query_agent"][:, 1:] > 0).any()
+
+
+def test_concat_batches_pads_agents_and_lanes(arrays: FeatureArrays) -> None:
+    rng = np.random.default_rng(0)
+    small = sample_batch(arrays, np.array([0]), rng, 20, 0.95, queries_per_scene=2)
+    big = sample_batch(arrays, np.arange(1, 6), rng, 20, 0.95, queries_per_scene=2)
+    both = concat_batches([small, big])
+    A = max(small["agent_valid"].shape[1], big["agent_valid"].shape[1])
+    assert both["agent_history"].shape[:2] == (6, A)
+    assert both["agent_valid"][0].sum() == small["agent_valid"][0].sum()
+    np.testing.assert_array_equal(both["query_agent"], np.concatenate([small["query_agent"], big["query_agent"]]))
+
+
+def test_training_mixes_interventional_data(folder: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(steps=6, log_every=3, checkpoint_every=6)
+    cfg = replace(cfg, train=replace(cfg.train, interventional_fraction=0.25))
+    train(folder, tmp_path, cfg, progress=False, interventional_data=folder)
+    rows = [json.loads(x) for x in (tmp_path / METRICS_NAME).read_text().splitlines()]
+    assert rows[-1]["step"] == 6 and np.isfinite(rows[-1]["loss"])
+    with pytest.raises(ValueError, match="interventional_data"):
+        train(folder, tmp_path / "x", cfg, progress=False)
+
+
+def test_branch_scenes_take_the_branch_future() -> None:
+    scene = following_scene(np.random.default_rng(2), 4)
+    assert scene.future_xy is not None
+    plan = np.zeros((40, 2), np.float32)
+    others = scene.future_xy.astype(np.float32) + 1.0
+    br = Branch(Intervention.BRAKE, 0, plan, np.ones(40, bool), others, np.ones((4, 40), bool))
+    (out,) = branch_scenes(scene, [br])
+    assert out.future_xy is not None
+    np.testing.assert_array_equal(out.future_xy[0], 0.0)
+    np.testing.assert_allclose(out.future_xy[1:], others[1:])
+    np.testing.assert_array_equal(out.history_xy, scene.history_xy)
