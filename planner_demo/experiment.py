@@ -235,7 +235,9 @@ def comparisons(summaries: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def save_plot(summaries: dict[str, dict[str, Any]], cells: list[tuple[str, int | None]], path: Path) -> Path:
+def save_plot(
+    summaries: dict[str, dict[str, Any]], cells: list[tuple[str, int | None]], path: Path, title: str = ""
+) -> Path:
     """At-fault collision rate (Wilson 95% bars) and cycle time p50 against the budget, per strategy.
 
     Each selection strategy's line starts at ``cheap-0`` (budget 0) and ends at ``all-all``.
@@ -244,6 +246,7 @@ def save_plot(summaries: dict[str, dict[str, Any]], cells: list[tuple[str, int |
         summaries: summary per cell label.
         cells: the grid.
         path: destination ``.png``.
+        title: figure title (e.g. marking a pilot).
 
     Returns:
         The path written.
@@ -285,6 +288,8 @@ def save_plot(summaries: dict[str, dict[str, Any]], cells: list[tuple[str, int |
         ax.grid(alpha=0.3)
         ax.set_ylim(bottom=0.0)
     axes[0].legend()
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
@@ -383,7 +388,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "duration_s": args.duration_s, "cheap_tier": args.cheap_tier, "runs": summaries,
         "comparisons": comparisons(summaries), "unavailable": unavailable, "failed_episodes": errors,
     })
-    save_plot(summaries, cells, args.out / "planner_experiment.png")
+    save_plot(summaries, cells, args.out / "planner_experiment.png", args.title)
     print(table)
     print(f"written: {args.out / 'planner_experiment.md'}, {args.out / 'planner_experiment.json'}, "
           f"{args.out / 'planner_experiment.png'}")
