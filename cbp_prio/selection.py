@@ -53,8 +53,10 @@ from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, kl_ma
 from cbp_prio.runtime import EncodedScene, Predictor, check_trajectories
 from cbp_prio.scene import Scene, SceneError
 
-TIMING_KEYS: Final = ("encode", "fused", "ego_marginal", "conditionals", "mi", "final", "total")
+TIMING_KEYS: Final = ("encode", "fused", "ego_marginal", "conditionals", "mi", "final", "context", "total")
 """Keys of `Selection.timings_ms` (stages a call does not run are 0; ``fused`` is the one run of the fused graph)."""
+ROW_KEYS: Final = ("ego_marginal", "conditionals", "final", "context")
+"""Keys of `Selection.query_rows` (``context``: the extra call of `SelectionConfig.context_marginals`)."""
 FUSED_STRATEGIES: Final = ("mi", "hybrid")
 """Strategies the fused select graph serves (`SelectionConfig.fast`)."""
 
@@ -75,6 +77,9 @@ class SelectionConfig:
             (`cbp_prio.fast_select`); a folder without that graph runs the same estimator on the
             staged graph calls. False: the reference estimate, ``estimator`` with ``num_samples``
             samples, on the staged calls (`reference`). Agreement of the two: docs/runtime.md.
+        context_marginals: always fill `Selection.context_marginals`, with one extra marginal call
+            when the strategy did not predict every agent already (``distance``). False: filled only
+            when free (``mi``, ``hybrid``: sliced from the all-agents marginal they compute).
     """
 
     top_modes: int = TOP_MODES
@@ -82,6 +87,7 @@ class SelectionConfig:
     estimator: str = DEFAULT_ESTIMATOR
     hybrid_radius_m: float = 3.0
     fast: bool = True
+    context_marginals: bool = False
 
     @staticmethod
     def reference() -> SelectionConfig:
@@ -111,6 +117,11 @@ class Selection:
         ego_id: the ego's id.
         seed: the seed of the MI estimate.
         model_version: the predictor's model version.
+        context_marginals: world-frame marginals of batch (M,), aligned with ``context_ids``, predicted
+            with every kept agent in the predicted set (the planner's cheap tier); None when not computed
+            (see `SelectionConfig.context_marginals`).
+        query_rows: stage -> query-head rows (queries x predicted agents) that stage computed
+            (`ROW_KEYS`; inside the fused graph too), the model-side cost of the call.
     """
 
     selected_ids: NDArrayInt
@@ -125,6 +136,8 @@ class Selection:
     ego_id: int
     seed: int = 0
     model_version: str = ""
+    context_marginals: TrajectoryGMM | None = field(default=None, repr=False, compare=False)
+    query_rows: Mapping[str, int] = field(default_factory=dict)
     encoded: EncodedScene | None = field(default=None, repr=False, compare=False)
     """The encoding `select` ran on (reused by `predict_conditional` for the same scene)."""
 
@@ -156,6 +169,7 @@ class Selection:
             "dropped_ids": [int(i) for i in self.dropped_ids],
             "scores": {str(k): float(v) for k, v in self.scores.items()},
             "timings_ms": {k: float(v) for k, v in self.timings_ms.items()},
+            "query_rows": {k: int(v) for k, v in self.query_rows.items()},
             "seed": self.seed,
             "model_version": self.model_version,
         }
@@ -186,11 +200,20 @@ class _Context:
         self.candidates = np.arange(1, encoded.num_agents, dtype=np.int64)  # agent-axis indices
         self._marginal = marginal  # given when the fused graph computed them
         self._mi = mi
+        self.rows = dict.fromkeys(ROW_KEYS, 0)
+        if marginal is not None:
+            self.rows["ego_marginal"] = encoded.num_agents
+        if mi is not None:
+            self.rows["conditionals"] = (1 + min(config.top_modes, predictor.num_modes)) * len(self.candidates)
 
     def distance_m(self) -> NDArrayFloat:
         """(C,) current distance of each candidate to the ego [m]."""
         xy = self.encoded.features.agent_xy.astype(np.float64)
         return np.asarray(np.linalg.norm(xy[self.candidates] - xy[0], axis=-1))
+
+    def peek_marginal(self) -> TrajectoryGMM | None:
+        """The all-agents marginal if a stage has computed it, else None (no call)."""
+        return self._marginal
 
     def marginal(self) -> TrajectoryGMM:
         """(A,) ego-frame marginals of the ego (index 0) and every candidate, one query-head call."""
@@ -198,6 +221,7 @@ class _Context:
             t0 = time.perf_counter()
             self._marginal = self.predictor.marginal(self.encoded)
             self.timings["ego_marginal"] += _ms(t0)
+            self.rows["ego_marginal"] += self.encoded.num_agents
         return self._marginal
 
     def mutual_information(self) -> NDArrayFloat:
@@ -207,6 +231,7 @@ class _Context:
             t0 = time.perf_counter()
             out = self.predictor.conditional_and_marginal(self.encoded, 0, ego.xy, self.candidates)
             self.timings["conditionals"] += _ms(t0)
+            self.rows["conditionals"] += (1 + ego.xy.shape[0]) * len(self.candidates)
             t0 = time.perf_counter()
             rng = np.random.default_rng(self.seed)
             estimator = KL_NAME if self.config.fast else self.config.estimator
@@ -347,6 +372,8 @@ def select(
             scores={},
             marginals=pred.empty_gmm((0,)),
             timings_ms=timings,
+            context_marginals=pred.empty_gmm((0,)),
+            query_rows=dict.fromkeys(ROW_KEYS, 0),
             **common,
         )
     fused = _fused_run(pred, scene, feats, strategy, config, n_budget, timings)
@@ -370,8 +397,10 @@ def select(
         final = pred.marginal(encoded, chosen) if fused is None or rows is None else fused[1].final[rows]
         marginals = pred.to_world(encoded, final)
         timings["final"] = _ms(t0)
+        ctx.rows["final"] = int(chosen.size)
     else:
         marginals = pred.empty_gmm((0,))
+    context_marginals = _context_marginals(ctx, context)
     timings["total"] = _ms(t_start)
     return Selection(
         selected_ids=kept_ids[chosen],
@@ -380,8 +409,25 @@ def select(
         marginals=marginals,
         timings_ms=timings,
         encoded=encoded,
+        context_marginals=context_marginals,
+        query_rows=dict(ctx.rows),
         **common,
     )
+
+
+def _context_marginals(ctx: _Context, context: NDArrayInt) -> TrajectoryGMM | None:
+    """World-frame (M,) marginals of the context agents from the all-agents marginal (computed when asked)."""
+    full = ctx.peek_marginal()
+    if full is None and not ctx.config.context_marginals:
+        return None
+    if context.size == 0:
+        return ctx.predictor.empty_gmm((0,))
+    if full is None:
+        t0 = time.perf_counter()
+        full = ctx.predictor.marginal(ctx.encoded)
+        ctx.rows["context"] = ctx.encoded.num_agents
+        ctx.timings["context"] += _ms(t0)
+    return ctx.predictor.to_world(ctx.encoded, full[context])
 
 
 def _fused_run(

@@ -16,7 +16,7 @@ import cbp_prio
 from cbp_prio.cli import main as cli_main
 from cbp_prio.runtime import Predictor, Queries
 from cbp_prio.scene import Scene, SceneError, save_scene
-from cbp_prio.selection import STRATEGIES, TIMING_KEYS, Selection, register_strategy
+from cbp_prio.selection import ROW_KEYS, STRATEGIES, TIMING_KEYS, Selection, SelectionConfig, register_strategy
 from cbp_prio.sources.synthetic import synthetic_scene
 
 pytestmark = pytest.mark.runtime
@@ -95,6 +95,31 @@ def test_distance_strategy_picks_nearest(predictor: Predictor) -> None:
     assert sel.selected_ids.tolist() == nearest.tolist()
     np.testing.assert_allclose([-sel.scores[int(i)] for i in nearest], np.sort(d)[:3], atol=1e-3)
     assert sel.timings_ms["conditionals"] == 0.0 and sel.timings_ms["mi"] == 0.0
+
+
+@pytest.mark.parametrize("strategy", sorted(STRATEGIES))
+def test_context_marginals_and_query_rows(predictor: Predictor, strategy: str) -> None:
+    """Context marginals come from the all-agents marginal select already made (free for mi/hybrid), world frame."""
+    scene = synthetic_scene(12, seed=31)
+    sel = cbp_prio.select(scene, 3, strategy=strategy, predictor=predictor)
+    enc = sel.encoded
+    assert enc is not None and set(sel.query_rows) == set(ROW_KEYS)
+    A, C = enc.num_agents, enc.num_agents - 1
+    assert sel.query_rows["final"] == 3
+    if strategy == "distance":
+        assert sel.context_marginals is None and sel.query_rows["ego_marginal"] == 0
+        forced = cbp_prio.select(
+            scene, 3, strategy=strategy, predictor=predictor, config=SelectionConfig(context_marginals=True)
+        )
+        assert forced.query_rows["context"] == A and forced.timings_ms["context"] > 0
+        sel = forced
+    else:
+        assert sel.query_rows["ego_marginal"] == A and sel.query_rows["context"] == 0
+        assert sel.query_rows["conditionals"] == (1 + 6) * C
+    ctx = sel.context_marginals
+    assert ctx is not None and ctx.batch_shape == (len(sel.context_ids),)
+    want = predictor.to_world(enc, predictor.marginal(enc)[enc.indices_of(sel.context_ids)])
+    np.testing.assert_allclose(ctx.means, want.means, atol=1e-6)
 
 
 def test_select_is_deterministic(predictor: Predictor) -> None:

@@ -26,8 +26,9 @@ from cbp_prio.runtime import Predictor, default_models_dir
 from cbp_prio.scene import Scene, save_scene
 from tests.conftest import REPO_ROOT
 
-MAX_WHEEL_BYTES = 5_000_000
-"""The wheel carries the two shipped graphs (~3.2 MB) and the code, never the checkpoint."""
+MAX_WHEEL_BYTES = 10_000_000
+"""The wheel carries the shipped graphs (encoder + query head 3.2 MB, optional fused select graph 3.8 MB) and the
+code, never the checkpoint (2.7 MB)."""
 
 
 def _build_wheel(tmp: Path) -> Path:
