@@ -86,3 +86,26 @@ def test_model_providers_unavailable_without_model() -> None:
         assert "mi" in str(exc)
     else:  # a model is installed: the provider exists and is named
         assert provider.name == "mi"
+
+
+@pytest.mark.parametrize("strategy", ["mi", "distance", "cheap"])
+def test_model_providers_cover_every_observed_agent(make_scene: Fixture, strategy: str) -> None:
+    """Top tier conditional (P x N rows), the model's marginal for the context, constant velocity for
+    agents beyond the model's agent cap: together every agent valid now, each exactly once."""
+    try:
+        provider = make_provider(strategy)
+    except ProviderUnavailableError as exc:
+        pytest.skip(f"no model: {exc}")
+    ego = EgoState(0.0, 0.0, 0.0, 10.0)
+    others = [(8.0 * (i % 30) - 100.0, 3.5 * (i // 30), 0.0, 8.0) for i in range(134)]  # > 128 kept agents
+    scene: Scene = make_scene(ego, others)
+    plans = np.stack([np.stack([10.0 * 0.2 * np.arange(1, 41), np.full(40, y)], -1) for y in (0.0, 3.5, -3.5)])
+    preds = provider.predict(scene, 3, plans)
+    covered = preds.covered_ids()
+    assert sorted(covered.tolist()) == list(range(1, 135)) and len(set(covered.tolist())) == covered.size
+    n = 0 if strategy == "cheap" else 3
+    assert preds.top.num_agents == n and preds.conditional == (n > 0)
+    assert preds.rows_conditional == 3 * n
+    assert preds.rows_marginal == int(preds.cheap_is_model.sum()) == 127 - n  # kept agents minus ego and top
+    assert (~preds.cheap_is_model).sum() == 134 - 127  # beyond the cap: constant velocity
+    assert np.isfinite(preds.cheap.means).all() and np.isfinite(preds.top.means).all()
