@@ -436,6 +436,99 @@ def iter_stratified(data_dir: str | os.PathLike[str]) -> Iterator[Scene]:
         streams = alive
 
 
+def interventional_scores(
+    model: CBPModel, cf_dir: str | os.PathLike[str], max_scenes: int | None = None, reacts_m: float = 1.0
+) -> dict[str, Any]:
+    """Predictions under the ego's executed counterfactual plans against SUMO's reacting drivers.
+
+    Per scene of a counterfactual folder (`cbp_prio.sources.sumo.counterfactual`) and per ego-plan
+    branch: the query head is run with the ego's factual future and with its executed plan; for
+    every other vehicle with a valid final step in both, the predicted shift (mixture-mean endpoint
+    under the plan minus under the factual future) is compared with the simulated shift; pairs whose
+    simulated shift exceeds ``reacts_m`` are the reacting ones.
+
+    Args:
+        model: the network (eval mode).
+        cf_dir: a counterfactual folder (held out).
+        max_scenes: only the first scenes.
+        reacts_m: simulated endpoint shift above which an agent reacts [m].
+
+    Returns:
+        ``{"branches", "reacting_pairs", "endpoint_shift_ratio"`` (median predicted / simulated shift
+        over reacting pairs), ``"predicted_shift_m_median"``, ``"simulated_shift_m_median"``,
+        ``"wade6_marginal"``, ``"wade6_conditional_plan"``, ``"wade6_conditional_factual"`` (wADE^6 on
+        the reacting pairs against their counterfactual futures), ``"conditional_plan_reduction"``,
+        ``"non_reacting_shift_m_median"``}.
+    """
+    from itertools import islice
+
+    from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, iter_counterfactuals, record_branches
+
+    cfg = model.features
+    pred_shift: list[np.ndarray] = []
+    sim_shift: list[np.ndarray] = []
+    scores: dict[str, list[np.ndarray]] = {"marginal": [], "plan": [], "factual": []}
+    n_branches = 0
+    pairs = iter_counterfactuals(cf_dir)
+    for scene, record in pairs if max_scenes is None else islice(pairs, max_scenes):
+        branches = [b for b in record_branches(record) if b.kind in EGO_PLANS]
+        if scene.future_xy is None or not branches:
+            continue
+        f = build_features(scene, cfg)
+        assert f.future_xy is not None and f.future_valid is not None
+        if not f.future_valid[0].all():
+            continue
+        keep = f.agent_index  # feature agent a is scene agent keep[a]
+        vehicle = f.agent_type == AgentType.VEHICLE
+        vehicle[0] = False
+        plans, truths, valids = [], [], []
+        for br in branches:
+            if not br.query_future_valid.all():
+                continue
+            plans.append(f.frame.to_ego(br.query_future_xy))
+            truths.append(f.frame.to_ego(br.future_xy[keep]))
+            valids.append(br.future_valid[keep])
+        if not plans:
+            continue
+        ok = vehicle & f.future_valid[:, -1] & np.all([v[:, -1] for v in valids], axis=0)
+        targets = np.flatnonzero(ok)
+        if targets.size == 0:
+            continue
+        q_agents = np.array([-1, 0] + [0] * len(plans), np.int64)
+        q_xy = np.concatenate([np.zeros((1, cfg.future_steps, 2)), f.future_xy[:1], np.stack(plans)])
+        gmm = predict_queries(model, f, q_agents, q_xy, targets)
+        ends = mean_endpoint(gmm)  # (Q, N, 2)
+        for i in range(len(plans)):
+            n_branches += 1
+            truth, valid = truths[i][targets], valids[i][targets]
+            pred_shift.append(np.linalg.norm(ends[2 + i] - ends[1], axis=-1))
+            sim_shift.append(np.linalg.norm(truth[:, -1] - f.future_xy[targets, -1], axis=-1))
+            for name, row in (("marginal", 0), ("factual", 1), ("plan", 2 + i)):
+                scores[name].append(_score(gmm[row], truth, valid)["wade6"])
+    if not pred_shift:
+        raise ValueError(f"{cf_dir}: no scene with an ego plan and another vehicle")
+    pred, sim = np.concatenate(pred_shift), np.concatenate(sim_shift)
+    react = sim > reacts_m
+    wade = {k: np.concatenate(v)[react] for k, v in scores.items()}
+    out: dict[str, Any] = {"branches": n_branches, "pairs": int(pred.size), "reacting_pairs": int(react.sum())}
+    if react.any():
+        m, c, fa = (float(np.nanmean(wade[k])) for k in ("marginal", "plan", "factual"))
+        out.update(
+            {
+                "endpoint_shift_ratio": float(np.median(pred[react]) / np.median(sim[react])),
+                "predicted_shift_m_median": float(np.median(pred[react])),
+                "simulated_shift_m_median": float(np.median(sim[react])),
+                "wade6_marginal": m,
+                "wade6_conditional_plan": c,
+                "wade6_conditional_factual": fa,
+                "conditional_plan_reduction": 1.0 - c / m,
+            }
+        )
+    if (~react).any():
+        out["non_reacting_shift_m_median"] = float(np.median(pred[~react]))
+    return out
+
+
 def evaluate(
     model_path: str | os.PathLike[str],
     data_dir: str | os.PathLike[str],
@@ -443,6 +536,8 @@ def evaluate(
     max_queries: int = 8,
     progress: bool = True,
     convention: str = "paper",
+    counterfactuals: str | os.PathLike[str] | None = None,
+    max_counterfactual_scenes: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate a trained model on a held-out data folder.
 
@@ -453,9 +548,12 @@ def evaluate(
         max_queries: query agents per scene.
         progress: show a progress bar.
         convention: also score in this leaderboard convention (``paper``, ``av2``, ``womd``).
+        counterfactuals: a held-out counterfactual folder: adds ``"interventional"``
+            (`interventional_scores`).
+        max_counterfactual_scenes: only its first scenes.
 
     Returns:
-        The summary of `summarise`, plus ``model``, ``data`` and ``convention``.
+        The summary of `summarise`, plus ``model``, ``data`` and ``convention`` (and ``interventional``).
     """
     from itertools import islice
 
@@ -472,4 +570,7 @@ def evaluate(
     summary["convention"] = convention
     summary["model"] = str(model_path)
     summary["data"] = data_summary(data_dir)
+    if counterfactuals is not None:
+        summary["interventional"] = interventional_scores(model, counterfactuals, max_counterfactual_scenes)
+        summary["interventional"]["data"] = str(counterfactuals)
     return summary

@@ -22,6 +22,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-queries", type=int, default=8, help="query vehicles per scene")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     parser.add_argument(
+        "--counterfactuals", default=None, help='held-out `cbp-prio counterfactuals` folder: adds "interventional"'
+    )
+    parser.add_argument("--max-counterfactual-scenes", type=int, default=None)
+    parser.add_argument(
         "--convention",
         default="paper",
         choices=("paper", "av2", "womd"),
@@ -58,7 +62,13 @@ def run(args: argparse.Namespace) -> int:
         summary = evaluate_designated(args.model, args.data, args.convention, max_scenes=args.max_scenes)
     else:
         summary = evaluate(
-            args.model, args.data, max_scenes=args.max_scenes, max_queries=args.max_queries, convention=args.convention
+            args.model,
+            args.data,
+            max_scenes=args.max_scenes,
+            max_queries=args.max_queries,
+            convention=args.convention,
+            counterfactuals=args.counterfactuals,
+            max_counterfactual_scenes=args.max_counterfactual_scenes,
         )
     text = json.dumps(summary, indent=2)
     print(text)

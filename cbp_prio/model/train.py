@@ -167,13 +167,22 @@ class _Means:
         return {k: v / self.weights[k] for k, v in self.sums.items()}
 
 
-def control_metrics(model: CBPModel, scenes: Sequence[Scene], max_queries: int = 8) -> dict[str, float]:
+def control_metrics(
+    model: CBPModel,
+    scenes: Sequence[Scene],
+    max_queries: int = 8,
+    counterfactuals: str | os.PathLike[str] | None = None,
+    counterfactual_scenes: int = 20,
+) -> dict[str, float]:
     """The evaluation controls on a few scenes, as flat floats for the metrics log.
 
     Args:
         model: the network (evaluated in eval mode; the caller restores train mode).
         scenes: scenes with ground truth (held out, or training scenes for a learnability check).
         max_queries: query vehicles per scene.
+        counterfactuals: a counterfactual folder whose first ``counterfactual_scenes`` scenes give
+            ``ctrl_cf_shift_ratio`` and ``ctrl_cf_plan_gain`` (`evaluate.interventional_scores`).
+        counterfactual_scenes: how many.
 
     Returns:
         ``ctrl_marginal_wade6``, ``ctrl_conditional_wade6``, ``ctrl_minade6`` (conditional),
@@ -182,12 +191,20 @@ def control_metrics(model: CBPModel, scenes: Sequence[Scene], max_queries: int =
         leader/follower + crossing pairs), ``ctrl_brake_shift_m`` / ``ctrl_brake_required_m``
         (medians of the brake test).
     """
-    from cbp_prio.model.evaluate import score_pairs, summarise
+    from cbp_prio.model.evaluate import interventional_scores, score_pairs, summarise
 
     model.eval()
     s = summarise(score_pairs(model, scenes, max_queries=max_queries, progress=False))
     bt = s["brake_test"]
+    extra: dict[str, float] = {}
+    if counterfactuals is not None:
+        cf = interventional_scores(model, counterfactuals, counterfactual_scenes)
+        extra = {
+            "ctrl_cf_shift_ratio": cf.get("endpoint_shift_ratio", math.nan),
+            "ctrl_cf_plan_gain": cf.get("conditional_plan_reduction", math.nan),
+        }
     return {
+        **extra,
         "ctrl_marginal_wade6": s["marginal"]["wade6"],
         "ctrl_conditional_wade6": s["conditional"]["wade6"],
         "ctrl_minade6": s["conditional"]["minade6"],
@@ -296,6 +313,7 @@ def train(
     control_data: str | os.PathLike[str] | None = None,
     control_scenes: int = 64,
     interventional_data: str | os.PathLike[str] | None = None,
+    control_counterfactuals: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Train a CBP model.
 
@@ -314,6 +332,8 @@ def train(
             kinds) are scored with `control_metrics` at every checkpoint (the ``ctrl_*`` keys of the
             metrics log): held-out scenes for learning curves, training scenes for a learnability check.
         control_scenes: how many scenes of ``control_data``.
+        control_counterfactuals: a counterfactual folder also scored at every checkpoint
+            (``ctrl_cf_*`` keys; needs ``control_data``).
         interventional_data: a shard folder of counterfactual-branch scenes
             (`cbp_prio.model.interventional`); ``config.train.interventional_fraction`` of every
             batch is drawn from it. Keep the folder fixed for the run so ``--resume`` is exact.
@@ -393,7 +413,7 @@ def train(
                 sums.add(m, len(idx[i : i + tc.batch_size]))
             out = {f"val_{k}": v for k, v in sums.means().items()}
             if control_set:
-                out.update(control_metrics(model, control_set))
+                out.update(control_metrics(model, control_set, counterfactuals=control_counterfactuals))
         model.train()
         return out
 
@@ -455,7 +475,12 @@ def train(
         if rank == 0:
             bar.update(1)
             if done % tc.log_every == 0 or done == tc.steps:
-                row: dict[str, float] = {"step": done, "lr": _lr(step, config), "time_s": round(elapsed, 2)}
+                row: dict[str, float] = {
+                    "step": done,
+                    "samples": done * tc.batch_size * world,
+                    "lr": _lr(step, config),
+                    "time_s": round(elapsed, 2),
+                }
                 row.update({k: round(v, 4) for k, v in running.means().items()})
                 if done % tc.checkpoint_every == 0 or done == tc.steps:
                     row.update({k: round(v, 4) for k, v in val_loss().items()})

@@ -53,6 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--control-data", default=None, help="score the evaluation controls on this folder's scenes")
     parser.add_argument("--control-scenes", type=int, default=64, help="scenes of --control-data")
+    parser.add_argument("--control-counterfactuals", default=None, help="counterfactual folder scored at checkpoints")
     parser.add_argument("--max-scenes", type=int, default=None, help="use only the first scenes of the data")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -122,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         control_data=args.control_data,
         control_scenes=args.control_scenes,
         interventional_data=args.interventional_data,
+        control_counterfactuals=args.control_counterfactuals,
     )
     print(json.dumps({"model": str(path)}))
     return 0

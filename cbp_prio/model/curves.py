@@ -1,0 +1,101 @@
+"""Learning curves of training runs from their ``metrics.jsonl``: ``python -m cbp_prio.model.curves``.
+
+Four panels over scene-samples seen (steps x batch size x processes): train and validation NLL;
+validation minADE^6 with the controls' marginal / conditional wADE^6 and constant velocity; the
+controls' conditional gain and wrong-query gain (relative wADE^6 reductions); the brake test's
+median predicted follower shift. Several runs can be overlaid (``--run A --run B``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def read_metrics(run: str | Path) -> list[dict[str, Any]]:
+    """Rows of a run's ``metrics.jsonl``.
+
+    Args:
+        run: run folder.
+
+    Returns:
+        One dict per logged step.
+    """
+    path = Path(run) / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _samples_per_step(run: Path) -> int:
+    """Scene-samples per step where a log predates its ``samples`` key (one process assumed)."""
+    cfg = json.loads((run / "config.json").read_text())
+    return int(cfg["train"]["batch_size"])
+
+
+def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
+    """Draw the four panels for the runs into ``out`` (PNG).
+
+    Args:
+        runs: run folders.
+        out: image path.
+        labels: legend names (default: folder names).
+
+    Returns:
+        ``out``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cbp_prio.io_utils import atomic_path
+
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4))
+    for i, run in enumerate(runs):
+        name = labels[i] if labels else run.name
+        rows = read_metrics(run)
+        per = _samples_per_step(run)
+
+        def series(key: str, rows: list[dict[str, Any]] = rows, per: int = per) -> tuple[list[float], list[float]]:
+            pts = [(r.get("samples", r["step"] * per), r[key]) for r in rows if key in r and r[key] == r[key]]
+            return [p[0] for p in pts], [p[1] for p in pts]
+
+        axes[0].plot(*series("nll"), label=f"{name} train", alpha=0.6)
+        axes[0].plot(*series("val_nll"), "o-", label=f"{name} val")
+        axes[1].plot(*series("val_minade"), "o-", label=f"{name} val minADE6")
+        axes[1].plot(*series("ctrl_marginal_wade6"), "s--", label=f"{name} ctrl marginal wADE6")
+        axes[1].plot(*series("ctrl_conditional_wade6"), "^--", label=f"{name} ctrl conditional wADE6")
+        axes[1].plot(*series("ctrl_cv_ade"), ":", label="constant velocity ADE" if i == 0 else None, color="k")
+        axes[2].plot(*series("ctrl_conditional_gain"), "o-", label=f"{name} conditional gain")
+        axes[2].plot(*series("ctrl_wrong_query_gain"), "x--", label=f"{name} wrong-query gain")
+        axes[2].plot(*series("ctrl_lf_cross_gain"), "^-", label=f"{name} gain on leader/follower+crossing")
+        axes[3].plot(*series("ctrl_brake_shift_m"), "o-", label=f"{name} predicted")
+        axes[3].plot(*series("ctrl_brake_required_m"), ":", label=f"{name} required (kinematic)")
+    titles = ("NLL", "ADE [m]", "wADE6 reduction vs marginal", "brake test: follower shift [m]")
+    for ax, title in zip(axes, titles, strict=True):
+        ax.set_title(title)
+        ax.set_xlabel("scene-samples")
+        ax.legend(fontsize=6)
+        ax.grid(alpha=0.3)
+    axes[2].axhline(0.0, color="k", lw=0.5)
+    axes[0].set_yscale("symlog")
+    fig.tight_layout()
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+    return out
+
+
+def main() -> None:
+    """Command line: ``--run DIR [--run DIR ...] [--label NAME ...] --out PNG``."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", action="append", required=True)
+    p.add_argument("--label", action="append", default=None)
+    p.add_argument("--out", required=True)
+    args = p.parse_args()
+    print(plot([Path(r) for r in args.run], Path(args.out), args.label))
+
+
+if __name__ == "__main__":
+    main()
