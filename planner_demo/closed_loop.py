@@ -100,6 +100,7 @@ class EpisodeMetrics:
             of the ego that no prediction tier covered (must be 0).
         conditional_rows_mean: query-head rows spent on conditionals per cycle (P * N), mean.
         marginal_rows_mean: query-head rows whose marginals the cheap tier used per cycle, mean.
+        select_rows_mean: query-head rows ``select`` computed per cycle (all its stages), mean.
         in_range_mean: agents within ``accounting_radius_m`` per cycle, mean.
         top_in_range_mean: of those, covered by the top (conditional) tier, mean.
         cheap_in_range_mean: of those, covered by the cheap tier, mean.
@@ -138,6 +139,7 @@ class EpisodeMetrics:
     in_range_mean: float = 0.0
     top_in_range_mean: float = 0.0
     cheap_in_range_mean: float = 0.0
+    select_rows_mean: float = 0.0
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict (non-finite floats become None).
@@ -251,6 +253,7 @@ class CycleRecord:
         cheap_in_range: of those, covered by the cheap tier.
         unaccounted: SUMO ids of vehicles in range that no tier covered.
         fallback: fallback used ("" if none).
+        rows_select: query-head rows ``select`` computed in all.
     """
 
     time_s: float
@@ -264,6 +267,7 @@ class CycleRecord:
     cheap_in_range: int
     unaccounted: tuple[str, ...]
     fallback: str
+    rows_select: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -607,6 +611,7 @@ def measure(trace: EpisodeTrace) -> EpisodeMetrics:
         in_range_mean=_mean([c.in_range for c in cyc]),
         top_in_range_mean=_mean([c.top_in_range for c in cyc]),
         cheap_in_range_mean=_mean([c.cheap_in_range for c in cyc]),
+        select_rows_mean=_mean([c.rows_select for c in cyc]),
     )
 
 
@@ -859,7 +864,7 @@ def _cycle_record(
         time_s=t_s, scene_agents=int(scene.num_agents - 1), top_agents=preds.top.num_agents,
         cheap_agents=preds.cheap.num_agents, rows_conditional=preds.rows_conditional,
         rows_marginal=preds.rows_marginal, in_range=in_range, top_in_range=top_in, cheap_in_range=cheap_in,
-        unaccounted=missing, fallback=out.fallback,
+        unaccounted=missing, fallback=out.fallback, rows_select=preds.rows_select,
     )
 
 

@@ -94,6 +94,7 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
         "cycle_ms_p99": _finite(float(np.percentile(times, 99))) if times.size else None,
         "conditional_rows_per_cycle": per_cycle([x.conditional_rows_mean for x in m]),
         "marginal_rows_per_cycle": per_cycle([x.marginal_rows_mean for x in m]),
+        "select_rows_per_cycle": per_cycle([x.select_rows_mean for x in m]),
         "unaccounted_agents_max": int(max(x.unaccounted_agents for x in m)),
         "cycles": cycles,
         "fallbacks": fallbacks,

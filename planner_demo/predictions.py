@@ -8,7 +8,8 @@ A provider takes the current `Scene`, a budget and the candidate ego plans and r
   plans (``cv``);
 - the **cheap tier** (`TieredPredictions.cheap`): every other agent valid at the current step, with
   one prediction shared by all plans. ``cheap="marginal"`` (the default, see below) uses the model's
-  marginal (one query row per agent, from the encoding ``select`` already made), ``cheap="cv"``
+  marginal (one query row per agent, ``Selection.context_marginals`` from the call ``select`` makes:
+  free for ``mi``/``hybrid``, one extra call for ``distance``), ``cheap="cv"``
   constant velocity; agents the model never sees (beyond its agent cap) always get constant velocity.
 
 The planner's collision risk, safety test and optimiser obstacles use both tiers. Each result counts
@@ -134,6 +135,8 @@ class TieredPredictions:
         cheap_is_model: (M,) bool, the cheap-tier agent has the model's marginal (else constant velocity).
         rows_conditional: query-head rows (query x predicted agent pairs) spent on conditionals, P * N.
         rows_marginal: query-head rows whose marginals the cheap tier uses (one per model-covered agent).
+        rows_select: query-head rows ``select`` computed in all (``Selection.query_rows``: ego marginal,
+            MI conditionals, final and context marginals).
         scores: score per scene id (MI in nats, negative distance for ``distance``/``cv``).
         timings_ms: named timings of the provider.
     """
@@ -143,6 +146,7 @@ class TieredPredictions:
     cheap_is_model: NDArrayBool
     rows_conditional: int = 0
     rows_marginal: int = 0
+    rows_select: int = 0
     scores: dict[int, float] = field(default_factory=dict)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
@@ -442,7 +446,10 @@ class CbpProvider:
         try:
             import cbp_prio
             from cbp_prio.runtime import Predictor
+            from cbp_prio.selection import SelectionConfig
 
+            # the cheap tier's marginals come with select's own call (free for mi/hybrid, one call for distance)
+            self._config = SelectionConfig(context_marginals=self.cheap == "marginal")
             self._select = cbp_prio.select
             self._predict_conditional = cbp_prio.predict_conditional
             self._predictor = Predictor.default()
@@ -474,7 +481,7 @@ class CbpProvider:
         future_steps = int(ego_plans.shape[1])
         t0 = time.perf_counter()
         selection = self._select(scene, self._budget(scene, budget), strategy=self.strategy,
-                                 predictor=self._predictor)
+                                 predictor=self._predictor, config=self._config)
         t1 = time.perf_counter()
         ids = np.asarray(selection.selected_ids, dtype=np.int64)
         scores = {int(k): float(v) for k, v in dict(selection.scores).items()}
@@ -489,10 +496,8 @@ class CbpProvider:
         t2 = time.perf_counter()
         context = np.asarray(selection.context_ids, dtype=np.int64)
         marginal = None
-        if self.cheap == "marginal" and context.size and selection.encoded is not None:
-            given = getattr(selection, "context_marginals", None)  # from select's own call, when offered
-            gmm_m = given if given is not None else self._predictor.predict(selection.encoded, None, context)[0]
-            marginal = gmm_to_arrays(gmm_m)
+        if self.cheap == "marginal" and context.size and selection.context_marginals is not None:
+            marginal = gmm_to_arrays(selection.context_marginals)  # from select's own call
         cheap, is_model = cheap_tier(scene, ids, future_steps, context if marginal is not None else None, marginal)
         t3 = time.perf_counter()
         timings = {"select": 1e3 * (t1 - t0), "predict_conditional": 1e3 * (t2 - t1), "cheap": 1e3 * (t3 - t2)}
@@ -500,7 +505,8 @@ class CbpProvider:
         return TieredPredictions(
             top=top, cheap=cheap, cheap_is_model=is_model,
             rows_conditional=int(ego_plans.shape[0] * ids.size) if ids.size else 0,
-            rows_marginal=int(is_model.sum()), scores=scores, timings_ms=timings,
+            rows_marginal=int(is_model.sum()), rows_select=int(sum(dict(selection.query_rows).values())),
+            scores=scores, timings_ms=timings,
         )
 
 

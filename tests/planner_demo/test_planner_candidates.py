@@ -108,4 +108,5 @@ def test_model_providers_cover_every_observed_agent(make_scene: Fixture, strateg
     assert preds.rows_conditional == 3 * n
     assert preds.rows_marginal == int(preds.cheap_is_model.sum()) == 127 - n  # kept agents minus ego and top
     assert (~preds.cheap_is_model).sum() == 134 - 127  # beyond the cap: constant velocity
+    assert preds.rows_select >= preds.rows_marginal  # the context marginals come with select's own call
     assert np.isfinite(preds.cheap.means).all() and np.isfinite(preds.top.means).all()
