@@ -51,6 +51,7 @@ from cbp_prio.manifest import (
     Verification,
     VerificationCase,
     check_consistency,
+    read_manifest,
 )
 from cbp_prio.model.config import ExperimentConfig
 from cbp_prio.model.network import CBPModel
@@ -509,6 +510,7 @@ def export_model(
     data_dir: str | Path | None = None,
     model_version: str | None = None,
     verify: bool = True,
+    select_graph: bool = True,
 ) -> Manifest:
     """Export a checkpoint to a models folder and verify it.
 
@@ -521,6 +523,8 @@ def export_model(
         model_version: the manifest's model version (default: ``meta.model_version`` of the
             checkpoint, else ``cbp-<first 12 hex of the checkpoint's sha256>``).
         verify: run `verify_export` (the manifest is only written when it passes).
+        select_graph: also export the fused select graph (`export.select_graph`, ``graphs.select``),
+            verified against the two graphs when ``verify``.
 
     Returns:
         The manifest written (format `cbp_prio.manifest.MODEL_FORMAT_VERSION`).
@@ -588,4 +592,9 @@ def export_model(
     )
     check_consistency(manifest, str(out / MANIFEST_FILE))
     write_json_atomic(out / MANIFEST_FILE, manifest.to_dict())
+    if select_graph:
+        from export.select_graph import add_to_models_dir
+
+        add_to_models_dir(out, data_dir, model=model, verify=verify)
+        manifest = read_manifest(out)
     return manifest

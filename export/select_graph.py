@@ -477,17 +477,25 @@ def default_select_cases(
     return cases
 
 
-def add_to_models_dir(models_dir: str | Path, data_dir: str | Path | None = None) -> list[SelectCheck]:
-    """Export the fused graph of a models folder's checkpoint, verify it, then list it in the manifest.
+def add_to_models_dir(
+    models_dir: str | Path,
+    data_dir: str | Path | None = None,
+    model: CBPModel | None = None,
+    verify: bool = True,
+) -> list[SelectCheck]:
+    """Export the fused graph of a models folder's model, verify it, then list it in the manifest.
 
     The manifest is rewritten (atomically, other fields kept) only after the verification passed.
 
     Args:
-        models_dir: a models folder with ``model.pt``, the two graphs and ``manifest.json``.
+        models_dir: a models folder with the two graphs and ``manifest.json`` (and ``model.pt``
+            unless ``model`` is given).
         data_dir: optional generated data folder for extra verification scenes.
+        model: the network the folder was exported from (default: load ``model.pt`` of the folder).
+        verify: compare with the two-graph path (`verify_select_graph`) before listing the graph.
 
     Returns:
-        The verification checks.
+        The verification checks (empty without ``verify``).
 
     Raises:
         ExportVerificationError: the graph disagrees with the two-graph path (manifest untouched).
@@ -504,15 +512,20 @@ def add_to_models_dir(models_dir: str | Path, data_dir: str | Path | None = None
     root = Path(models_dir)
     manifest_path = root / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
-    model, config, _ = load_model(root / "model.pt")
+    if model is None:
+        model, _, _ = load_model(root / "model.pt")
     model.eval()
+    if manifest["graphs"].pop(SELECT_KEY, None) is not None:  # unlist the old graph before replacing its file
+        write_json_atomic(manifest_path, manifest)
     entry = export_select_graph(model, root, str(manifest["model_version"]))
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.log_severity_level = 3
-    session = ort.InferenceSession(str(root / SELECT_FILE), options, providers=["CPUExecutionProvider"])
-    cases = default_select_cases(config.features, Path(data_dir) if data_dir else None)
-    checks = verify_select_graph(Predictor.load(root, threads=1), FusedSelect.from_session(session), cases)
+    checks: list[SelectCheck] = []
+    if verify:
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.log_severity_level = 3
+        session = ort.InferenceSession(str(root / SELECT_FILE), options, providers=["CPUExecutionProvider"])
+        cases = default_select_cases(model.features, Path(data_dir) if data_dir else None)
+        checks = verify_select_graph(Predictor.load(root, threads=1), FusedSelect.from_session(session), cases)
     manifest["graphs"][SELECT_KEY] = entry
     write_json_atomic(manifest_path, manifest)
     return checks

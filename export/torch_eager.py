@@ -74,4 +74,14 @@ def torch_predictor(checkpoint: str | os.PathLike[str], reference: Predictor, th
         return refined.logits, refined.means, refined.log_sigmas, refined.rho
 
     manifest = dataclasses.replace(reference.manifest, model_version=reference.model_version + TORCH_VERSION_TAG)
-    return Predictor(manifest, TorchGraph(model.encode, ENCODER_INPUTS), TorchGraph(head, QUERY_HEAD_INPUTS))
+    fused = None
+    if reference.fused is not None:  # the same fused select computation, eager (a like-for-like comparison)
+        from cbp_prio.fast_select import SELECT_EXTRA_INPUTS, FusedSelect
+        from export.select_graph import SelectGraph
+
+        top = reference.fused.top_modes
+        graph = TorchGraph(SelectGraph(model, top).eval(), (*ENCODER_INPUTS, *SELECT_EXTRA_INPUTS))
+        fused = FusedSelect(graph, top, manifest.model_version, "torch eager SelectGraph")
+    return Predictor(
+        manifest, TorchGraph(model.encode, ENCODER_INPUTS), TorchGraph(head, QUERY_HEAD_INPUTS), fused=fused
+    )

@@ -57,7 +57,7 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-MODEL_STAGES = ("encode", "ego_marginal", "conditionals", "final")
+MODEL_STAGES = ("encode", "fused", "ego_marginal", "conditionals", "final")
 """Stages of `Selection.timings_ms` that run graphs (``encode`` also builds the numpy features)."""
 
 
@@ -300,5 +300,40 @@ def run(args: argparse.Namespace) -> int:
                     f"{args.plans} plans {pl[f'{v}_many_plans_p50_ms']:.2f} ms p50 -> {pl[f'{v}_ratio']:.2f}x"
                 )
     if args.json_out:
-        write_json_atomic(args.json_out, result)
+        write_json_atomic(args.json_out, result if args.memory else issue_json(result, args.plans))
     return 0
+
+
+def issue_json(result: Mapping[str, Any], plans: int) -> dict[str, Any]:
+    """The ``--json`` document of a latency run (the layout issue 10 asks for).
+
+    Args:
+        result: what `run` measured (``select`` rows, ``plans_<backend>`` dicts).
+        plans: P of the batched ``predict_conditional`` case.
+
+    Returns:
+        ``{"cases": [{"agents", "budget", "ort_p50_ms", "ort_p99_ms", "torch_p50_ms", "torch_p99_ms",
+        "stages_ms"}], "predict_conditional": {"plans_1_ms", "plans_<P>_ms"}}``: onnxruntime stage
+        medians, torch values None when the torch side did not run, plans timed on the cached encoding.
+    """
+    cases = []
+    for r in result["select"]:
+        cases.append(
+            {
+                "agents": r["A"],
+                "budget": r["budget"],
+                "ort_p50_ms": r["onnxruntime_p50_ms"],
+                "ort_p99_ms": r["onnxruntime_p99_ms"],
+                "torch_p50_ms": r.get("torch_p50_ms"),
+                "torch_p99_ms": r.get("torch_p99_ms"),
+                "stages_ms": r["onnxruntime_stages_ms"],
+            }
+        )
+    pl = result["plans_onnxruntime"]
+    return {
+        "cases": cases,
+        "predict_conditional": {
+            "plans_1_ms": pl["cached_one_plan_p50_ms"],
+            f"plans_{plans}_ms": pl["cached_many_plans_p50_ms"],
+        },
+    }
