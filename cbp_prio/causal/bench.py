@@ -4,7 +4,8 @@ Inputs: a counterfactual folder (`cbp_prio.sources.sumo.counterfactual`) and a m
 scene, with the labels of `cbp_prio.causal.labels` on the *labelled pairs* (ego, j) (the agents with a
 removal branch, that the model keeps):
 
-- ``ranking``: each strategy orders the labelled agents: ``mi``, ``distance``, ``hybrid`` (the
+- ``ranking`` (and ``ranking_by_network_kind``, the same per network kind): each strategy orders
+  the labelled agents: ``mi``, ``distance``, ``hybrid`` (the
   orders of `cbp_prio.select` with a budget covering every agent) and ``influence`` (the KL of
   `cbp_prio.influence` of each agent, averaged over the scene's simulated ego plans, ties broken by
   distance). Against each label (``reacts_to_ego``, ``affects_ego``, ``either``): AUROC and average
@@ -301,6 +302,7 @@ def run_bench(
     total = int(sum(r["num_scenes"] for r in load_index(data_dir)["shards"]))
     total = min(total, max_scenes) if max_scenes is not None else total
     acc = {s: {lab: _Acc() for lab in LABELS} for s in STRATEGIES}
+    by_kind: dict[str, dict[str, dict[str, _Acc]]] = {}
     pairs: list[_Pair] = []
     inv: dict[str, list[float]] = {"non_causal": [], "causal": [], "non_causal_matched": []}
     inv_scenes = 0
@@ -317,9 +319,11 @@ def run_bench(
         num_pairs += int(lab_idx.size)
         if lab_idx.size:
             orders = _strategy_orders(scene, lab_idx, predictor, record, lab, seed)
+            kind_acc = by_kind.setdefault(lab.network_kind, {s: {n: _Acc() for n in LABELS} for s in STRATEGIES})
             for s, order in orders.items():
                 for name in LABELS:
                     acc[s][name].add(order, getattr(lab, name)[lab_idx])
+                    kind_acc[s][name].add(order, getattr(lab, name)[lab_idx])
         pairs += _interventional(scene, enc, predictor, record, lab, thresholds)
         ch = _invariance(scene, enc, predictor, lab, rng)
         if ch is not None:
@@ -329,6 +333,10 @@ def run_bench(
     bar.close()
     summary = {
         "ranking": {s: {name: acc[s][name].summary() for name in LABELS} for s in STRATEGIES},
+        "ranking_by_network_kind": {
+            kind: {s: {name: a[s][name].summary() for name in LABELS} for s in STRATEGIES}
+            for kind, a in sorted(by_kind.items())
+        },
         "interventional": _interventional_summary(pairs),
         "non_causal_invariance": _invariance_summary(inv, inv_scenes),
         "pairs": num_pairs,
@@ -479,6 +487,13 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
                 f"| {s} | {name} | {_f(m['auroc'])} ± {_f(m['auroc_se'])} | {_f(m['average_precision'])} ± "
                 f"{_f(m['average_precision_se'])} | {_f(m['precision_at']['1'])} | {_f(m['precision_at']['4'])} | "
                 f"{_f(m['recall_at']['4'])} | {_f(m['recall_at']['8'])} |")
+    lines += ["", "AUROC by network kind (per scene, mean ± s.e.; scenes with both classes):", "",
+              "| network | label | " + " | ".join(STRATEGIES) + " |", "|---|---|" + "---|" * len(STRATEGIES)]
+    for kind, per_s in summary.get("ranking_by_network_kind", {}).items():
+        for name in LABELS:
+            cells = [f"{_f(per_s[s][name]['auroc'])} ± {_f(per_s[s][name]['auroc_se'])}" for s in STRATEGIES]
+            n = per_s["mi"][name]["scenes_auroc"]
+            lines.append(f"| {kind} ({n} scenes) | {name} | " + " | ".join(cells) + " |")
     iv = summary["interventional"]
     lines += [
         "",
