@@ -3,8 +3,8 @@
 Writes, reproducibly (fixed torch seed, fixed scenes):
 
 - ``<out>/tiny_model/``: a random (untrained) CBP model, hidden `TINY_HIDDEN`, early fusion, agent
-  cap `TINY_MAX_AGENTS`, exported and verified against torch like the shipped model (graphs +
-  manifest; the checkpoint is not kept);
+  cap `TINY_MAX_AGENTS`, exported and verified against torch like the shipped model (encoder and
+  query-head graphs + manifest; no fused select graph, no checkpoint: the folder stays ~0.2 MB);
 - ``<out>/golden/scene_<i>.npz`` (`cbp_prio.save_scene`) and ``<out>/golden/outputs.npz``: per scene
   the encoder output, the marginals of the first `GOLDEN_AGENTS` agents, their conditionals given
   the ego's top-6 modes, and the ``select`` ids and scores of every candidate, computed with
@@ -70,7 +70,9 @@ def tiny_config(fusion: str = "early") -> object:
     )
 
 
-def write_tiny_model(out: Path, fusion: str, keep_checkpoint: bool = False, verify: bool = True) -> Path:
+def write_tiny_model(
+    out: Path, fusion: str, keep_checkpoint: bool = False, verify: bool = True, select_graph: bool = False
+) -> Path:
     """Build, save and export one tiny random model.
 
     Args:
@@ -78,6 +80,8 @@ def write_tiny_model(out: Path, fusion: str, keep_checkpoint: bool = False, veri
         fusion: the query fusion.
         keep_checkpoint: keep ``model.pt`` in ``out`` (torch tests); the committed test models drop it.
         verify: run the export's onnxruntime-vs-torch verification.
+        select_graph: also export the fused select graph (off: it would triple the committed model's size;
+            `export.select_graph.add_to_models_dir` adds it where a test needs it).
 
     Returns:
         ``out``.
@@ -104,7 +108,9 @@ def write_tiny_model(out: Path, fusion: str, keep_checkpoint: bool = False, veri
         eval_json.write_text(json.dumps(TINY_EVAL))
         if out.exists():
             shutil.rmtree(out)
-        export_model(ckpt, out, eval_json=eval_json, verify=verify, model_version=f"tiny-{fusion}")
+        export_model(
+            ckpt, out, eval_json=eval_json, verify=verify, model_version=f"tiny-{fusion}", select_graph=select_graph
+        )
     if not keep_checkpoint:
         (out / CHECKPOINT_FILE).unlink(missing_ok=True)
     return out
