@@ -98,7 +98,7 @@ class FeatureArrays:
             data_dir: folder written by ``cbp-prio generate``.
             features: feature configuration (the cache is keyed by it).
             workers: processes building missing cache files.
-            max_scenes: keep only the first scenes (shards in order).
+            max_scenes: keep only the first scenes (shards in order; only the shards needed are built).
             progress: show a progress bar.
 
         Returns:
@@ -106,12 +106,15 @@ class FeatureArrays:
         """
         from tqdm import tqdm
 
-        from cbp_prio.sources.shards import list_shards
+        from cbp_prio.sources.shards import list_shards, load_index
 
         root = Path(data_dir)
         shards = list_shards(root)
         if not shards:
             raise FileNotFoundError(f"{root}: no scene shards (run `cbp-prio generate --out {root}` first)")
+        if max_scenes is not None:  # only the leading shards that hold the first max_scenes are built
+            counts = np.cumsum([int(r["num_scenes"]) for r in load_index(root)["shards"]])
+            shards = shards[: int(np.searchsorted(counts, max_scenes)) + 1]
         cache = _cache_dir(root, features)
         cache.mkdir(exist_ok=True)
         targets = [cache / s.name for s in shards]
@@ -119,7 +122,7 @@ class FeatureArrays:
         if todo:
             with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
                 list(tqdm(pool.map(_build_one, todo), total=len(todo), desc="features", disable=not progress))
-        merged = cache / f"all-{len(shards)}"
+        merged = cache / f"all-{len(shards)}"  # the first len(shards) shards of the index
         if not (merged / "complete").exists():
             _merge(targets, merged)
         arrays = {p.stem: np.load(p, mmap_mode="r") for p in sorted(merged.glob("*.npy"))}
