@@ -369,11 +369,21 @@ class ModeQueries:
 
         Returns:
             The queries.
+
+        Raises:
+            SceneError: a mode reaches farther than `MAX_DISTANCE_M` from the ego (ego frame: from the origin).
         """
         if marginal.batch_shape != ():
             raise ValueError(f"ModeQueries.of: expected one agent's mixture, got batch shape {marginal.batch_shape}")
         top = marginal.top_k(k)
-        return ModeQueries(top.means.astype(np.float64), top.mode_probs().astype(np.float64), int(agent_index))
+        xy = top.means.astype(np.float64)
+        reach = float(np.abs(xy).max()) if xy.size else 0.0
+        if not reach <= MAX_DISTANCE_M:
+            raise SceneError(
+                f"scene: the model's predicted modes of agent index {agent_index} reach {reach:.3g} m from the ego, "
+                f"beyond the runtime's bound {MAX_DISTANCE_M:g} m (the scene is outside what the model represents)"
+            )
+        return ModeQueries(xy, top.mode_probs().astype(np.float64), int(agent_index))
 
 
 @dataclass(frozen=True)

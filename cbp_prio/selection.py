@@ -470,6 +470,11 @@ def _fused_final_rows(graph_chosen: NDArrayInt, chosen: NDArrayInt) -> NDArrayIn
     return np.array([row[int(c)] for c in chosen.tolist()], dtype=np.int64)
 
 
+def _ego_now(scene: Scene) -> NDArrayFloat:
+    """(2,) the ego's current position: the origin of the model's ego frame (plans are bounded around it)."""
+    return np.asarray(scene.history_xy[scene.ego_index, -1], dtype=np.float64)
+
+
 def _encoded_for(scene: Scene, predictor: Predictor, selection: Selection | None) -> EncodedScene:
     cached = None if selection is None else selection.encoded
     if (
@@ -506,12 +511,11 @@ def predict_conditional(
     if not isinstance(scene, Scene):
         raise SceneError(f"scene: expected a cbp_prio.Scene, got {type(scene).__name__}")
     pred = _predictor(predictor)
-    plans = check_trajectories("ego_plans", ego_plans, pred.future_steps)
+    plans = check_trajectories("ego_plans", ego_plans, pred.future_steps, origin_xy=_ego_now(scene))
     ids = np.asarray(selection.selected_ids, dtype=np.int64)
     if ids.size == 0:
         return pred.empty_gmm((plans.shape[0], 0))
     encoded = _encoded_for(scene, pred, selection)
-    plans = check_trajectories("ego_plans", plans, pred.future_steps, origin_xy=encoded.frame.origin_xy)
     index = encoded.indices_of(ids)
     gmm = pred.conditional(encoded, 0, encoded.frame.to_ego(plans), index)
     return pred.to_world(encoded, gmm)
@@ -550,7 +554,7 @@ def influence(
     if not isinstance(scene, Scene):
         raise SceneError(f"scene: expected a cbp_prio.Scene, got {type(scene).__name__}")
     pred = _predictor(predictor)
-    plans = check_trajectories("ego_plans", ego_plans, pred.future_steps)
+    plans = check_trajectories("ego_plans", ego_plans, pred.future_steps, origin_xy=_ego_now(scene))
     feats: SceneFeatures = pred.features(scene)
     kept_ids = scene.ids[feats.agent_index].astype(np.int64)
     ids = kept_ids[1:] if agent_ids is None else np.asarray(agent_ids, dtype=np.int64).reshape(-1)
@@ -559,7 +563,6 @@ def influence(
     if np.any(ids == scene.ego_id):
         raise SceneError("agent_ids: the ego cannot be scored against its own plans")
     encoded = pred.encode(scene, feats)
-    plans = check_trajectories("ego_plans", plans, pred.future_steps, origin_xy=encoded.frame.origin_xy)
     index = encoded.indices_of(ids)
     out = pred.conditional_and_marginal(encoded, 0, encoded.frame.to_ego(plans), index)
     kl = kl_matrix(out.conditional, out.marginal, num_samples, np.random.default_rng(seed), estimator)

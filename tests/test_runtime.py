@@ -356,6 +356,24 @@ def test_plans_far_away_are_a_scene_error_naming_the_argument(predictor: Predict
     assert np.isfinite(cbp_prio.predict_conditional(scene, sel, ok, predictor=predictor).means).all()
 
 
+def test_far_plans_are_refused_even_when_nothing_is_predicted(predictor: Predictor) -> None:
+    """Budget 0 / ego alone: no graph runs, but plans 1e6 m away are still a named error (found by the fuzz)."""
+    scene = synthetic_scene(6, seed=28)
+    sel = cbp_prio.select(scene, 0, predictor=predictor)
+    plans = np.repeat(scene.current_xy[scene.ego_index][None, None], predictor.future_steps, axis=1) + 1e6
+    with pytest.raises(SceneError, match="ego_plans: query 0 step 0 lies more than"):
+        cbp_prio.predict_conditional(scene, sel, plans, predictor=predictor)
+    with pytest.raises(SceneError, match="ego_plans: query 0 step 0 lies more than"):
+        cbp_prio.influence(scene, plans, predictor=predictor, agent_ids=np.zeros(0, np.int64))
+
+
+def test_mode_queries_beyond_the_bound_name_the_scene() -> None:
+    F = 40
+    far = TrajectoryGMM(np.zeros(2), np.full((2, F, 2), 2 * MAX_DISTANCE_M), np.zeros((2, F, 2)), np.zeros((2, F)))
+    with pytest.raises(SceneError, match="scene: the model's predicted modes of agent index 3 reach"):
+        ModeQueries.of(far, 3)
+
+
 # ---------------------------------------------------------------------- defect 5: ids vs the MARGINAL marker
 def test_uint64_ids_beyond_int64_are_refused() -> None:
     kwargs = synthetic_scene(3, seed=26).to_arrays()
