@@ -3,7 +3,8 @@
 Each checkpoint is exported with `export.onnx_export.export_model` (no verification) into a
 temporary folder; the two query-head graphs then run on the same random inputs of the deployment
 size (Q = 7 queries: the marginal and the top-6 ego modes; N = 63 predicted agents; A = 64),
-interleaved call by call so that machine load affects both alike. The ratio new / old is the
+interleaved call by call so that machine load affects both alike. A models folder that already
+holds ``cbp_query_head.onnx`` (e.g. the shipped model) is timed as it is, not re-exported. The ratio new / old is the
 figure to read; absolute times depend on the load (printed with them).
 """
 
@@ -41,7 +42,7 @@ def compare(
     """Median query-head latency of two checkpoints, measured interleaved.
 
     Args:
-        old: the reference ``model.pt`` (or a folder holding it).
+        old: the reference ``model.pt``, or a models folder (its own graph is used when present).
         new: the candidate.
         queries: Q.
         predicted: N (A = N + 1 agents).
@@ -60,8 +61,10 @@ def compare(
     with tempfile.TemporaryDirectory() as tmp:
         for i, ckpt in enumerate((old, new)):
             _, config, _ = load_model(ckpt)
-            out = Path(tmp) / str(i)
-            export_model(ckpt, out, verify=False)
+            out = Path(ckpt) if Path(ckpt).is_dir() else Path(ckpt).parent
+            if not (Path(ckpt).is_dir() and (out / "cbp_query_head.onnx").exists()):
+                out = Path(tmp) / str(i)
+                export_model(ckpt, out, verify=False)
             opts = ort.SessionOptions()
             opts.intra_op_num_threads = 1
             opts.inter_op_num_threads = 1

@@ -390,18 +390,15 @@ class CBPModel(nn.Module):
                     gap.reshape(B, Q, N, -1) / self.pos_scale,
                     torch.stack([dev_x, dev_y], -1).reshape(B, Q, N, -1) / 10.0,
                 ]
-            q_in = torch.cat(
-                [
-                    *parts,
-                    q_now / self.pos_scale,
-                    dist / self.pos_scale,
-                    is_self[..., None],
-                    q_emb[:, :, None, :].expand(B, Q, N, D),
-                ],
-                dim=-1,
-            )
+            geom = torch.cat([*parts, q_now / self.pos_scale, dist / self.pos_scale, is_self[..., None]], dim=-1)
+            # the encoder's first layer on [geometry, query embedding], with the embedding's part
+            # applied once per query instead of once per (query, target) pair (same math)
+            enc_in: nn.Linear = self.query_encoder[0]  # type: ignore[assignment]
+            g = geom.shape[-1]
+            pre = nn.functional.linear(geom, enc_in.weight[:, :g], enc_in.bias)
+            pre = pre + nn.functional.linear(q_emb, enc_in.weight[:, g:])[:, :, None, :]
             conditional = (query_agent >= 0).to(agent_emb.dtype)[:, :, None, None]
-            q_feat = self.query_encoder(q_in) * conditional
+            q_feat = self.query_encoder[2](torch.relu(pre)) * conditional
             if self.n_lags:
                 progress = self._query_progress(query_xy, q_xy, torch.gather(agent_speed, 1, q_idx))
                 progress = progress * conditional  # (B, Q, F, lags)

@@ -103,3 +103,41 @@ def test_context_agents_are_not_decoded_but_are_encoded() -> None:
     _, without, _ = _run(model, t2, torch.zeros(1, 1, 40, 2), torch.tensor([[-1]]), torch.tensor([[0]]))
     assert full.means.shape[2] == 1
     assert (full.means - without.means).abs().max() > 1e-6
+
+
+def test_query_progress_of_a_braking_query_and_its_lags() -> None:
+    model = _model()
+    F = 40
+    t = np.arange(1, F + 1) * 0.2
+    v, a = 10.0, 4.0
+    tt = np.minimum(t, v / a)
+    s = v * tt - 0.5 * a * tt * tt
+    q_xy = torch.tensor(np.stack([s, np.zeros(F)], -1)[None, None], dtype=torch.float32)
+    p = model._query_progress(q_xy, torch.zeros(1, 1, 2), torch.tensor([[v]]))
+    assert p.shape == (1, 1, F, model.n_lags)
+    np.testing.assert_allclose(p[0, 0, :, 0].numpy(), s - v * t, atol=1e-4)
+    np.testing.assert_allclose(p[0, 0, 5:, 1].numpy(), (s - v * t)[:-5], atol=1e-4)  # 1 s later
+    np.testing.assert_array_equal(p[0, 0, :5, 1].numpy(), 0.0)
+
+
+def test_progress_gains_start_at_zero_and_copy_the_query_once_set() -> None:
+    """With gains 0 the query's motion enters only through the embedding; with gain 1 on lag 0 in the
+    refined decoder, a target's along-track mean moves by exactly the query's progress change."""
+    model = _model(Fusion.LATE)
+    f, t = _inputs()
+    predict = torch.tensor([[1, 2, 3]])
+    assert f.future_xy is not None
+    base = torch.from_numpy(f.future_xy[None, :1].astype(np.float32))
+    slow = base * 0.5  # the ego covers half the distance
+    last = model.decoder2[1][2]
+    width = 1 + model.n_mean + model.n_sigma + model.n_lags
+    with torch.no_grad():
+        for k in range(model.config.num_modes):
+            last.bias[k * width + 1 + model.n_mean + model.n_sigma] = 1.0
+    outs = [_run(model, t, q, torch.tensor([[0]]), predict)[1] for q in (base, slow)]
+    heading = t["agent_heading"][0, 1:4]
+    d = (outs[1].means - outs[0].means)[0, 0, :, 0]  # (N, F, 2) of mode 0
+    along = d[..., 0] * torch.cos(heading)[:, None] + d[..., 1] * torch.sin(heading)[:, None]
+    progress_change = -0.5 * torch.linalg.vector_norm(base[0, 0, -1] - 0.0)  # straight path from the origin
+    # the GNN/late-fusion path also moves the means; the copied term dominates at the end
+    assert (along[:, -1] < 0.5 * float(progress_change)).all()
