@@ -146,14 +146,38 @@ def _expected_features(p: _Quadratic) -> Tensor:
     return torch.cat([ex2, ey2, exy, -p.mx, -p.my], dim=-1)
 
 
+def variational_kl_to_row(rows: tuple[Tensor, Tensor, Tensor, Tensor], base: int = 0) -> Tensor:
+    """Closed-form variational KL of every row of a mixture batch from one row (Hershey & Olsen 2007).
+
+    ``KL[rows[r, n] || rows[base, n]]`` for all r, n: the estimate of
+    ``cbp_prio.interactivity.kl_matrix(..., estimator="variational")``, centred on the base row's
+    mean trajectory per target as there. All rows are prepared in one pass (the base row's
+    quadratic form is a slice of it), so the query head's (1 + Q)-row output is used as it comes.
+
+    Args:
+        rows: (logits (R, N, K), means (R, N, K, F, 2), log_sigmas (R, N, K, F, 2), rho (R, N, K, F)).
+        base: the row compared against (its own KL is 0 up to rounding).
+
+    Returns:
+        (R, N) estimates [nats].
+    """
+    probs = torch.softmax(rows[0][base], dim=-1)  # (N, K)
+    centre = (probs[..., None, None] * rows[1][base]).sum(dim=-3)[:, None]  # (N, 1, F, 2)
+    pp = _quadratic(*rows, centre=centre)
+    ef = _expected_features(pp)  # (R, N, K, D)
+    neg_h = pp.neg_entropy[..., None]
+    kl_pp = neg_h - (pp.c[..., None, :] - torch.matmul(ef, pp.W.transpose(-1, -2)))  # (R, N, K, K)
+    kl_pq = neg_h - (pp.c[base][None, :, None, :] - torch.matmul(ef, pp.W[base].transpose(-1, -2)[None]))
+    num = torch.logsumexp(pp.log_w[..., None, :] - kl_pp, dim=-1)
+    den = torch.logsumexp(pp.log_w[base][None, :, None, :] - kl_pq, dim=-1)
+    return (torch.exp(pp.log_w) * (num - den)).sum(dim=-1)
+
+
 def variational_kl(
     p: tuple[Tensor, Tensor, Tensor, Tensor],
     q: tuple[Tensor, Tensor, Tensor, Tensor],
 ) -> Tensor:
-    """Closed-form variational KL[p || q] between trajectory GMMs (Hershey & Olsen 2007).
-
-    The same estimate as ``cbp_prio.interactivity.kl_matrix(..., estimator="variational")``, centred
-    on q's mean trajectory per target as there.
+    """Closed-form variational KL[p || q] between trajectory GMMs (`variational_kl_to_row` with q as row 0).
 
     Args:
         p: (logits (Q, N, K), means (Q, N, K, F, 2), log_sigmas (Q, N, K, F, 2), rho (Q, N, K, F)).
@@ -162,17 +186,8 @@ def variational_kl(
     Returns:
         (Q, N) estimates [nats].
     """
-    q_probs = torch.softmax(q[0], dim=-1)  # (N, K)
-    centre = (q_probs[..., None, None] * q[1]).sum(dim=-3)[:, None]  # (N, 1, F, 2)
-    pp = _quadratic(*p, centre=centre)
-    qq = _quadratic(*q, centre=centre)
-    ef = _expected_features(pp)  # (Q, N, K, D)
-    neg_h = pp.neg_entropy[..., None]
-    kl_pp = neg_h - (pp.c[..., None, :] - torch.matmul(ef, pp.W.transpose(-1, -2)))  # (Q, N, K, K)
-    kl_pq = neg_h - (qq.c[None, :, None, :] - torch.matmul(ef, qq.W.transpose(-1, -2)[None]))
-    num = torch.logsumexp(pp.log_w[..., None, :] - kl_pp, dim=-1)
-    den = torch.logsumexp(qq.log_w[None, :, None, :] - kl_pq, dim=-1)
-    return (torch.exp(pp.log_w) * (num - den)).sum(dim=-1)
+    rows = tuple(torch.cat([b[None], a], dim=0) for a, b in zip(p, q, strict=True))
+    return variational_kl_to_row(rows, 0)[1:]  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------------- the graph
@@ -266,10 +281,8 @@ class SelectGraph(nn.Module):
         )[None]
         candidates = every[:, 1:]  # (1, C)
         out = self._head(emb, agent_xy, agent_heading, agent_speed, query_xy, query_agent, candidates)
-        cond = tuple(t[0, 1:] for t in out)  # (Q, C, ...)
-        base = tuple(t[0, 0] for t in out)  # (C, ...)
-        kl = variational_kl(cond, base)  # type: ignore[arg-type]
-        scores = torch.matmul(weights[None], kl)  # (1, C)
+        kl = variational_kl_to_row(tuple(t[0] for t in out), 0)  # type: ignore[arg-type]  # (1 + Q, C)
+        scores = torch.matmul(torch.cat([torch.zeros(1, dtype=weights.dtype), weights])[None], kl)  # (1, C)
         _, order = torch.topk(scores, select_slots.shape[1], dim=1)  # (1, S)
         final = self._head(emb, agent_xy, agent_heading, agent_speed, query_xy[:, :1], query_agent[:, :1], order + 1)
         return (emb, *marg, scores, order, *final)

@@ -152,3 +152,23 @@ def test_variational_kl_equals_the_numpy_estimator() -> None:
     got = variational_kl(t(p), t(q)).numpy()  # type: ignore[arg-type]
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
     assert np.all(np.abs(got) > 1e-3)  # a non-trivial comparison (not all zeros)
+
+
+def test_bench_json_has_the_issue_layout(predictor: Predictor) -> None:
+    from cbp_prio.bench.select import bench_plans, bench_select, issue_json
+
+    rows = bench_select({"onnxruntime": predictor}, [6], [2], repeats=2, warmup=1)
+    assert rows[0]["onnxruntime_stages_ms"]["fused"] > 0.0
+    doc = issue_json({"select": rows, "plans_onnxruntime": bench_plans(predictor, 4, 2, num_agents=6, budget=2)}, 4)
+    assert set(doc) == {"cases", "predict_conditional"}
+    assert set(doc["cases"][0]) == {
+        "agents",
+        "budget",
+        "ort_p50_ms",
+        "ort_p99_ms",
+        "torch_p50_ms",
+        "torch_p99_ms",
+        "stages_ms",
+    }
+    assert doc["cases"][0]["torch_p50_ms"] is None and doc["cases"][0]["ort_p50_ms"] > 0
+    assert set(doc["predict_conditional"]) == {"plans_1_ms", "plans_4_ms"}
