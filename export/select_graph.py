@@ -416,7 +416,6 @@ def verify_select_graph(
             or a score differs by more than `SCORE_RTOL` (relative), or an output is not finite.
     """
     from cbp_prio.interactivity import mutual_information
-    from cbp_prio.runtime import MARGINAL
 
     pred = predictor
     checks = []
@@ -430,16 +429,13 @@ def verify_select_graph(
         for key, value in arrays.items():
             if not np.isfinite(value).all():
                 raise ExportVerificationError(f"select graph, case {name}: output {key} is not finite")
-        F = pred.future_steps
-        marg = pred.predict_ego_frame(enc, np.zeros((1, F, 2)), np.array([MARGINAL]), np.arange(A))[0]
-        top = marg[0].top_k(fused.top_modes)
-        q_xy = np.concatenate([np.zeros((1, F, 2), np.float32), top.means])
-        q_agent = np.array([MARGINAL] + [0] * top.means.shape[0], dtype=np.int64)
+        marg = pred.marginal(enc)  # (A,): every agent predicted, as select does
+        queries = pred.mode_queries(enc, 0, fused.top_modes, marginal=marg[0])
         cand = np.arange(1, A, dtype=np.int64)
-        out = pred.predict_ego_frame(enc, q_xy, q_agent, cand)
-        mi = mutual_information(top.mode_probs(), out[1:], out[0], estimator="variational")
+        out = pred.conditional_and_marginal(enc, 0, queries.xy, cand)
+        mi = mutual_information(queries.weights, out.conditional, out.marginal, estimator="variational")
         order = np.argsort(-mi, kind="stable")[:S]
-        final = pred.predict_ego_frame(enc, np.zeros((1, F, 2)), np.array([MARGINAL]), cand[res.order])[0]
+        final = pred.marginal(enc, cand[res.order])
         check = SelectCheck(
             name=name,
             agents=A,
