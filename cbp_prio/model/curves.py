@@ -1,9 +1,10 @@
 """Learning curves of training runs from their ``metrics.jsonl``: ``python -m cbp_prio.model.curves``.
 
-Four panels over scene-samples seen (steps x batch size x processes): train and validation NLL;
+Five panels over scene-samples seen (steps x batch size x processes): train and validation NLL;
 validation minADE^6 with the controls' marginal / conditional wADE^6 and constant velocity; the
 controls' conditional gain and wrong-query gain (relative wADE^6 reductions); the brake test's
-median predicted follower shift. Several runs can be overlaid (``--run A --run B``).
+median predicted follower shift; the interventional endpoint-shift ratio and plan-conditional gain.
+Several runs can be overlaid (``--run A --run B``).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
 
     from cbp_prio.io_utils import atomic_path
 
-    fig, axes = plt.subplots(1, 4, figsize=(18, 4))
+    fig, axes = plt.subplots(1, 5, figsize=(22, 4))
     for i, run in enumerate(runs):
         name = labels[i] if labels else run.name
         rows = read_metrics(run)
@@ -72,7 +73,15 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
         axes[2].plot(*series("ctrl_lf_cross_gain"), "^-", label=f"{name} gain on leader/follower+crossing")
         axes[3].plot(*series("ctrl_brake_shift_m"), "o-", label=f"{name} predicted")
         axes[3].plot(*series("ctrl_brake_required_m"), ":", label=f"{name} required (kinematic)")
-    titles = ("NLL", "ADE [m]", "wADE6 reduction vs marginal", "brake test: follower shift [m]")
+        axes[4].plot(*series("ctrl_cf_shift_ratio"), "o-", label=f"{name} endpoint shift ratio")
+        axes[4].plot(*series("ctrl_cf_plan_gain"), "x--", label=f"{name} plan-conditional gain")
+    titles = (
+        "NLL",
+        "ADE [m]",
+        "wADE6 reduction vs marginal",
+        "brake test: follower shift [m]",
+        "interventional (SUMO branches)",
+    )
     for ax, title in zip(axes, titles, strict=True):
         ax.set_title(title)
         ax.set_xlabel("scene-samples")
@@ -80,6 +89,8 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
         ax.grid(alpha=0.3)
     axes[2].axhline(0.0, color="k", lw=0.5)
     axes[0].set_yscale("symlog")
+    axes[4].axhline(1.0, color="k", lw=0.5)
+    axes[4].axhline(0.0, color="k", lw=0.5)
     fig.tight_layout()
     with atomic_path(out) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
