@@ -39,6 +39,10 @@ def test_closest_mode_nll_hand_computed() -> None:
     valid2 = torch.tensor([[1.0, 0.0]], dtype=torch.float64)
     loss2, _ = closest_mode_nll(logits, means, log_sig, rho, truth, valid2)
     assert abs(float(loss2[0]) - (math.log(4.0) + math.log(2 * math.pi))) < 1e-9
+    # step_mean: the trajectory term is averaged over the valid steps, the mode term is not
+    loss3, _ = closest_mode_nll(logits, means, log_sig, rho, truth, valid, step_mean=True)
+    expected3 = math.log(4.0) + 0.5 * (2 * math.log(2 * math.pi) + 2 * math.log(2.0))
+    assert abs(float(loss3[0]) - expected3) < 1e-9
 
 
 def test_overlap_loss_hand_computed() -> None:
