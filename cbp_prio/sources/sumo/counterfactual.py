@@ -22,7 +22,8 @@ Interventions (`Intervention`), executed by TraCI while every other driver react
   third plan: ``LANE_CHANGE_LEFT`` / ``LANE_CHANGE_RIGHT`` (``changeLane`` to an existing neighbour
   lane that the ego may use, left preferred, held for the horizon) or, without a neighbour lane,
   ``STOP_BEFORE_JUNCTION`` (``setStop`` at the end of the ego's current lane when it can stop there
-  at ``stop_max_decel_mps2``); a scene where neither is possible (ego on a junction) has two plans.
+  at ``stop_max_decel_mps2`` and SUMO accepts the stop); a scene where neither is possible (ego on a
+  junction, or the stop too close to brake for) has two plans.
 - ``REMOVE``: agent j is removed from the simulation (the CausalAgents perturbation), for the
   ``max_removals`` agents nearest the ego (scene agents 1..; they are sorted by distance).
 - ``PLACEBO_REMOVE`` (a control, agent -1): the farthest probe (below) is removed. It cannot act on
@@ -346,8 +347,11 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
         traci.vehicle.changeLane(ego, traci.vehicle.getLaneIndex(ego) + step, cfg.lane_change_hold_s)
     elif plan.kind == Intervention.STOP_BEFORE_JUNCTION:
         lane = traci.vehicle.getLaneID(ego)
-        traci.vehicle.setStop(ego, traci.vehicle.getRoadID(ego), pos=traci.lane.getLength(lane) - 0.5,
-                              laneIndex=traci.vehicle.getLaneIndex(ego), duration=1e5)
+        try:
+            traci.vehicle.setStop(ego, traci.vehicle.getRoadID(ego), pos=traci.lane.getLength(lane) - 0.5,
+                                  laneIndex=traci.vehicle.getLaneIndex(ego), duration=1e5)
+        except traci.TraCIException:  # SUMO finds the stop too close to brake for: the plan is not feasible
+            return {"applied": False}
     elif removed is not None:
         traci.vehicle.remove(removed)
     n, f = len(tracked), future_frames
@@ -375,6 +379,7 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
     xy = np.where(present[..., None], xy, 0.0).astype(np.float32).transpose(1, 0, 2)
     q = 0 if plan.agent < 0 else plan.agent
     return {
+        "applied": True,
         "xy": xy,  # (n, F, 2)
         "valid": present.T.copy(),
         "query_speed": raw[:, q, 3].astype(np.float32),
@@ -507,6 +512,8 @@ def branch_scene(traci: Any, scene: Scene, cfg: InterventionConfig, network_kind
     if probes and cfg.placebo:
         plans.append(_Plan(Intervention.PLACEBO_REMOVE, -1))
     results = [_fork_branch(traci, p, vids, lengths, probes, probe_lengths, cfg, f) for p in plans]
+    plans = [p for p, r in zip(plans, results, strict=True) if r["applied"]]  # infeasible plans are dropped
+    results = [r for r in results if r["applied"]]
     a = len(vids)
     xy = np.stack([r["xy"] for r in results])
     valid = np.stack([r["valid"] for r in results])
