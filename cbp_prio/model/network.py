@@ -85,6 +85,23 @@ def _polynomial_basis(steps: int, degree: int, constant: bool) -> np.ndarray:
     return (q * math.sqrt(steps)).astype(np.float32)
 
 
+def _rows_matmul(coeff: Tensor, basis_t: Tensor) -> Tensor:
+    """(..., d) @ (d, F) -> (..., F): polynomial coefficients to steps as ONE GEMM over all rows.
+
+    Same sums as ``einsum("fd,...d->...f")``; written with a 2-D right operand because onnxruntime
+    runs ``basis @ coeff`` (batched (F, d) @ (d, 2) products) or the einsum as thousands of tiny
+    GEMMs (3-4x slower for the query head at Q x N = 7 x 63).
+    """
+    return torch.matmul(coeff, basis_t)
+
+
+def _progress_term(gains: Tensor, progress: Tensor) -> Tensor:
+    """``sum_l g[b,q,n,k,l] p[b,q,f,l]`` -> (B, Q, N, K, F), as one batched matmul per (b, q)."""
+    B, Q, N, K, L = gains.shape
+    out = torch.matmul(gains.reshape(B, Q, N * K, L), progress.transpose(-1, -2))  # (B, Q, N*K, F)
+    return out.reshape(B, Q, N, K, progress.shape[2])
+
+
 class MaskedAttention(nn.Module):
     """Multi-head attention with a key mask, an always-valid null token and an optional logit bias."""
 
@@ -403,19 +420,28 @@ class CBPModel(nn.Module):
                 progress = self._query_progress(query_xy, q_xy, torch.gather(agent_speed, 1, q_idx))
                 progress = progress * conditional  # (B, Q, F, lags)
 
-        h = tgt_emb[:, None].expand(B, Q, N, D)
         if q_feat is not None and fusion in (Fusion.EARLY, Fusion.EARLY_LATE):
+            h = tgt_emb[:, None].expand(B, Q, N, D)
             h = h + self.fuse(h + q_feat)
+        else:  # the first decoding's input does not depend on the query: decode it once
+            h = tgt_emb[:, None]  # (B, 1, N, D), broadcast over Q where the query enters
         raw1 = self._raw(self.decoder1, h)
-        first = self._gmm_from_raw(raw1, tgt_xy, cos, sin, tgt_speed, progress) if with_first else None
+        if progress is not None:  # the progress term makes the first decoding's means query-dependent
+            raw1 = raw1.expand(B, Q, *raw1.shape[2:])
+        first = None
+        if with_first:
+            g1 = self._gmm_from_raw(raw1, tgt_xy, cos, sin, tgt_speed, progress)
+            first = GMMTensors(*(t.expand(B, Q, *t.shape[2:]) for t in (g1.logits, g1.means, g1.log_sigmas, g1.rho)))
 
         # GNN refinement among the predicted agents: each node sees a summary of its first decoding
         probs = torch.softmax(raw1[..., 0], dim=-1)  # (B, Q, N, K)
         local_means = self._local_means(raw1, tgt_speed, self.summary_index, progress)  # (B, Q, N, K, S, 2)
         mean_traj = (probs[..., None, None] * local_means).sum(dim=3)  # (B, Q, N, S, 2)
-        node = h + self.traj_summary(torch.cat([mean_traj.reshape(B, Q, N, -1) / self.pos_scale, probs], dim=-1))
+        summary = torch.cat([mean_traj.reshape(B, mean_traj.shape[1], N, -1) / self.pos_scale, probs], dim=-1)
+        node = h + self.traj_summary(summary)
         if q_feat is not None and fusion in (Fusion.LATE, Fusion.EARLY_LATE):
             node = node + q_feat
+        node = node.expand(B, Q, N, D)
         rel_j = _to_local(tgt_xy[:, None, :, :], tgt_xy[:, :, None, :], cos[:, :, None], sin[:, :, None])  # (B,N,N,2)
         d_heading = tgt_heading[:, None, :] - tgt_heading[:, :, None]
         edges = torch.cat(
@@ -434,9 +460,10 @@ class CBPModel(nn.Module):
         key_mask = predict_valid[:, None].expand(B, Q, N).reshape(B * Q, N)
         msg, weights = self.gnn_attn(flat, flat, key_mask, bias)
         # edge features averaged with the attention weights; edges do not depend on the query
-        agg_edges = torch.einsum("bqhmn,bmnc->bqhmc", weights.reshape(B, Q, heads, N, N), edges)
-        agg_edges = agg_edges.reshape(B * Q, heads, N, 5)
-        msg = msg + self.edge_value(agg_edges.transpose(1, 2).reshape(B * Q, N, heads * 5))
+        # (one batched matmul over the target m: onnxruntime's Einsum is several times slower here)
+        w_m = weights.reshape(B, Q * heads, N, N).transpose(1, 2)  # (B, N_m, Q*heads, N_n)
+        agg_edges = torch.matmul(w_m, edges).reshape(B, N, Q, heads * 5).transpose(1, 2)  # (B, Q, N, heads*5)
+        msg = msg + self.edge_value(agg_edges.reshape(B * Q, N, heads * 5))
         node = node + msg.reshape(B, Q, N, D)
         node = node + self.gnn_ff(node)
         refined = self._gmm_from_raw(self._raw(self.decoder2, node), tgt_xy, cos, sin, tgt_speed, progress)
@@ -467,13 +494,13 @@ class CBPModel(nn.Module):
         """Mode means in each target's own frame at the given step indices: (B, Q, N, K, S, 2)."""
         B, Q, N, K = raw.shape[0], raw.shape[1], raw.shape[2], raw.shape[3]
         coeff = raw[..., 1 : 1 + self.n_mean].reshape(B, Q, N, K, self.config.poly_degree, 2)
-        offsets = torch.einsum("fd,bqnkdc->bqnkfc", self.mean_basis[steps], coeff) * 10.0
+        basis_t = self.mean_basis[steps].T * 10.0  # (degree, S)
         cv = speed[:, None, :, None, None] * self.time_s[steps]
-        lx = offsets[..., 0] + cv
+        lx = _rows_matmul(coeff[..., 0], basis_t) + cv
         if progress is not None and self.n_lags:
             s_end = 1 + self.n_mean + self.n_sigma
-            lx = lx + torch.einsum("bqnkl,bqfl->bqnkf", raw[..., s_end:], progress[:, :, steps])
-        return torch.stack([lx, offsets[..., 1]], dim=-1)
+            lx = lx + _progress_term(raw[..., s_end:], progress[:, :, steps])
+        return torch.stack([lx, _rows_matmul(coeff[..., 1], basis_t)], dim=-1)
 
     def _gmm_from_raw(
         self, raw: Tensor, tgt_xy: Tensor, cos: Tensor, sin: Tensor, speed: Tensor, progress: Tensor | None = None
@@ -489,22 +516,22 @@ class CBPModel(nn.Module):
         coeff = raw[..., 1 : 1 + self.n_mean].reshape(B, Q, N, K, self.config.poly_degree, 2)
         s_end = 1 + self.n_mean + self.n_sigma
         s_coeff = raw[..., 1 + self.n_mean : s_end].reshape(B, Q, N, K, self.config.sigma_degree + 1, 3)
-        offsets = torch.einsum("fd,bqnkdc->bqnkfc", self.mean_basis, coeff) * 10.0
+        basis_t = self.mean_basis.T * 10.0  # (degree, F)
         cv = speed[:, None, :, None, None] * self.time_s  # (B, 1, N, 1, F)
-        lx = offsets[..., 0] + cv
+        lx = _rows_matmul(coeff[..., 0], basis_t) + cv
         if progress is not None and self.n_lags:
-            lx = lx + torch.einsum("bqnkl,bqfl->bqnkf", raw[..., s_end:], progress)
-        ly = offsets[..., 1]
+            lx = lx + _progress_term(raw[..., s_end:], progress)
+        ly = _rows_matmul(coeff[..., 1], basis_t)
         c = cos[:, None, :, None, None]
         s = sin[:, None, :, None, None]
         x = tgt_xy[:, None, :, None, None, 0] + c * lx - s * ly
         y = tgt_xy[:, None, :, None, None, 1] + s * lx + c * ly
         means = torch.stack([x, y], dim=-1)
-        sig = torch.einsum("fd,bqnkdc->bqnkfc", self.sigma_basis, s_coeff)
+        sig = [_rows_matmul(s_coeff[..., i], self.sigma_basis.T) for i in range(3)]  # 3 x (B, Q, N, K, F)
         lo, hi = self.config.log_sigma_min, self.config.log_sigma_max
-        log_a = lo + (hi - lo) * torch.sigmoid(sig[..., 0] + 0.5)
-        log_b = lo + (hi - lo) * torch.sigmoid(sig[..., 1])
-        rho_l = 0.9 * torch.tanh(sig[..., 2])
+        log_a = lo + (hi - lo) * torch.sigmoid(sig[0] + 0.5)
+        log_b = lo + (hi - lo) * torch.sigmoid(sig[1])
+        rho_l = 0.9 * torch.tanh(sig[2])
         a2, b2 = torch.exp(2 * log_a), torch.exp(2 * log_b)
         ab = torch.exp(log_a + log_b) * rho_l
         sxx = c * c * a2 - 2 * c * s * ab + s * s * b2
