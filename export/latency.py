@@ -1,4 +1,4 @@
-"""Query-head latency of two checkpoints side by side (onnxruntime, one thread): ``python -m cbp_prio.model.latency``.
+"""Query-head latency of two checkpoints side by side (onnxruntime, one thread): ``python -m export.latency``.
 
 Each checkpoint is exported with `export.onnx_export.export_model` (no verification) into a
 temporary folder; the two query-head graphs then run on the same random inputs of the deployment
