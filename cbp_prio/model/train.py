@@ -383,7 +383,10 @@ def train(
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"{ckpt_path}: nothing to resume")
-        blob = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        try:  # weights only: a crafted checkpoint cannot run code on --resume (defect 6)
+            blob = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+        except Exception as e:  # any unpickling failure: not a usable checkpoint
+            raise ModelFileError(f"{ckpt_path}: not a weights-only checkpoint ({type(e).__name__}: {e})") from e
         if blob["config"] != config.to_dict():
             raise ValueError(f"{ckpt_path}: config differs from the one given; resume with the same arguments")
         model.load_state_dict(blob["model"])

@@ -65,6 +65,30 @@ def test_resume_refuses_a_different_config(tiny_data: Path, tmp_path: Path) -> N
         )
 
 
+class _Exploit:
+    """Unpickling this runs ``os.system`` (what a crafted checkpoint does under weights_only=False)."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[object, tuple[str]]:
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_resume_refuses_code_in_a_checkpoint(tiny_data: Path, tmp_path: Path) -> None:
+    from cbp_prio.errors import ModelFileError
+
+    cfg = tiny_config(steps=2, checkpoint_every=2, log_every=1)
+    marker = tmp_path / "pwned"
+    tmp_path.joinpath("run").mkdir()
+    torch.save({"config": cfg.to_dict(), "model": {}, "meta": _Exploit(marker)}, tmp_path / "run" / CHECKPOINT_NAME)
+    with pytest.raises(ModelFileError, match="not a weights-only checkpoint"):
+        train(tiny_data, tmp_path / "run", cfg, resume=True, progress=False)
+    assert not marker.exists()
+
+
 def test_warm_start_begins_where_the_model_left_off(tiny_data: Path, tmp_path: Path) -> None:
     cfg = tiny_config(steps=40, log_every=5, checkpoint_every=40)
     first = train(tiny_data, tmp_path / "first", cfg, progress=False)
