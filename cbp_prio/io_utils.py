@@ -19,6 +19,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO, Final
 
+import numpy as np
+
 TEMP_PREFIX: Final = ".tmp-"
 """Name prefix of the temp files and folders (a crashed writer's leftovers can be found by it)."""
 
@@ -177,3 +179,28 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
         for block in iter(lambda: fh.read(_HASH_BLOCK_BYTES), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def json_safe(obj: Any) -> Any:
+    """NaN/inf to None and numpy scalars/arrays to Python, recursively (strict JSON).
+
+    Args:
+        obj: nested dicts/lists/tuples of numbers, numpy scalars and arrays.
+
+    Returns:
+        The same structure with only JSON types (non-finite floats become None, keys become str).
+    """
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        v = float(obj)
+        return v if np.isfinite(v) else None
+    return obj

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shlex
 import sys
 from pathlib import Path
-from typing import Any, Final
+from typing import Final
+
+from cbp_prio.io_utils import json_safe
 
 HELP: Final = "score interactivity (mi, distance, hybrid, influence) against counterfactual SUMO labels"
 
@@ -33,16 +34,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
-def _clean(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    return x
-
-
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and write the JSON and the markdown page.
 
@@ -62,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     predictor = Predictor.load(args.model if args.model is not None else default_models_dir())
     result = run_bench(args.data, predictor, thresholds_from_args(args), max_scenes=args.max_scenes,
                        seed=args.seed, progress=not args.no_progress)
-    summary = _clean(result.summary)
+    summary = json_safe(result.summary)
     write_json_atomic(args.json, summary)
     md = args.markdown if args.markdown is not None else args.json.with_suffix(".md")
     figures = [] if args.no_figures else write_figures(result, md.parent, md.stem)

@@ -92,26 +92,8 @@ def _summary(values: np.ndarray) -> dict[str, Any]:
     }
 
 
-def _json_safe(obj: Any) -> Any:
-    """NaN/inf to None and numpy scalars to Python, recursively (strict JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        v = float(obj)
-        return v if np.isfinite(v) else None
-    return obj
-
-
 def _nan_back(obj: Any) -> Any:
-    """Inverse of `_json_safe` for rendering: None inside number lists back to NaN."""
+    """Inverse of `cbp_prio.io_utils.json_safe` for rendering: None inside number lists back to NaN."""
     if isinstance(obj, dict):
         return {k: _nan_back(v) for k, v in obj.items()}
     if isinstance(obj, list):
@@ -568,9 +550,9 @@ def write_report(out_dir: Path, results: Mapping[str, Any]) -> None:
         out_dir: the report folder.
         results: every number of the page (targets included).
     """
-    from cbp_prio.io_utils import write_json_atomic, write_text_atomic
+    from cbp_prio.io_utils import json_safe, write_json_atomic, write_text_atomic
     from cbp_prio.report.page import render_page
 
-    safe = _json_safe(dict(results))
+    safe = json_safe(dict(results))
     write_json_atomic(out_dir / "results.json", safe)
     write_text_atomic(out_dir / "README.md", render_page(_nan_back(safe)))
