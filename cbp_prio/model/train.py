@@ -251,6 +251,25 @@ def build_model(config: ExperimentConfig) -> CBPModel:
     return CBPModel(config.model, config.features)
 
 
+def _load_weights_only(source: Path | io.BytesIO, path: Path) -> Any:
+    """``torch.load(weights_only=True)`` on CPU: a crafted pickle cannot run code (defect 6).
+
+    Args:
+        source: the file or its bytes.
+        path: the file's path, for the error message.
+
+    Returns:
+        The unpickled tensors and plain data.
+
+    Raises:
+        ModelFileError: disallowed or corrupt content (torch raises UnpicklingError / RuntimeError).
+    """
+    try:
+        return torch.load(source, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ModelFileError(f"{path}: not a weights-only checkpoint ({type(e).__name__}: {e})") from e
+
+
 def load_model(
     path: str | os.PathLike[str], expected_sha256: str | None = None
 ) -> tuple[CBPModel, ExperimentConfig, dict[str, Any]]:
@@ -288,10 +307,7 @@ def load_model(
         raise ModelFileError(
             f"{p}: sha256 {digest[:16]}... does not match {source} {expected[:16]}... (corrupt or replaced checkpoint)"
         )
-    try:
-        blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises UnpicklingError / RuntimeError for disallowed or corrupt content
-        raise ModelFileError(f"{p}: not a weights-only checkpoint ({type(e).__name__}: {e})") from e
+    blob = _load_weights_only(io.BytesIO(data), p)
     if not isinstance(blob, dict) or "config" not in blob or "model" not in blob:
         raise ModelFileError(f"{p}: not a cbp-prio checkpoint (needs 'config' and 'model' entries)")
     config = ExperimentConfig.from_dict(blob["config"])
@@ -383,10 +399,7 @@ def train(
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"{ckpt_path}: nothing to resume")
-        try:  # weights only: a crafted checkpoint cannot run code on --resume (defect 6)
-            blob = torch.load(ckpt_path, map_location="cpu", weights_only=True)
-        except Exception as e:  # any unpickling failure: not a usable checkpoint
-            raise ModelFileError(f"{ckpt_path}: not a weights-only checkpoint ({type(e).__name__}: {e})") from e
+        blob = _load_weights_only(ckpt_path, ckpt_path)
         if blob["config"] != config.to_dict():
             raise ValueError(f"{ckpt_path}: config differs from the one given; resume with the same arguments")
         model.load_state_dict(blob["model"])
