@@ -8,6 +8,7 @@ checkpoints and the metrics log.
 
 from __future__ import annotations
 
+import datetime
 import io
 import json
 import math
@@ -217,6 +218,27 @@ def control_metrics(
     }
 
 
+def _load_features_once(
+    data_dir: str | os.PathLike[str],
+    config: ExperimentConfig,
+    rank: int,
+    world: int,
+    progress: bool,
+    max_scenes: int | None = None,
+) -> FeatureArrays:
+    """`FeatureArrays.load` with the cache built by rank 0 alone; the other ranks wait, then read it.
+
+    Without this every rank built every missing cache file (the work done ``world`` times over,
+    ~10 min wasted per fresh data folder on two cores).
+    """
+    if world > 1 and rank != 0:
+        torch.distributed.barrier()  # wait for rank 0's build
+    data = FeatureArrays.load(data_dir, config.features, max_scenes=max_scenes, progress=progress and rank == 0)
+    if world > 1 and rank == 0:
+        torch.distributed.barrier()  # the cache is complete: release the others
+    return data
+
+
 def _lr(step: int, config: ExperimentConfig) -> float:
     tc = config.train
     if step < tc.warmup_steps:
@@ -362,7 +384,8 @@ def train(
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     if world > 1 and not torch.distributed.is_initialized():
-        torch.distributed.init_process_group("gloo")
+        # rank 0 may spend minutes building the feature cache while the others wait at a barrier
+        torch.distributed.init_process_group("gloo", timeout=datetime.timedelta(hours=2))
     tc = config.train
     if tc.threads > 0:
         torch.set_num_threads(tc.threads)
@@ -370,7 +393,7 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / CHECKPOINT_NAME
 
-    data = FeatureArrays.load(data_dir, config.features, max_scenes=max_scenes, progress=progress and rank == 0)
+    data = _load_features_once(data_dir, config, rank, world, progress, max_scenes=max_scenes)
     n_val = max(1, min(256, data.num_scenes // 100))
     train_scenes = data.num_scenes - n_val
     if train_scenes < 1:
@@ -380,7 +403,7 @@ def train(
     if tc.interventional_fraction > 0:
         if interventional_data is None:
             raise ValueError("interventional_fraction > 0 needs interventional_data")
-        inter = FeatureArrays.load(interventional_data, config.features, progress=progress and rank == 0)
+        inter = _load_features_once(interventional_data, config, rank, world, progress)
 
     model = build_model(config)
     prior: dict[str, Any] = {}
