@@ -14,7 +14,7 @@ import json
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -75,9 +75,18 @@ def _merge(parts: Sequence[Path], merged: Path) -> None:
 
 @dataclass(frozen=True, eq=False)
 class FeatureArrays:
-    """All scenes of a data folder as stacked compact arrays (keys as `stack_features`)."""
+    """All scenes of a data folder as stacked compact arrays (keys as `stack_features`).
+
+    Attributes:
+        arrays: name -> (S, ...) array.
+        interacting: scene index -> (A',) bool, which agents lead, follow or cross one of the
+            scene's targets; filled by `sample_batch` the first time a scene needs it (it depends on
+            the scene alone, and recomputing it was a third of a training step); recomputed when a
+            batch pads the scene to more agents than A'.
+    """
 
     arrays: dict[str, np.ndarray]
+    interacting: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
 
     @property
     def num_scenes(self) -> int:
@@ -134,13 +143,16 @@ class FeatureArrays:
 def _interacting(
     xy: np.ndarray, heading: np.ndarray, fut: np.ndarray, fut_valid: np.ndarray, targets: np.ndarray
 ) -> np.ndarray:
-    """(A,) bool: agents that lead, follow or cross one of ``targets`` (`cbp_prio.model.pairs`)."""
-    from cbp_prio.model.pairs import PairConfig, crossing_matrix, leader_matrix
+    """(A,) bool: agents that lead, follow or cross one of ``targets`` (`cbp_prio.model.pairs`).
+
+    Only the targets' rows of the crossing test are computed (the same values as the full matrix's).
+    """
+    from cbp_prio.model.pairs import PairConfig, crossing_rows, leader_matrix
 
     cfg = PairConfig(path_stride=4)
     leads = leader_matrix(xy, heading, fut, fut_valid, cfg)
-    related = leads | leads.T | crossing_matrix(xy, fut, fut_valid, leads, cfg)
-    return np.asarray(related[targets].any(axis=0), bool)
+    related = leads[targets] | leads[:, targets].T | crossing_rows(xy, fut, fut_valid, leads, targets, cfg)
+    return np.asarray(related.any(axis=0), bool)
 
 
 def sample_batch(
@@ -223,7 +235,11 @@ def sample_batch(
                 pool = full
                 if rng.random() < interacting_query_fraction and cand.size:
                     if related is None:
+                        related = data.interacting.get(int(idx[b]))
+                    if related is None or related.size < A:  # a function of the scene alone: computed once
+                        # (pairwise values, so a longer padding A changes none of the scene's own entries)
                         related = _interacting(out["agent_xy"][b], out["agent_heading"][b], fut[b], fut_valid[b], cand)
+                        data.interacting[int(idx[b])] = related
                     inter = full[related[full]]
                     pool = inter if inter.size else full
                 q = int(rng.choice(pool))

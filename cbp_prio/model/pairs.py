@@ -23,7 +23,7 @@ from typing import Final
 
 import numpy as np
 
-from cbp_prio.array_types import NDArrayBool, NDArrayFloat
+from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
 
 PAIR_TYPES: Final = ("leader_follower", "crossing", "other")
 
@@ -104,22 +104,43 @@ def crossing_matrix(
     """Pairs whose paths come within ``crossing_m`` and that are not leader and follower.
 
     Args:
-        xy: (A, 2) current positions [m].
-        future_xy: (A, F, 2) known futures [m].
-        future_valid: (A, F) bool.
-        leads: (A, A) from `leader_matrix`.
-        config: thresholds.
+        xy, future_xy, future_valid, leads, config: as `crossing_rows`.
 
     Returns:
         (A, A) symmetric bool; the diagonal is False.
     """
+    return crossing_rows(xy, future_xy, future_valid, leads, np.arange(np.asarray(xy).shape[0]), config)
+
+
+def crossing_rows(
+    xy: NDArrayFloat,
+    future_xy: NDArrayFloat,
+    future_valid: NDArrayBool,
+    leads: NDArrayBool,
+    rows: NDArrayInt,
+    config: PairConfig | None = None,
+) -> NDArrayBool:
+    """The rows ``rows`` of `crossing_matrix`, computed for those rows only (the same values).
+
+    Args:
+        xy: (A, 2) current positions [m].
+        future_xy: (A, F, 2) known futures [m].
+        future_valid: (A, F) bool.
+        leads: (A, A) from `leader_matrix`.
+        rows: (R,) int agent indices.
+        config: thresholds.
+
+    Returns:
+        (R, A) bool, row r is agent ``rows[r]``'s crossing partners (never itself).
+    """
     cfg = PairConfig() if config is None else config
+    rows = np.asarray(rows, np.int64)
     pts, ok = _paths(np.asarray(xy, np.float64), future_xy, future_valid, cfg.path_stride)
-    d = np.linalg.norm(pts[:, None, :, None, :] - pts[None, :, None, :, :], axis=-1)  # (A, A, T, T)
-    both = ok[:, None, :, None] & ok[None, :, None, :]
+    d = np.linalg.norm(pts[rows, None, :, None, :] - pts[None, :, None, :, :], axis=-1)  # (R, A, T, T)
+    both = ok[rows, None, :, None] & ok[None, :, None, :]
     close = (np.where(both, d, np.inf).min(axis=(-1, -2))) < cfg.crossing_m
-    out = close & ~leads & ~leads.T
-    np.fill_diagonal(out, False)
+    out = close & ~leads[rows] & ~leads[:, rows].T
+    out[np.arange(rows.size), rows] = False
     return np.asarray(out, bool)
 
 

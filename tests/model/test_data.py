@@ -45,6 +45,20 @@ def test_rows_marginal_then_conditional_and_query_masked(arrays: FeatureArrays) 
     np.testing.assert_array_equal(b["query_xy"][:, 0], 0.0)
 
 
+def test_remembered_interacting_agents_give_the_same_batches(folder: Path) -> None:
+    """`FeatureArrays.interacting` only saves time: batches equal those of a fresh load (no memory)."""
+    warm = FeatureArrays.load(folder, tiny_config().features, workers=1, progress=False)
+    for step in range(6):  # overlapping scene sets, so remembered entries are reused across batch paddings
+        scenes = np.random.default_rng(step).choice(30, 6, replace=False)
+        fresh = FeatureArrays(warm.arrays)  # nothing remembered
+        a = sample_batch(fresh, scenes, np.random.default_rng(step), 20, 0.95, 4, 0.0, 1.0)
+        b = sample_batch(warm, scenes, np.random.default_rng(step), 20, 0.95, 4, 0.0, 1.0)
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert len(warm.interacting) > 6  # it did remember, across steps
+
+
 def test_uniform_queries_are_not_only_the_ego(arrays: FeatureArrays) -> None:
     rng = np.random.default_rng(0)
     b = sample_batch(arrays, np.arange(16), rng, 20, 0.95, queries_per_scene=4)

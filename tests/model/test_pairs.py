@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cbp_prio.model.pairs import PAIR_TYPES, braking_plan, leader_matrix, pair_types, transplant_motion
+from cbp_prio.model.pairs import (
+    PAIR_TYPES,
+    braking_plan,
+    crossing_matrix,
+    crossing_rows,
+    leader_matrix,
+    pair_types,
+    transplant_motion,
+)
 
 F, DT = 40, 0.2
 
@@ -30,6 +38,24 @@ def test_leader_matrix_finds_the_in_lane_leader_only() -> None:
     leads = leader_matrix(xy, heading, fut, valid)
     assert leads[0, 1] and not leads[1, 0]
     assert leads.sum() == 1
+
+
+def test_crossing_rows_are_the_rows_of_the_crossing_matrix() -> None:
+    xy, heading, fut, valid = _scene()
+    leads = leader_matrix(xy, heading, fut, valid)
+    full = crossing_matrix(xy, fut, valid, leads)
+    assert full[0, 3] and full[3, 0] and not full[0, 1]  # 3 crosses 0's path; the leader is not "crossing"
+    rows = np.array([3, 0, 4])
+    np.testing.assert_array_equal(crossing_rows(xy, fut, valid, leads, rows), full[rows])
+    rng = np.random.default_rng(0)  # random clutter: equal bit for bit, not only on the hand-made case
+    xy = rng.uniform(-40, 40, (12, 2))
+    heading = rng.uniform(-np.pi, np.pi, 12)
+    fut = xy[:, None] + np.cumsum(rng.normal(0, 1.5, (12, F, 2)), axis=1)
+    valid = rng.random((12, F)) > 0.2
+    leads = leader_matrix(xy, heading, fut, valid)
+    rows = np.array([5, 0, 11, 5])
+    expected = crossing_matrix(xy, fut, valid, leads)[rows]
+    np.testing.assert_array_equal(crossing_rows(xy, fut, valid, leads, rows), expected)
 
 
 def test_pair_types() -> None:
