@@ -84,12 +84,16 @@ def leader_matrix(
     dx = d[..., 0] * c[:, None] + d[..., 1] * s[:, None]
     dy = -d[..., 0] * s[:, None] + d[..., 1] * c[:, None]
     dh = np.abs(np.angle(np.exp(1j * (heading[None, :] - heading[:, None]))))
-    pts, ok = _paths(xy, future_xy, future_valid, 1)
-    # distance from i's path to j's current position
-    gap = np.linalg.norm(pts[:, None, :, :] - xy[None, :, None, :], axis=-1)  # (i, j, 1 + F)
-    gap = np.where(ok[:, None, :], gap, np.inf).min(axis=-1)
-    lateral = (np.abs(dy) < cfg.lane_half_width_m) | (gap < cfg.lane_half_width_m)
-    out = (dx > cfg.min_gap_m) & (dx <= cfg.max_gap_m) & (dh < cfg.max_heading_diff_rad) & lateral
+    ahead = (dx > cfg.min_gap_m) & (dx <= cfg.max_gap_m) & (dh < cfg.max_heading_diff_rad)
+    lateral = np.abs(dy) < cfg.lane_half_width_m
+    # else: j's current position within the lane width of i's path (a curved lane); computed only
+    # for the pairs where it decides the answer
+    ii, jj = np.nonzero(ahead & ~lateral)
+    if ii.size:
+        pts, ok = _paths(xy, future_xy, future_valid, 1)
+        gap = np.linalg.norm(pts[ii] - xy[jj][:, None, :], axis=-1)  # (pairs, 1 + F)
+        lateral[ii, jj] = np.where(ok[ii], gap, np.inf).min(axis=-1) < cfg.lane_half_width_m
+    out = ahead & lateral
     np.fill_diagonal(out, False)
     return np.asarray(out, bool)
 
@@ -136,9 +140,19 @@ def crossing_rows(
     cfg = PairConfig() if config is None else config
     rows = np.asarray(rows, np.int64)
     pts, ok = _paths(np.asarray(xy, np.float64), future_xy, future_valid, cfg.path_stride)
-    d = np.linalg.norm(pts[rows, None, :, None, :] - pts[None, :, None, :, :], axis=-1)  # (R, A, T, T)
-    both = ok[rows, None, :, None] & ok[None, :, None, :]
-    close = (np.where(both, d, np.inf).min(axis=(-1, -2))) < cfg.crossing_m
+    # bounding boxes of the paths (the current position is always valid): where the boxes are
+    # crossing_m apart along x or y, every point pair is too (|dx| <= the distance), so only the
+    # other pairs need their (T, T) distances; the result is the same as computing all of them
+    lo = np.where(ok[..., None], pts, np.inf).min(axis=1)  # (A, 2)
+    hi = np.where(ok[..., None], pts, -np.inf).max(axis=1)
+    box_gap = np.maximum(lo[None, :, :] - hi[rows, None, :], lo[rows, None, :] - hi[None, :, :])  # (R, A, 2)
+    rr, jj = np.nonzero((box_gap < cfg.crossing_m).all(axis=-1))
+    close = np.zeros((rows.size, pts.shape[0]), bool)
+    if rr.size:
+        ii = rows[rr]
+        d = np.linalg.norm(pts[ii][:, :, None, :] - pts[jj][:, None, :, :], axis=-1)  # (pairs, T, T)
+        both = ok[ii][:, :, None] & ok[jj][:, None, :]
+        close[rr, jj] = np.where(both, d, np.inf).min(axis=(-1, -2)) < cfg.crossing_m
     out = close & ~leads[rows] & ~leads[:, rows].T
     out[np.arange(rows.size), rows] = False
     return np.asarray(out, bool)
