@@ -234,12 +234,14 @@ def sample_batch(
             else:
                 pool = full
                 if rng.random() < interacting_query_fraction and cand.size:
-                    if related is None:
+                    if related is None:  # a function of the scene alone: computed once, then remembered
                         related = data.interacting.get(int(idx[b]))
-                    if related is None or related.size < A:  # a function of the scene alone: computed once
-                        # (pairwise values, so a longer padding A changes none of the scene's own entries)
-                        related = _interacting(out["agent_xy"][b], out["agent_heading"][b], fut[b], fut_valid[b], cand)
-                        data.interacting[int(idx[b])] = related
+                        if related is None or related.size < A:  # (pairwise values: a longer padding A
+                            # changes none of the scene's own entries)
+                            related = _interacting(
+                                out["agent_xy"][b], out["agent_heading"][b], fut[b], fut_valid[b], cand
+                            )
+                            data.interacting[int(idx[b])] = related
                     inter = full[related[full]]
                     pool = inter if inter.size else full
                 q = int(rng.choice(pool))
