@@ -319,22 +319,30 @@ def format_label_stats(stats: dict[str, Any]) -> str:
     lines = [
         f"labels over {stats['scenes']} scenes, {stats['pairs']} labelled (ego, agent) pairs "
         f"(thresholds: reacts {stats['thresholds']['reacts_m']:g} m, affects {stats['thresholds']['affects_m']:g} m)",
-        f"  reacts to ego {stats['reacts_to_ego_fraction']:.3f}, affects ego {stats['affects_ego_fraction']:.3f}, "
-        f"either {stats['either_fraction']:.3f}",
     ]
+    if not stats["pairs"]:
+        lines.append("  no labelled pairs: the labels need REMOVE branches (this folder was made with --removals 0); "
+                     "the ego-plan branches and the sanity checks below are still there")
+    else:
+        lines.append(f"  reacts to ego {stats['reacts_to_ego_fraction']:.3f}, affects ego "
+                     f"{stats['affects_ego_fraction']:.3f}, either {stats['either_fraction']:.3f}")
     for title, key in (("distance band", "by_distance_band"), ("network kind", "by_network_kind")):
+        if not stats[key]:
+            continue
         lines.append(f"  by {title}:")
         for k, v in stats[key].items():
             lines.append(f"    {k:>12}: pairs {v['pairs']:6d}  reacts {v['reacts_to_ego']:.3f}  "
                          f"affects {v['affects_ego']:.3f}  either {v['either']:.3f}")
-    lines.append("  agents moved per ego plan: " + ", ".join(
-        f"{k} {v['moved_fraction']:.3f}" for k, v in stats["by_ego_plan"].items()))
+    if stats["pairs"]:
+        lines.append("  agents moved per ego plan: " + ", ".join(
+            f"{k} {v['moved_fraction']:.3f}" for k, v in stats["by_ego_plan"].items()))
     s = stats["sanity"]
     lines.append(f"  sanity: in-lane follower within 30 m reacts to a hard brake in "
                  f"{s['follower_brake_react_fraction']:.3f} of {s['follower_cases']} cases (want >= 0.9); "
                  "far probes (> 150 m, diverging route) react in "
                  f"{s['far_probe_react_fraction']:.3f} of {s['far_probe_cases']} (want ~0)")
-    lines.append(f"  noise floor: removing a far probe (placebo) moves {s['placebo_moved_fraction']:.3f} of "
-                 f"{s['placebo_cases']} labelled agents by more than the reacts threshold")
+    if s["placebo_cases"]:
+        lines.append(f"  noise floor: removing a far probe (placebo) moves {s['placebo_moved_fraction']:.3f} of "
+                     f"{s['placebo_cases']} labelled agents by more than the reacts threshold")
     lines.append(f"  labelling rate of the run that made the folder: {stats['rate_scenes_per_min']:.1f} scenes/min")
     return "\n".join(lines)

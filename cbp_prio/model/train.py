@@ -136,19 +136,35 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
 
 
 def _batch(
-    data: FeatureArrays, scenes: np.ndarray, rng: np.random.Generator, config: ExperimentConfig
+    data: FeatureArrays,
+    scenes: np.ndarray,
+    rng: np.random.Generator,
+    config: ExperimentConfig,
+    interventional: bool = False,
 ) -> dict[str, np.ndarray]:
+    """A training batch of ``scenes`` (`sample_batch` with the config's sampling fractions).
+
+    With ``interventional`` (counterfactual-branch scenes, `cbp_prio.model.interventional`) every
+    conditional row queries the ego and only rows that query the ego are trained: there the ego's
+    future is an exogenous plan, so those rows teach p(others | do(ego plan)); a marginal row, or a
+    row querying another agent, would teach that drivers (the ego among them) brake or swerve at
+    random, which is not the deployment marginal.
+    """
     tc = config.train
-    return sample_batch(
+    batch = sample_batch(
         data,
         scenes,
         rng,
         tc.max_targets,
         tc.conditional_fraction,
         tc.queries_per_scene,
-        tc.ego_query_fraction,
+        1.0 if interventional else tc.ego_query_fraction,
         tc.interacting_query_fraction,
     )
+    if interventional:
+        ego_row = (batch["query_agent"] == 0).astype(np.float32)  # (B, Q)
+        batch["target_valid"] = batch["target_valid"] * ego_row[:, :, None, None]
+    return batch
 
 
 class _Means:
@@ -499,7 +515,7 @@ def train(
         n_int = 0 if inter is None else int(round(tc.batch_size * tc.interventional_fraction))
         parts = [_batch(data, rng.integers(0, train_scenes, tc.batch_size - n_int), rng, config)]
         if inter is not None and n_int:
-            parts.append(_batch(inter, rng.integers(0, inter.num_scenes, n_int), rng, config))
+            parts.append(_batch(inter, rng.integers(0, inter.num_scenes, n_int), rng, config, interventional=True))
         batch = to_tensors(concat_batches(parts))
         for group in optim.param_groups:
             group["lr"] = _lr(step, config)

@@ -55,3 +55,20 @@ def test_thresholds_are_applied(scenario: dict[int, tuple[Scene, CounterfactualR
     assert not scene_labels(scene, rec, LabelThresholds(reacts_m=float(d) + 1.0)).reacts_to_ego[follower]
     with pytest.raises(ValueError):
         LabelThresholds(reacts_m=0.0)
+
+
+def test_stats_of_a_folder_without_removals_say_why_there_are_no_labels() -> None:
+    """A folder made with --removals 0 has no labelled pairs: the text says so instead of printing NaNs."""
+    from cbp_prio.causal.labels import format_label_stats
+
+    nan = float("nan")
+    stats = {
+        "scenes": 3, "pairs": 0, "reacts_to_ego_fraction": nan, "affects_ego_fraction": nan, "either_fraction": nan,
+        "by_distance_band": {}, "by_network_kind": {}, "by_ego_plan": {"brake": {"pairs": 0, "moved_fraction": nan}},
+        "sanity": {"follower_brake_react_fraction": 0.9, "follower_cases": 10, "far_probe_react_fraction": 0.0,
+                   "far_probe_cases": 4, "placebo_moved_fraction": nan, "placebo_cases": 0},
+        "thresholds": {"reacts_m": 1.0, "affects_m": 1.0}, "rate_scenes_per_min": 34.0,
+    }
+    text = format_label_stats(stats)
+    assert "--removals 0" in text and "nan" not in text
+    assert "0.900 of 10" in text

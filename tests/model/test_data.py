@@ -12,7 +12,7 @@ from model_helpers import following_scene, tiny_config
 
 from cbp_prio.model.data import FeatureArrays, concat_batches, sample_batch
 from cbp_prio.model.interventional import branch_scenes
-from cbp_prio.model.train import METRICS_NAME, train
+from cbp_prio.model.train import METRICS_NAME, _batch, train
 from cbp_prio.sources.shards import write_index, write_shard
 from cbp_prio.sources.sumo.counterfactual import Branch, Intervention
 
@@ -74,6 +74,19 @@ def test_concat_batches_pads_agents_and_lanes(arrays: FeatureArrays) -> None:
     assert both["agent_history"].shape[:2] == (6, A)
     assert both["agent_valid"][0].sum() == small["agent_valid"][0].sum()
     np.testing.assert_array_equal(both["query_agent"], np.concatenate([small["query_agent"], big["query_agent"]]))
+
+
+def test_interventional_batches_train_only_rows_that_query_the_ego(arrays: FeatureArrays) -> None:
+    """On branch scenes the ego's future is an exogenous plan: only p(others | do(ego plan)) rows train."""
+    cfg = tiny_config()
+    cfg = replace(cfg, train=replace(cfg.train, queries_per_scene=4, ego_query_fraction=0.0))
+    plain = _batch(arrays, np.arange(12), np.random.default_rng(0), cfg)
+    assert plain["target_valid"][:, 0].sum() > 0  # the marginal row trains on ordinary scenes
+    assert (plain["query_agent"][:, 1:] > 0).any()
+    b = _batch(arrays, np.arange(12), np.random.default_rng(0), cfg, interventional=True)
+    assert (b["query_agent"][:, 1:] == 0).all()  # every conditional row queries the ego
+    assert b["target_valid"][:, 0].sum() == 0  # no marginal row is trained
+    assert b["target_valid"][:, 1:].sum() > 0
 
 
 def test_training_mixes_interventional_data(folder: Path, tmp_path: Path) -> None:
