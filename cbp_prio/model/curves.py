@@ -34,6 +34,11 @@ def _samples_per_step(run: Path) -> int:
     return int(cfg["train"]["batch_size"])
 
 
+def _thousands(x: float, _pos: int) -> str:
+    """Tick label in thousands (``120k``): full sample counts overlap on a narrow panel."""
+    return f"{x / 1000:g}k" if x else "0"
+
+
 def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
     """Draw the four panels for the runs into ``out`` (PNG).
 
@@ -49,6 +54,7 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     from cbp_prio.io_utils import atomic_path
 
@@ -85,6 +91,7 @@ def plot(runs: list[Path], out: Path, labels: list[str] | None = None) -> Path:
     for ax, title in zip(axes, titles, strict=True):
         ax.set_title(title)
         ax.set_xlabel("scene-samples")
+        ax.xaxis.set_major_formatter(FuncFormatter(_thousands))
         ax.legend(fontsize=6)
         ax.grid(alpha=0.3)
     axes[2].axhline(0.0, color="k", lw=0.5)
