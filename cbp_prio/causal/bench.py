@@ -25,6 +25,9 @@ removal branch, that the model keeps):
   reported (``remove_non_causal_m``), against removing the same number of causal agents (chosen at
   random among the causal ones; ``remove_causal_m``; the evaluated agents then exclude those removed)
   and against removing that same (matched) number of non-causal agents (``remove_non_causal_matched_m``).
+- ``mi_nats_by_label``: the MI score of ``select`` (nats) of the labelled agents, median and quartiles
+  per causal label and for ``neither`` (an agent no ego plan moves and whose removal does not move the
+  ego: its MI should be near 0).
 """
 
 from __future__ import annotations
@@ -165,22 +168,50 @@ def _mean_xy(gmm: TrajectoryGMM) -> NDArrayFloat:
 
 
 def _strategy_orders(scene: Scene, lab_idx: NDArrayInt, predictor: Predictor, record: CounterfactualRecord,
-                     labels: SceneLabels, seed: int) -> dict[str, NDArrayInt]:
-    """Order (best first) of the labelled agents (positions into ``lab_idx``) per strategy."""
+                     labels: SceneLabels, seed: int) -> tuple[dict[str, NDArrayInt], NDArrayFloat]:
+    """Order (best first) of the labelled agents (positions into ``lab_idx``) per strategy, and their MI [nats].
+
+    The MI is NaN for a labelled agent that ``select`` did not score (beyond the model's agent cap).
+    """
     ids = scene.ids[lab_idx]
     orders: dict[str, NDArrayInt] = {}
+    mi = np.full(ids.shape, np.nan)
     for strategy in ("mi", "distance", "hybrid"):
         sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed)
         pos = {int(i): k for k, i in enumerate(sel.selected_ids)}
         rank = np.asarray([pos.get(int(i), len(pos)) for i in ids], dtype=np.float64)
         orders[strategy] = np.lexsort((labels.distance_m[lab_idx], rank)).astype(np.int64)
+        if strategy == "mi":
+            mi = np.asarray([sel.scores.get(int(i), np.nan) for i in ids], dtype=np.float64)
     plans = np.flatnonzero(np.isin(record.kind, [int(k) for k in EGO_PLANS]))
     xy = np.stack([_plan_xy(record, int(b), scene.dt_s) for b in plans])
     kl, kl_ids = influence(scene, xy, predictor, agent_ids=ids, seed=seed)
     score = dict(zip(kl_ids.tolist(), kl.mean(axis=0).tolist(), strict=True))
     s = np.asarray([score[int(i)] for i in ids])
     orders["influence"] = np.lexsort((labels.distance_m[lab_idx], -s)).astype(np.int64)
-    return orders
+    return orders, mi
+
+
+def _mi_by_label(mi: list[float], label_rows: list[tuple[bool, bool]]) -> dict[str, dict[str, float | int]]:
+    """Median and quartiles of the MI [nats] of the labelled agents, split by their causal label.
+
+    ``neither`` (no ego plan moves the agent and removing it does not move the ego) is where MI should be
+    near 0 (issue 15: median below 0.1 nats).
+    """
+    v = np.asarray(mi, dtype=np.float64)
+    rows = np.asarray(label_rows, dtype=bool).reshape(-1, 2)
+    groups = {
+        "neither": ~rows[:, 0] & ~rows[:, 1],
+        "reacts_to_ego": rows[:, 0],
+        "affects_ego": rows[:, 1],
+        "either": rows[:, 0] | rows[:, 1],
+    }
+    out: dict[str, dict[str, float | int]] = {}
+    for name, m in groups.items():
+        x = v[m & np.isfinite(v)]
+        q = np.percentile(x, [25, 50, 75]) if x.size else np.full(3, np.nan)
+        out[name] = {"pairs": int(x.size), "median": float(q[1]), "p25": float(q[0]), "p75": float(q[2])}
+    return out
 
 
 def _interventional(scene: Scene, enc: EncodedScene, predictor: Predictor, record: CounterfactualRecord,
@@ -307,6 +338,8 @@ def run_bench(
     inv: dict[str, list[float]] = {"non_causal": [], "causal": [], "non_causal_matched": []}
     inv_scenes = 0
     num_pairs = scenes = 0
+    mi_values: list[float] = []
+    mi_labels: list[tuple[bool, bool]] = []
     rng = np.random.default_rng(seed)
     bar = tqdm(total=total, unit="scene", disable=not progress)
     for scene, record, lab in iter_labels(data_dir, thresholds):
@@ -318,7 +351,9 @@ def run_bench(
         lab_idx = np.flatnonzero(lab.labelled & np.isin(scene.ids, enc.ids))
         num_pairs += int(lab_idx.size)
         if lab_idx.size:
-            orders = _strategy_orders(scene, lab_idx, predictor, record, lab, seed)
+            orders, mi = _strategy_orders(scene, lab_idx, predictor, record, lab, seed)
+            mi_values += mi.tolist()
+            mi_labels += list(zip(lab.reacts_to_ego[lab_idx].tolist(), lab.affects_ego[lab_idx].tolist(), strict=True))
             kind_acc = by_kind.setdefault(lab.network_kind, {s: {n: _Acc() for n in LABELS} for s in STRATEGIES})
             for s, order in orders.items():
                 for name in LABELS:
@@ -339,6 +374,7 @@ def run_bench(
         },
         "interventional": _interventional_summary(pairs),
         "non_causal_invariance": _invariance_summary(inv, inv_scenes),
+        "mi_nats_by_label": _mi_by_label(mi_values, mi_labels),
         "pairs": num_pairs,
         "scenes": scenes,
         "label_stats": label_stats(data_dir, thresholds, max_scenes=scenes),
@@ -528,5 +564,11 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
     for name in ("remove_non_causal", "remove_non_causal_matched", "remove_causal"):
         lines.append(f"| {name.replace('remove_', '')} | {nc[name + '_agents']} | {_f(nc[name + '_m'])} ± "
                      f"{_f(nc[name + '_se'])} | {_f(nc[name + '_signed_m'])} |")
+    mi = summary.get("mi_nats_by_label")
+    if mi:
+        lines += ["", "## MI of the labelled agents by causal label [nats]", "",
+                  "| label | agents | median | p25 | p75 |", "|---|---|---|---|---|"]
+        for name, m in mi.items():
+            lines.append(f"| {name} | {m['pairs']} | {_f(m['median'])} | {_f(m['p25'])} | {_f(m['p75'])} |")
     lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figures] + [""]
     return "\n".join(lines)

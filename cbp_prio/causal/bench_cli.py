@@ -69,5 +69,7 @@ def run(args: argparse.Namespace) -> int:
     nc = result.summary["non_causal_invariance"]
     print(f"non-causal invariance: remove non-causal {nc['remove_non_causal_m']:.3f} m, "
           f"remove causal {nc['remove_causal_m']:.3f} m")
+    mi = result.summary["mi_nats_by_label"]
+    print("MI median [nats]: " + ", ".join(f"{k} {v['median']:.3f} ({v['pairs']})" for k, v in mi.items()))
     print(f"wrote {args.json} and {md}")
     return 0

@@ -64,6 +64,10 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, tmp_path: Path) -> None
     assert "endpoint_shift_ratio" in iv and iv["pairs"] >= 0
     nc = res["non_causal_invariance"]
     assert "remove_non_causal_m" in nc and "remove_causal_m" in nc
+    mi = res["mi_nats_by_label"]
+    assert set(mi) == {"neither", "reacts_to_ego", "affects_ego", "either"}
+    assert mi["neither"]["pairs"] + mi["either"]["pairs"] == res["pairs"]  # every labelled agent is scored
+    assert mi["either"]["pairs"] >= max(mi["reacts_to_ego"]["pairs"], mi["affects_ego"]["pairs"])
     ls = res["label_stats"]
     assert 0.0 <= ls["reacts_to_ego_fraction"] <= 1.0 and 0.0 <= ls["affects_ego_fraction"] <= 1.0
     assert ls["rate_scenes_per_min"] > 0
