@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -175,14 +175,15 @@ def _strategy_orders(scene: Scene, lab_idx: NDArrayInt, predictor: Predictor, re
     """
     ids = scene.ids[lab_idx]
     orders: dict[str, NDArrayInt] = {}
-    mi = np.full(ids.shape, np.nan)
+    mi_scores: Mapping[int, float] = {}
     for strategy in ("mi", "distance", "hybrid"):
         sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed)
         pos = {int(i): k for k, i in enumerate(sel.selected_ids)}
         rank = np.asarray([pos.get(int(i), len(pos)) for i in ids], dtype=np.float64)
         orders[strategy] = np.lexsort((labels.distance_m[lab_idx], rank)).astype(np.int64)
         if strategy == "mi":
-            mi = np.asarray([sel.scores.get(int(i), np.nan) for i in ids], dtype=np.float64)
+            mi_scores = sel.scores
+    mi = np.asarray([mi_scores.get(int(i), np.nan) for i in ids], dtype=np.float64)
     plans = np.flatnonzero(np.isin(record.kind, [int(k) for k in EGO_PLANS]))
     xy = np.stack([_plan_xy(record, int(b), scene.dt_s) for b in plans])
     kl, kl_ids = influence(scene, xy, predictor, agent_ids=ids, seed=seed)
