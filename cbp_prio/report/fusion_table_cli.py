@@ -28,6 +28,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output stem: writes OUT.json and OUT.md")
     parser.add_argument("--max-scenes", type=int, default=None)
     parser.add_argument("--max-queries", type=int, default=8)
+    parser.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        metavar="LABEL=RUN",
+        help="also evaluate this run (model.pt or its folder) as a row named LABEL, e.g. the shipped model "
+        "trained with another recipe; repeatable",
+    )
+
+
+def _extra_runs(specs: list[str]) -> dict[str, Path]:
+    """``LABEL=RUN`` options → label → checkpoint path, with a clear error on a malformed one."""
+    out: dict[str, Path] = {}
+    for spec in specs:
+        label, sep, path = spec.partition("=")
+        if not sep or not label.strip() or not path.strip():
+            raise SystemExit(f"--extra {spec!r}: expected LABEL=RUN (a label, '=', a model.pt or run folder)")
+        run = Path(path)
+        if not (run / "model.pt").exists() and not (run.is_file() and run.suffix == ".pt"):
+            raise SystemExit(f"--extra {spec!r}: {run} is neither a model.pt nor a folder holding one")
+        out[label.strip()] = run
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,12 +66,15 @@ def run(args: argparse.Namespace) -> int:
     from cbp_prio.report.page import TABLE1_ROWS, table1_markdown
 
     runs = Path(args.runs)
+    extras = _extra_runs(args.extra)
     results: dict[str, dict[str, Any]] = {}
     for key, _ in TABLE1_ROWS:
         if (runs / key / "model.pt").exists():
             results[key] = evaluate(runs / key, args.data, max_scenes=args.max_scenes, max_queries=args.max_queries)
     if not results:
         raise SystemExit(f"{runs}: no variant run folders (none/, early/, late/, early_late/) with model.pt")
+    for label, run in extras.items():
+        results[label] = evaluate(run, args.data, max_scenes=args.max_scenes, max_queries=args.max_queries)
     out = Path(args.out)
     write_json_atomic(out.with_suffix(".json"), results)
     md = table1_markdown(results)

@@ -135,26 +135,56 @@ def table1_markdown(table: Mapping[str, Any]) -> str:
 
     Args:
         table: fusion variant (``none``, ``early``, ``late``, ``early_late``) → evaluation summary
-            (`cbp_prio.model.evaluate.summarise`); missing variants are left out.
+            (`cbp_prio.model.evaluate.summarise`); missing variants are left out; any other key is an
+            extra run (``fusion-table --extra LABEL=RUN``) shown after the variants under its key.
 
     Returns:
-        One row per variant (its prediction given the query's ground truth; for the non-conditional
-        model that is its marginal) and a constant-velocity row, ± standard errors.
+        One row per run (its prediction given the query's ground truth; for the non-conditional
+        model that is its marginal) and a constant-velocity row, ± standard errors; where the
+        summary has them, the controls of issue 15: the gain over the run's own marginal with the
+        true query and with the wrong-query control (``conditional_shuffled``: another agent's true
+        future) and the gain on leader/follower + crossing pairs.
     """
     lines = [
-        "| Method | wADE^6 (m) | minADE^6 (m) | minFDE^6 (m) | miss rate @2 m | pairs |",
-        "|---|---|---|---|---|---|",
+        "| Method | wADE^6 (m) | minADE^6 (m) | minFDE^6 (m) | miss rate @2 m | gain: true / wrong query "
+        "| gain: leader/follower + crossing | pairs |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    rows = [(label, table[key]["conditional"]) for key, label in TABLE1_ROWS if key in table]
+    labels = dict(TABLE1_ROWS)
+    keys = [key for key, _ in TABLE1_ROWS if key in table] + [key for key in table if key not in labels]
     cv = next(iter(table.values())).get("constant_velocity") if table else None
+    rows: list[tuple[str, Mapping[str, Any], Mapping[str, Any] | None]] = [
+        (labels.get(key, key), table[key]["conditional"], table[key]) for key in keys
+    ]
     if cv:
-        rows.append(("Constant velocity", cv))
-    for label, c in rows:
+        rows.append(("Constant velocity", cv, None))
+    for label, c, summary in rows:
         lines.append(
             f"| {label} | {_f(c.get('wade6'))} ± {_f(c.get('wade6_se'), 4)} | {_f(c.get('minade6'))} ± "
-            f"{_f(c.get('minade6_se'), 4)} | {_f(c.get('minfde6'))} | {_f(c.get('miss_rate'))} | {c.get('pairs', '')} |"
+            f"{_f(c.get('minade6_se'), 4)} | {_f(c.get('minfde6'))} | {_f(c.get('miss_rate'))} | "
+            f"{_gains(summary)} | {_pair_type_gain(summary)} | {c.get('pairs', '')} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _percent(x: Any) -> str:
+    text = _f(None if x is None else 100 * float(x), 1)
+    return text if text == "n/a" else f"{text} %"
+
+
+def _gains(summary: Mapping[str, Any] | None) -> str:
+    """'true % / wrong %' conditional wADE^6 reduction vs the run's marginal, '–' for baselines."""
+    if summary is None or "conditional_wade6_reduction" not in summary:
+        return "–"
+    return (
+        f"{_percent(summary['conditional_wade6_reduction'])} / "
+        f"{_percent(summary.get('conditional_shuffled_wade6_reduction'))}"
+    )
+
+
+def _pair_type_gain(summary: Mapping[str, Any] | None) -> str:
+    pair = (summary or {}).get("by_pair_type", {}).get("leader_follower+crossing")
+    return "–" if not pair else f"{_percent(pair.get('conditional_wade6_reduction'))} ({pair.get('pairs')} pairs)"
 
 
 def _table1(table: Mapping[str, Any] | None, source: str | None) -> list[str]:
