@@ -1,28 +1,49 @@
 #!/usr/bin/env bash
-# Reproduce the shipped model and its Table I from scratch on this CPU (about 2 hours on 2 cores):
-# data -> four fusion variants trained with the same budget -> Table I -> ship the best (late-fusion)
-# variant into cbp_prio/shipped_model/ -> ONNX export verified against torch.
+# Reproduce the shipped model (cbp-e7efbd972584) and Table I from scratch on this CPU, into runs/repro/
+# (the committed runs in training/ and reports/table1_runs/ are not touched until the final export):
+#   data -> the four Table I fusion variants (pre-issue-15 recipe) -> the issue-15 recipe on observational
+#   scenes (training/cbp_v2: a 23,440-step schedule stopped at step 5,800) -> fine-tune on counterfactual
+#   ego-plan branches (training/cbp_v3: 2,500 steps) -> evaluation, Table I, export into cbp_prio/shipped_model.
+# About 2 h of data, 4 x 42 min of variants side by side, ~3 h (v2) + 1 h (v3) of data-parallel training on
+# 2 cores. Every training step resumes exactly: rerun the script after an interruption (finished steps exit at once).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-STEPS=${STEPS:-1600}
-TEST_SCENES=${TEST_SCENES:-1000}
+OUT=${OUT:-runs/repro}
+VARIANT_STEPS=${VARIANT_STEPS:-1600}
+TEST_SCENES=${TEST_SCENES:-600}
+TORCHRUN=(env OMP_NUM_THREADS=1 .venv/bin/torchrun --standalone --nproc_per_node 2 -m cbp_prio.cli train)
+CONTROLS=(--control-data data/test --control-scenes 48 --control-counterfactuals data/cf-head)
 
-$PY -m cbp_prio.cli generate --out data/train --scenes 60000 --seed 1 --workers 2
-$PY -m cbp_prio.cli generate --out data/test --scenes 3000 --seed 1000 --workers 2
+# data/train (seed 1, 60,000 scenes), data/test (seed 1000, 3,000), data/cf-head (seed 1400, 50 counterfactual scenes)
+source training/prepare_data.sh
+$CBP counterfactuals --out data/cf-train --scenes 1000 --seed 7 --workers 2 --removals 0 --shard-size 50 --no-progress
+$PY -m cbp_prio.model.interventional --cf data/cf-train --out data/cf-train-scenes
 
-# the four variants of Table I, same steps, batch and seed; one thread each, run side by side
+resume_flag() { [[ -f "$1/checkpoint.pt" ]] && echo --resume || true; }
+
+# Table I: the four fusion variants, same steps, batch and seed, one thread each, side by side
 for fusion in early none late early_late; do
-  $PY -m cbp_prio.cli train --data data/train --out runs/table1/$fusion --fusion $fusion \
-      --steps "$STEPS" --threads 1 --checkpoint-every 200 --no-progress &
+  $PY -m cbp_prio.cli train --data data/train --out "$OUT/table1/$fusion" --fusion $fusion --legacy-recipe \
+      --steps "$VARIANT_STEPS" --threads 1 --checkpoint-every 200 --no-progress $(resume_flag "$OUT/table1/$fusion") &
 done
 wait
 
-$PY -m cbp_prio.cli fusion-table --data data/test --runs runs/table1 --out reports/table1 --max-scenes "$TEST_SCENES"
-$PY - <<'PYEOF'
-import json
-rows = json.load(open("reports/table1.json"))
-json.dump(rows["late"], open("reports/eval_shipped.json", "w"), indent=2)
-PYEOF
-# late fusion: best wADE, minADE and conditional gain of the four here; the export copies model.pt beside the graphs
-$PY -m export --checkpoint runs/table1/late/model.pt --out cbp_prio/shipped_model --eval-json reports/eval_shipped.json --data data/test
+# issue-15 recipe on observational scenes: the schedule of training/cbp_v2, stopped where that run was stopped
+"${TORCHRUN[@]}" --data data/train --out "$OUT/v2" --steps 23440 --warmup-steps 500 --batch-size 32 --threads 1 \
+  --checkpoint-every 100 --log-every 20 "${CONTROLS[@]}" --stop-at-step 5800 --no-progress $(resume_flag "$OUT/v2")
+
+# fine-tune on counterfactual ego-plan branches (half of each batch; only rows that query the ego are trained there)
+v3_init=(--init-from "$OUT/v2/checkpoint.pt")
+[[ -f "$OUT/v3/checkpoint.pt" ]] && v3_init=(--resume)
+"${TORCHRUN[@]}" --data data/train --out "$OUT/v3" "${v3_init[@]}" \
+  --steps 2500 --warmup-steps 50 --lr 5e-4 --seed 3 --batch-size 32 --threads 1 \
+  --interventional-data data/cf-train-scenes --interventional-fraction 0.5 \
+  --checkpoint-every 100 --log-every 20 "${CONTROLS[@]}" --no-progress
+
+$CBP evaluate --data data/test --model "$OUT/v3/model.pt" --max-scenes "$TEST_SCENES" --threads 1 \
+  --counterfactuals data/cf-head --json reports/eval_shipped.json
+$CBP fusion-table --data data/test --runs "$OUT/table1" --out reports/table1 --max-scenes "$TEST_SCENES" \
+  --extra "Early fusion, issue-15 recipe + counterfactual branches (shipped)=$OUT/v3/model.pt"
+$PY -m export --checkpoint "$OUT/v3/model.pt" --out cbp_prio/shipped_model --eval-json reports/eval_shipped.json \
+  --data data/test --av2 ../shared/fixtures/av2/0a1e6f0a-1817-4a98-b02e-db8c9327d151

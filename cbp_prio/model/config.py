@@ -38,10 +38,10 @@ class ModelConfig:
         query_relative: the query encoder also sees, per query step, the query's position relative
             to the target's constant-velocity position at the same time (time-aligned gap) and the
             query's deviation from its own constant velocity, both in the target's frame
-            (issue 15; False is the shipped model's encoding).
+            (issue 15; False is the legacy encoding of the Table I fusion runs).
         query_offset_lags: number of lags (0, 1 s, 2 s, ...) of the query's along-path progress
             deviation that each mode's along-track mean may copy with decoded gains (issue 15; 0 is
-            the shipped model's decoder).
+            the legacy decoder of the Table I fusion runs).
     """
 
     hidden: int = 96
@@ -70,7 +70,7 @@ class LossConfig:
         first_decoding_weight: weight of the NLL of the decoding before GNN refinement.
         step_mean: the closest mode's trajectory NLL is averaged over valid steps instead of
             summed, so the mode-probability term is not outweighed 40:1 (issue 15; False is the
-            shipped model's loss).
+            legacy loss of the Table I fusion runs).
     """
 
     overlap_weight: float = 0.0

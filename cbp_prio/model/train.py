@@ -368,6 +368,7 @@ def train(
     control_scenes: int = 64,
     interventional_data: str | os.PathLike[str] | None = None,
     control_counterfactuals: str | os.PathLike[str] | None = None,
+    stop_at_step: int | None = None,
 ) -> Path:
     """Train a CBP model.
 
@@ -391,10 +392,18 @@ def train(
         interventional_data: a shard folder of counterfactual-branch scenes
             (`cbp_prio.model.interventional`); ``config.train.interventional_fraction`` of every
             batch is drawn from it. Keep the folder fixed for the run so ``--resume`` is exact.
+        stop_at_step: stop after this step (checkpoint and ``model.pt`` written there) although the
+            schedule runs to ``config.train.steps``; ``resume`` later continues exactly as if the
+            run had not stopped (how a run stopped by hand is reproduced, e.g. ``training/cbp_v2``).
 
     Returns:
         Path of ``model.pt``.
+
+    Raises:
+        ValueError: ``stop_at_step`` below 1.
     """
+    if stop_at_step is not None and stop_at_step < 1:
+        raise ValueError(f"stop_at_step: expected a step >= 1, got {stop_at_step}")
     from tqdm import tqdm
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -509,7 +518,8 @@ def train(
     model.train()
     bar = tqdm(total=tc.steps, initial=start, desc="train", disable=not progress or rank != 0, smoothing=0.05)
     running = _Means()
-    for step in range(start, tc.steps):
+    end = tc.steps if stop_at_step is None else min(tc.steps, stop_at_step)
+    for step in range(start, end):
         t0 = time.perf_counter()
         rng = np.random.default_rng([tc.seed, rank, step])
         n_int = 0 if inter is None else int(round(tc.batch_size * tc.interventional_fraction))
@@ -529,7 +539,7 @@ def train(
         done = step + 1
         if rank == 0:
             bar.update(1)
-            if done % tc.log_every == 0 or done == tc.steps:
+            if done % tc.log_every == 0 or done == end:
                 row: dict[str, float] = {
                     "step": done,
                     "samples": done * tc.batch_size * world,
@@ -537,12 +547,12 @@ def train(
                     "time_s": round(elapsed, 2),
                 }
                 row.update({k: round(v, 4) for k, v in running.means().items()})
-                if done % tc.checkpoint_every == 0 or done == tc.steps:
+                if done % tc.checkpoint_every == 0 or done == end:
                     row.update({k: round(v, 4) for k, v in val_loss().items()})
                 bar.set_postfix(loss=row["loss"], wade=row["wade"])
                 with metrics_path.open("a") as fh:
                     fh.write(json.dumps(row) + "\n")
-            if done % tc.checkpoint_every == 0 or done == tc.steps:
+            if done % tc.checkpoint_every == 0 or done == end:
                 save(done)
         if done % tc.log_every == 0:
             running = _Means()

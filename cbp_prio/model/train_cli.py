@@ -42,8 +42,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--legacy-recipe",
         action="store_true",
-        help="the shipped model's recipe (sum-over-steps NLL, absolute query encoding, one uniform query per "
-        "scene, overlap 0.1, clip 5): the control for the issue-15 recipe",
+        help="the pre-issue-15 recipe of the Table I fusion runs (sum-over-steps NLL, absolute query encoding, "
+        "one uniform query per scene, overlap 0.1, clip 5): the control for the issue-15 recipe",
+    )
+    parser.add_argument(
+        "--stop-at-step",
+        type=int,
+        default=None,
+        help="stop after this step (checkpoint written) although the schedule runs to --steps; --resume continues",
     )
     parser.add_argument(
         "--interventional-data", default=None, help="shard folder of counterfactual-branch scenes (kept fixed)"
@@ -124,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         control_scenes=args.control_scenes,
         interventional_data=args.interventional_data,
         control_counterfactuals=args.control_counterfactuals,
+        stop_at_step=args.stop_at_step,
     )
     print(json.dumps({"model": str(path)}))
     return 0

@@ -56,6 +56,23 @@ def test_resume_continues_exactly(tiny_data: Path, tmp_path: Path) -> None:
     assert steps == sorted(set(steps))
 
 
+def test_a_run_stopped_between_checkpoints_resumes_exactly(tiny_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(steps=6, checkpoint_every=4, log_every=2)
+    straight = tmp_path / "straight"
+    train(tiny_data, straight, cfg, progress=False)
+    stopped = tmp_path / "stopped"
+    train(tiny_data, stopped, cfg, progress=False, stop_at_step=3)
+    assert torch.load(stopped / CHECKPOINT_NAME, weights_only=False)["step"] == 3
+    train(tiny_data, stopped, cfg, resume=True, progress=False)
+    a = torch.load(straight / CHECKPOINT_NAME, weights_only=False)
+    b = torch.load(stopped / CHECKPOINT_NAME, weights_only=False)
+    assert a["step"] == b["step"] == 6
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k], rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="stop_at_step"):
+        train(tiny_data, tmp_path / "bad", cfg, progress=False, stop_at_step=0)
+
+
 def test_resume_refuses_a_different_config(tiny_data: Path, tmp_path: Path) -> None:
     cfg = tiny_config(steps=2, checkpoint_every=2, log_every=1)
     train(tiny_data, tmp_path, cfg, progress=False)
