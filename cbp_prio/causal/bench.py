@@ -331,7 +331,8 @@ def run_bench(
 
     from cbp_prio.sources.shards import load_index
 
-    total = int(sum(r["num_scenes"] for r in load_index(data_dir)["shards"]))
+    index = load_index(data_dir)  # one snapshot for every pass: a generator may still be adding shards
+    total = int(sum(r["num_scenes"] for r in index["shards"]))
     total = min(total, max_scenes) if max_scenes is not None else total
     acc = {s: {lab: _Acc() for lab in LABELS} for s in STRATEGIES}
     by_kind: dict[str, dict[str, dict[str, _Acc]]] = {}
@@ -343,7 +344,7 @@ def run_bench(
     mi_labels: list[tuple[bool, bool]] = []
     rng = np.random.default_rng(seed)
     bar = tqdm(total=total, unit="scene", disable=not progress)
-    for scene, record, lab in iter_labels(data_dir, thresholds):
+    for scene, record, lab in iter_labels(data_dir, thresholds, index):
         if scenes >= total:
             break
         scenes += 1
@@ -378,7 +379,7 @@ def run_bench(
         "mi_nats_by_label": _mi_by_label(mi_values, mi_labels),
         "pairs": num_pairs,
         "scenes": scenes,
-        "label_stats": label_stats(data_dir, thresholds, max_scenes=scenes),
+        "label_stats": label_stats(data_dir, thresholds, max_scenes=scenes, index=index),
         "model_version": predictor.model_version,
         "thresholds": {"reacts_m": thresholds.reacts_m, "affects_m": thresholds.affects_m},
     }

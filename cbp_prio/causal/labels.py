@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any, Final
 
@@ -200,17 +200,18 @@ def scene_labels(scene: Scene, record: CounterfactualRecord,
 
 
 def iter_labels(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = LabelThresholds(),  # noqa: B008
-                ) -> Iterator[tuple[Scene, CounterfactualRecord, SceneLabels]]:
+                index: Mapping[str, Any] | None = None) -> Iterator[tuple[Scene, CounterfactualRecord, SceneLabels]]:
     """Iterate over (scene, record, labels) of a counterfactual folder.
 
     Args:
         data_dir: the folder.
         thresholds: label thresholds.
+        index: a snapshot of the folder's index to read (see `iter_counterfactuals`); None reads it.
 
     Yields:
         (scene, record, labels).
     """
-    for scene, record in iter_counterfactuals(data_dir):
+    for scene, record in iter_counterfactuals(data_dir, index):
         yield scene, record, scene_labels(scene, record, thresholds)
 
 
@@ -219,13 +220,15 @@ def _frac(num: int, den: int) -> float:
 
 
 def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = LabelThresholds(),  # noqa: B008
-                max_scenes: int | None = None) -> dict[str, Any]:
+                max_scenes: int | None = None, index: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Label statistics of a counterfactual folder (fractions by distance band and network kind, sanity).
 
     Args:
         data_dir: the folder.
         thresholds: label thresholds.
         max_scenes: read at most this many scenes.
+        index: a snapshot of the folder's index (see `iter_counterfactuals`): the statistics and the
+            labelling rate come from exactly its shards and runs; None reads the index once.
 
     Returns:
         JSON-ready dict: ``scenes``, ``pairs``, ``reacts_to_ego_fraction``, ``affects_ego_fraction``,
@@ -245,7 +248,8 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
     placebo = [0, 0]
     scenes = 0
     edges = np.asarray(DISTANCE_BANDS_M)
-    for _, _, lab in iter_labels(data_dir, thresholds):
+    index = load_index(data_dir) if index is None else index
+    for _, _, lab in iter_labels(data_dir, thresholds, index):
         if max_scenes is not None and scenes >= max_scenes:
             break
         scenes += 1
@@ -303,7 +307,7 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
             "placebo_cases": placebo[0],
         },
         "thresholds": {"reacts_m": thresholds.reacts_m, "affects_m": thresholds.affects_m},
-        "rate_scenes_per_min": run_rate(load_index(data_dir)),
+        "rate_scenes_per_min": run_rate(dict(index)),
     }
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -72,3 +74,28 @@ def test_stats_of_a_folder_without_removals_say_why_there_are_no_labels() -> Non
     text = format_label_stats(stats)
     assert "--removals 0" in text and "nan" not in text
     assert "0.900 of 10" in text
+
+
+def test_passes_over_a_folder_still_being_written_read_one_index_snapshot(cf_folder: Path, tmp_path: Path) -> None:
+    """A generator that lists another shard mid-run does not change what a reader with a snapshot sees."""
+    import json
+    import shutil
+
+    from cbp_prio.causal.labels import label_stats
+    from cbp_prio.sources.shards import load_index
+    from cbp_prio.sources.sumo.counterfactual import iter_counterfactuals
+
+    folder = tmp_path / "cf"
+    shutil.copytree(cf_folder, folder)
+    snapshot = load_index(folder)
+    n = sum(r["num_scenes"] for r in snapshot["shards"])
+    grown = json.loads((folder / "index.json").read_text())
+    grown["shards"] = grown["shards"] * 2  # the same complete shard listed again: the folder "grew"
+    grown["runs"] = [*grown.get("runs", []), {"scenes": 999, "seconds": 1.0}]
+    (folder / "index.json").write_text(json.dumps(grown))
+
+    assert sum(1 for _ in iter_counterfactuals(folder)) == 2 * n  # without a snapshot: the folder as it is now
+    assert sum(1 for _ in iter_counterfactuals(folder, snapshot)) == n
+    stats = label_stats(folder, index=snapshot)
+    assert stats["scenes"] == n
+    assert stats["rate_scenes_per_min"] == pytest.approx(label_stats(cf_folder)["rate_scenes_per_min"])

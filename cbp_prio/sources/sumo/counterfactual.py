@@ -52,7 +52,7 @@ from __future__ import annotations
 import os
 import pickle
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from enum import IntEnum, unique
 from pathlib import Path
@@ -66,7 +66,6 @@ from cbp_prio.scene import Scene, read_npz_arrays
 from cbp_prio.sources.shards import (
     ShardError,
     arrays_zip_bytes,
-    list_shards,
     load_index,
     read_shard,
 )
@@ -711,11 +710,16 @@ def generate_counterfactuals(
 # reading
 
 
-def iter_counterfactuals(data_dir: str | os.PathLike[str]) -> Iterator[tuple[Scene, CounterfactualRecord]]:
+def iter_counterfactuals(
+    data_dir: str | os.PathLike[str], index: Mapping[str, Any] | None = None
+) -> Iterator[tuple[Scene, CounterfactualRecord]]:
     """Iterate over (scene, record) pairs of a counterfactual folder, in index order.
 
     Args:
         data_dir: the folder.
+        index: a snapshot of its index (`load_index`) to read; None reads the index once when the
+            iteration starts. Pass one snapshot to every pass over a folder that a generator may
+            still be writing, so that all passes see the same shards.
 
     Yields:
         (scene with its factual future, its counterfactual record).
@@ -723,8 +727,9 @@ def iter_counterfactuals(data_dir: str | os.PathLike[str]) -> Iterator[tuple[Sce
     Raises:
         ShardError: not a counterfactual folder, or a missing/corrupt/mismatched file.
     """
-    index = load_index(data_dir)
-    for rec, path in zip(index["shards"], list_shards(data_dir), strict=True):
+    index = load_index(data_dir) if index is None else index
+    for rec in index["shards"]:
+        path = Path(data_dir) / rec["file"]
         if "counterfactual_file" not in rec:
             raise ShardError(f"{path}: no counterfactual_file in its index record; not a counterfactual folder")
         scenes = read_shard(path)
