@@ -29,6 +29,7 @@ Shapes: P candidates, F steps.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
@@ -157,14 +158,20 @@ def _leader(path: LanePath, agents: AgentsNow, lateral_m: float) -> tuple[float,
 AccelLaw = Callable[[float, float, float], float]
 
 
+def _clamp(x: float, lo: float, hi: float) -> float:
+    """``min(max(x, lo), hi)`` for Python floats (``np.clip`` costs ~7 us a call; the integrator calls it
+    2 x F times per candidate profile). NaN stays NaN, like ``np.clip``."""
+    return min(max(x, lo), hi)
+
+
 def _integrate(
     law: AccelLaw, v0: float, steps: int, dt_s: float, v_cap: float, limits: VehicleLimits
 ) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayFloat]:
     s_out, v_out, a_out = np.zeros(steps), np.zeros(steps), np.zeros(steps)
     s, v = 0.0, v0
     for k in range(steps):
-        a = float(np.clip(law(s, v, k * dt_s), limits.min_accel_mps2, limits.max_accel_mps2))
-        v_new = float(np.clip(v + a * dt_s, 0.0, v_cap))
+        a = _clamp(float(law(s, v, k * dt_s)), limits.min_accel_mps2, limits.max_accel_mps2)
+        v_new = _clamp(v + a * dt_s, 0.0, v_cap)
         a = (v_new - v) / dt_s
         s += 0.5 * (v + v_new) * dt_s
         v = v_new
@@ -181,8 +188,8 @@ def _stop_law(stop_m: float, v_lim: float, creep: bool) -> AccelLaw:
         if need < -_BRAKE_TRIGGER_MPS2:
             return need
         if creep:
-            v_approach = min(v_lim, np.sqrt(2.0 * _BRAKE_TRIGGER_MPS2 * 0.8 * rem))
-            return float(np.clip(v_approach - v, -_BRAKE_TRIGGER_MPS2, 1.0))
+            v_approach = min(v_lim, math.sqrt(2.0 * _BRAKE_TRIGGER_MPS2 * 0.8 * rem))
+            return _clamp(float(v_approach - v), -_BRAKE_TRIGGER_MPS2, 1.0)
         return 0.0
 
     return law
@@ -234,7 +241,7 @@ def _profile_laws(
             return a_max * free
         s_l = leader[0] + leader[1] * t
         gap = max(s_l - s - 0.5 * leader[2] - half, 0.1)
-        dyn = v * cfg.follow_time_gap_s + v * (v - leader[1]) / (2 * np.sqrt(a_max * b))
+        dyn = v * cfg.follow_time_gap_s + v * (v - leader[1]) / (2 * math.sqrt(a_max * b))
         s_star = cfg.follow_min_gap_m + max(0.0, dyn)
         return a_max * (free - (s_star / gap) ** 2)
 
@@ -248,7 +255,7 @@ def _profile_laws(
             target = min(v_lim, _YIELD_SPEED_MPS)
         else:
             target = v_lim
-        return float(np.clip((target - v) / 1.0, -2.5, 1.0))
+        return _clamp(float(target - v), -2.5, 1.0)
 
     laws["yield"] = yield_law
     return laws

@@ -115,15 +115,20 @@ class OptimizerConfig:
     Attributes:
         steps: T, optimiser steps.
         dt_s: optimiser step; ``steps * dt_s`` should match the plan horizon (8 s).
-        max_cpu_time_s: IPOPT ``max_cpu_time`` per solve.
-        max_iter: IPOPT ``max_iter``.
+        max_cpu_time_s: IPOPT ``max_cpu_time`` per solve: a safety cap for a pathological solve only,
+            far above a normal one, so that ``max_iter`` decides where a solve stops and a closed-loop
+            episode does not depend on the machine's load (with a 0.05 s limit, the same episodes
+            made 212 m of progress each on an idle machine and 197 m at load 4). Measured on the
+            five demo scenarios (mi, budget 8, idle): 10 iterations p50, 15 p90, 29 at most, ~1.2 ms
+            an iteration.
+        max_iter: IPOPT ``max_iter``: the solve's real budget (a solve that hits it is a failure).
         refine_top: how many of the best-ranked candidates are refined.
         tol: IPOPT ``tol``.
     """
 
     steps: int = 20
     dt_s: float = 0.4
-    max_cpu_time_s: float = 0.05
+    max_cpu_time_s: float = 2.0
     max_iter: int = 60
     refine_top: int = 2
     tol: float = 1e-3

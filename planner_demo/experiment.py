@@ -10,8 +10,9 @@ predicts everyone conditionally. The grid has no duplicates: at budget 0 every s
 Written into ``--out``:
 
 - ``runs/<strategy>-<budget>.jsonl``: one line per finished episode, tagged with the model version
-  and the cheap tier; a run resumes from these (lines of another model version or cheap tier are not
-  reused, a truncated last line is ignored), so an interrupted study loses at most the episodes in
+  and the cheap tier, the scenario, seed and episode length; a run resumes from these (lines of
+  another model version, cheap tier, scenario, seed or length are not reused, a truncated last line
+  is ignored), so an interrupted study loses at most the episodes in
   flight;
 - ``planner_experiment.json``: per cell the summary of `planner_demo.io.summarize` (``episodes``,
   ``at_fault_rate``, ``at_fault_ci95`` = Wilson 95% interval, collisions, min TTC p5/p50, progress,
@@ -151,12 +152,13 @@ def run_job(job: StudyJob) -> dict[str, Any]:
         job: the episode.
 
     Returns:
-        The record stored in the cell's JSONL: ``episode``, ``provider_version``, ``metrics``,
-        ``cycle_times_ms``, or ``error`` when the episode failed.
+        The record stored in the cell's JSONL: ``episode``, ``provider_version``, ``scenario``, ``seed``,
+        ``duration_s``, ``metrics``, ``cycle_times_ms``, or ``error`` when the episode failed.
     """
     from planner_demo.closed_loop import run_episode
 
-    base = {"label": job.label, "episode": job.episode, "provider_version": job.version}
+    base = {"label": job.label, "episode": job.episode, "provider_version": job.version, "scenario": job.scenario,
+            "seed": job.seed, "duration_s": job.duration_s}
     try:
         res = run_episode(job.scenario, job.seed, job.strategy, job.budget, Path(job.workdir),
                           replace(LoopConfig(), duration_s=job.duration_s), provider=_provider(job.strategy, job.cheap))
@@ -165,12 +167,20 @@ def run_job(job: StudyJob) -> dict[str, Any]:
     return {**base, "metrics": res.metrics.to_json(), "cycle_times_ms": list(res.cycle_times_ms)}
 
 
-def load_cell(path: Path, version: str | None) -> dict[int, dict[str, Any]]:
-    """Stored episodes of a cell; other versions and unreadable (truncated) lines are ignored.
+def load_cell(
+    path: Path, version: str | None, episodes: dict[int, tuple[str, int]] | None = None,
+    duration_s: float | None = None,
+) -> dict[int, dict[str, Any]]:
+    """Stored episodes of a cell; other versions, other episodes and unreadable (truncated) lines are
+    ignored.
 
     Args:
         path: the cell's JSONL.
         version: keep only records of this version (None: all).
+        episodes: keep only records whose ``(scenario, seed)`` is this episode index's (None: any), so
+            that a study rerun with other ``--scenarios`` or ``--seed`` does not reuse episodes that
+            are not its own.
+        duration_s: keep only records of this episode length (None: any).
 
     Returns:
         Record per episode index.
@@ -182,8 +192,14 @@ def load_cell(path: Path, version: str | None) -> dict[int, dict[str, Any]]:
                 rec = json.loads(line)
             except json.JSONDecodeError:
                 continue
-            if "metrics" in rec and (version is None or rec.get("provider_version") == version):
-                done[int(rec["episode"])] = rec
+            if "metrics" not in rec or (version is not None and rec.get("provider_version") != version):
+                continue
+            i = int(rec["episode"])
+            if episodes is not None and (rec.get("scenario"), rec.get("seed")) != episodes.get(i):
+                continue
+            if duration_s is not None and rec.get("duration_s") != duration_s:
+                continue
+            done[i] = rec
     return done
 
 
@@ -352,7 +368,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             version: str | None = provider_version(strategy, args.cheap_tier)
         except ProviderUnavailableError as exc:
             unavailable[strategy], version = str(exc), None
-        done[label] = load_cell(runs_dir / f"{label}.jsonl", version)
+        done[label] = load_cell(runs_dir / f"{label}.jsonl", version, {i: (sc, seed) for i, sc, seed in episodes},
+                                args.duration_s)
         if version is None:  # keep what earlier runs stored, run nothing new
             continue
         jobs += [StudyJob(label, i, sc, seed, strategy, budget, args.cheap_tier, version, str(args.workdir),

@@ -38,8 +38,10 @@ p_{k+1} - mu_mk in the agent's frame and A, B the squared kernel scales inflated
 variance (A = a^2 + sigma^2, B = b^2 + sigma^2), w_mk = pi_m c_mk the mode probability times the
 uncertainty factor of `planner_demo.risk`. Unused obstacle slots have weight 0.
 
-IPOPT runs with ``print_level 0``, ``max_cpu_time`` and ``max_iter`` from `OptimizerConfig`; any
-return status other than success (including hitting the time limit) is reported as a failure.
+IPOPT runs with ``print_level 0``, ``max_iter`` and ``max_cpu_time`` from `OptimizerConfig`
+(``max_iter`` is the budget; ``max_cpu_time`` only a safety cap far above a normal solve, so that the
+result does not depend on the machine's load); any return status other than success (including
+hitting either limit) is reported as a failure.
 """
 
 from __future__ import annotations

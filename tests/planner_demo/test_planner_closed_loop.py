@@ -94,6 +94,24 @@ def test_model_episode_two_tiers(workdir: Path) -> None:
     assert m.marginal_rows_mean >= 0.0 and m.agents_mean >= m.predicted_mean
 
 
+def test_model_episode_is_reproducible(workdir: Path) -> None:
+    """The same episode twice gives the same figures (IPOPT stops at ``max_iter``, not at a CPU-time
+    limit, and the model calls are seeded): the budget study's cells may run at different loads."""
+    from planner_demo.closed_loop import run_episode
+    from planner_demo.predictions import ProviderUnavailableError, make_provider
+
+    try:
+        provider = make_provider("mi")
+    except ProviderUnavailableError as exc:
+        pytest.skip(f"no model: {exc}")
+    runs = [run_episode("merge", 5, "mi", 2, workdir, LoopConfig(duration_s=4.0), provider=provider).metrics.to_json()
+            for _ in range(2)]
+    timing = {k for k in runs[0] if "_ms" in k or "wall" in k}
+    assert runs[0]["cycles"] >= 15
+    first, second = ({k: v for k, v in run.items() if k not in timing} for run in runs)
+    assert first == second
+
+
 def test_experiment_pipeline_resumes(workdir: Path, tmp_path: Path) -> None:
     from planner_demo.experiment import main
 

@@ -174,3 +174,10 @@ def test_cell_file_resumes_and_skips_truncated_lines(tmp_path: Path) -> None:
     assert list(load_cell(path, "v1/cheap=marginal")) == [0]
     assert sorted(load_cell(path, None)) == [0, 1]
     assert load_cell(tmp_path / "missing.jsonl", None) == {}
+    own = {"episode": 0, "provider_version": "v1", "scenario": "merge", "seed": 1000, "duration_s": 20.0, "metrics": {}}
+    path.write_text(json.dumps(own) + "\n")
+    assert list(load_cell(path, "v1", {0: ("merge", 1000)}, 20.0)) == [0]
+    assert load_cell(path, "v1", {0: ("merge", 1001)}, 20.0) == {}  # another --seed
+    assert load_cell(path, "v1", {0: ("random", 1000)}, 20.0) == {}  # another --scenarios
+    assert load_cell(path, "v1", {0: ("merge", 1000)}, 15.0) == {}  # another --duration-s
+    assert load_cell(path, "v1", {}, 20.0) == {}  # not an episode of this study
