@@ -308,6 +308,26 @@ def _load_weights_only(source: Path | io.BytesIO, path: Path) -> Any:
         raise ModelFileError(f"{path}: not a weights-only checkpoint ({type(e).__name__}: {e})") from e
 
 
+def checkpoint_file(path: str | os.PathLike[str]) -> Path:
+    """The checkpoint a ``--model``-style argument names: the file itself, or ``model.pt`` in a folder.
+
+    Args:
+        path: a ``model.pt``/``checkpoint.pt`` file, or a run/models folder holding ``model.pt``.
+
+    Returns:
+        The file's path.
+
+    Raises:
+        FileNotFoundError: no such checkpoint.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / MODEL_NAME
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: no model checkpoint")
+    return p
+
+
 def load_model(
     path: str | os.PathLike[str], expected_sha256: str | None = None
 ) -> tuple[CBPModel, ExperimentConfig, dict[str, Any]]:
@@ -328,11 +348,7 @@ def load_model(
         FileNotFoundError: no such checkpoint.
         ModelFileError: the hash does not match, or the file is not a loadable weights-only checkpoint.
     """
-    p = Path(path)
-    if p.is_dir():
-        p = p / MODEL_NAME
-    if not p.exists():
-        raise FileNotFoundError(f"{p}: no model checkpoint")
+    p = checkpoint_file(path)
     data = p.read_bytes()
     expected, source = expected_sha256, "the expected sha256"
     beside = p.parent / MANIFEST_FILE

@@ -38,17 +38,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _extra_runs(specs: list[str]) -> dict[str, Path]:
-    """``LABEL=RUN`` options → label → checkpoint path, with a clear error on a malformed one."""
+def _extra_runs(specs: list[str], taken: set[str]) -> dict[str, Path]:
+    """``LABEL=RUN`` options → label → checkpoint path, with a clear error on a malformed one, a label
+    used twice or one that would overwrite a variant's row (``taken``)."""
+    from cbp_prio.model.train import checkpoint_file
+
     out: dict[str, Path] = {}
     for spec in specs:
         label, sep, path = spec.partition("=")
-        if not sep or not label.strip() or not path.strip():
+        label = label.strip()
+        if not sep or not label or not path.strip():
             raise SystemExit(f"--extra {spec!r}: expected LABEL=RUN (a label, '=', a model.pt or run folder)")
-        run = Path(path)
-        if not (run / "model.pt").exists() and not (run.is_file() and run.suffix == ".pt"):
-            raise SystemExit(f"--extra {spec!r}: {run} is neither a model.pt nor a folder holding one")
-        out[label.strip()] = run
+        if label in taken or label in out:
+            raise SystemExit(f"--extra {spec!r}: the label {label!r} is already a row of the table "
+                             f"(variants: {', '.join(sorted(taken))}); choose another")
+        try:
+            out[label] = checkpoint_file(path)
+        except FileNotFoundError:
+            raise SystemExit(f"--extra {spec!r}: {path} is neither a model.pt nor a folder holding one") from None
     return out
 
 
@@ -66,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     from cbp_prio.report.page import TABLE1_ROWS, table1_markdown
 
     runs = Path(args.runs)
-    extras = _extra_runs(args.extra)
+    extras = _extra_runs(args.extra, {key for key, _ in TABLE1_ROWS})
     results: dict[str, dict[str, Any]] = {}
     for key, _ in TABLE1_ROWS:
         if (runs / key / "model.pt").exists():

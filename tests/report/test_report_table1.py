@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import pytest
+
 from cbp_prio.report.page import table1_markdown
 
 
@@ -44,3 +48,20 @@ def test_table1_shows_the_controls_and_extra_runs_after_the_variants() -> None:
         "| shipped recipe | 2.000 ± 0.0100 | 1.000 ± 0.0050 | 4.000 | 0.500 | 5.0 % / -2.0 % | 12.5 % (7 pairs) | 10 |"
         in lines
     )
+
+
+def test_fusion_table_extra_runs_are_checked(tmp_path: Path) -> None:
+    """``--extra LABEL=RUN``: a malformed option, a missing checkpoint, a label that would overwrite a
+    variant's row or another extra's are refused with the option in the message."""
+    from cbp_prio.report.fusion_table_cli import _extra_runs
+
+    run = tmp_path / "v3"
+    run.mkdir()
+    (run / "model.pt").write_bytes(b"x")
+    assert _extra_runs([f"shipped={run}", f"file={run / 'model.pt'}"], {"early"}) == {
+        "shipped": run / "model.pt", "file": run / "model.pt"}
+    for specs, match in (([f"early={run}"], "already a row"), ([f"a={run}", f"a={run}"], "already a row"),
+                         (["shipped"], "expected LABEL=RUN"), ([f"=={run}"], "expected LABEL=RUN"),
+                         ([f"x={tmp_path / 'none'}"], "neither a model.pt")):
+        with pytest.raises(SystemExit, match=match):
+            _extra_runs(specs, {"early"})
