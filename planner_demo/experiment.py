@@ -31,6 +31,7 @@ import argparse
 import functools
 import io
 import json
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -216,15 +217,48 @@ def result_from(rec: dict[str, Any]) -> EpisodeResult:
                          cycle_times_ms=tuple(rec.get("cycle_times_ms", ())))
 
 
-def comparisons(summaries: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def paired_at_fault(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """At-fault outcomes of two cells on the episodes both ran (the same scenario and seed in every
+    cell), with an exact two-sided sign test on the discordant episodes (McNemar's exact test).
+
+    Pairing removes the episode-to-episode variance that the Wilson intervals of the two cells carry,
+    so it can separate two strategies where the intervals overlap: only episodes where exactly one
+    cell was at fault say anything about which is better.
+
+    Args:
+        a: stored records of the first cell, by episode index.
+        b: stored records of the second cell.
+
+    Returns:
+        ``episodes`` (paired), ``both``, ``only_a``, ``only_b``, ``neither`` and ``p_value`` (1.0 with no
+        discordant episode).
+    """
+    common = sorted(set(a) & set(b))
+    fa = [bool(a[i]["metrics"].get("at_fault", False)) for i in common]
+    fb = [bool(b[i]["metrics"].get("at_fault", False)) for i in common]
+    only_a = sum(x and not y for x, y in zip(fa, fb, strict=True))
+    only_b = sum(y and not x for x, y in zip(fa, fb, strict=True))
+    both = sum(x and y for x, y in zip(fa, fb, strict=True))
+    n, k = only_a + only_b, min(only_a, only_b)
+    p = min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n) if n else 1.0
+    return {"episodes": len(common), "both": both, "only_a": only_a, "only_b": only_b,
+            "neither": len(common) - both - only_a - only_b, "p_value": p}
+
+
+def comparisons(
+    summaries: dict[str, dict[str, Any]], records: dict[str, dict[int, dict[str, Any]]] | None = None
+) -> dict[str, Any]:
     """The figures the issue's targets compare (None where a cell is missing).
 
     Args:
         summaries: summary per cell label.
+        records: stored episode records per cell label (adds the paired comparisons).
 
     Returns:
         ``mi-4`` vs ``distance-4`` and vs ``all-all`` at-fault rates (and whether their intervals
-        overlap), cycle p50 at budget 8 and for ``all``, conditional rows saved against ``all``.
+        overlap), cycle p50 at budget 8 and for ``all``, conditional rows saved against ``all``; with
+        ``records``, ``paired`` = `paired_at_fault` of ``mi-4`` vs ``distance-4``, ``mi-4`` vs
+        ``all-all`` and ``distance-4`` vs ``all-all`` (where both cells have episodes).
     """
 
     def get(label: str, key: str) -> Any:
@@ -248,6 +282,10 @@ def comparisons(summaries: dict[str, dict[str, Any]]) -> dict[str, Any]:
         out[f"cycle_ms_p50_{s}8"] = get(f"{s}-8", "cycle_ms_p50")
         rows = get(f"{s}-8", "conditional_rows_per_cycle")
         out[f"conditional_rows_saved_{s}8_vs_all"] = (rows_all - rows) if rows is not None and rows_all else None
+    if records is not None:
+        out["paired"] = {f"{x}_vs_{y}": paired_at_fault(records[x], records[y])
+                         for x, y in (("mi-4", "distance-4"), ("mi-4", "all-all"), ("distance-4", "all-all"))
+                         if records.get(x) and records.get(y)}
     return out
 
 
@@ -396,6 +434,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     header = (f"# {args.title}\n\n{args.episodes} episodes per cell ({', '.join(scenarios)}; seeds "
               f"{args.seed}..{args.seed + args.episodes - 1}; {args.duration_s:.0f} s each; cheap tier "
               f"`{args.cheap_tier}`).\n\n")
+    records = {label: {i: r for i, r in recs.items() if i in wanted} for label, recs in done.items()}
+    compared = comparisons(summaries, records)
+    paired = "".join(
+        f"\n- {key.replace('_vs_', ' vs ')}: {r['episodes']} paired episodes; at fault in both {r['both']}, "
+        f"only the first {r['only_a']}, only the second {r['only_b']}; exact sign test p = {r['p_value']:.3g}"
+        for key, r in compared.get("paired", {}).items())
+    if paired:
+        table += "\n\nAt-fault collisions paired by episode (the same scenario and seed in every cell):\n" + paired
     notes = "".join(f"\n- `{s}` unavailable: {msg}" for s, msg in unavailable.items())
     notes += "".join(f"\n- failed episode: {e}" for e in errors)
     write_text_atomic(args.out / "planner_experiment.md",
@@ -403,7 +449,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     write_json_atomic(args.out / "planner_experiment.json", {
         "title": args.title, "episodes": args.episodes, "scenarios": scenarios, "seed": args.seed,
         "duration_s": args.duration_s, "cheap_tier": args.cheap_tier, "runs": summaries,
-        "comparisons": comparisons(summaries), "unavailable": unavailable, "failed_episodes": errors,
+        "comparisons": compared, "unavailable": unavailable, "failed_episodes": errors,
     })
     save_plot(summaries, cells, args.out / "planner_experiment.png", args.title)
     print(table)

@@ -157,6 +157,25 @@ def test_summary_and_comparisons() -> None:
     assert c["conditional_rows_saved_mi8_vs_all"] == pytest.approx(4.0 - 7.0)
 
 
+def test_paired_at_fault_counts_discordant_episodes_with_an_exact_sign_test() -> None:
+    from planner_demo.experiment import paired_at_fault
+
+    def cell(faults: list[bool]) -> dict[int, dict[str, object]]:
+        return {i: {"metrics": {"at_fault": f}} for i, f in enumerate(faults)}
+
+    a = cell([True] * 6 + [False] * 14)
+    b = cell([False] * 20)
+    r = paired_at_fault(a, b)
+    assert (r["episodes"], r["both"], r["only_a"], r["only_b"], r["neither"]) == (20, 0, 6, 0, 14)
+    assert r["p_value"] == pytest.approx(2 / 2**6)  # 6 discordant, all one way
+    assert paired_at_fault(a, a)["p_value"] == 1.0  # no discordant episode
+    r = paired_at_fault(cell([True, False, True, False]), cell([False, True, True]))  # episode 3 not in b
+    assert (r["episodes"], r["both"], r["only_a"], r["only_b"]) == (3, 1, 1, 1)
+    assert r["p_value"] == 1.0  # 1 vs 1 discordant: min(1, 2 * 3/4)
+    c = comparisons({"mi-4": {"episodes": 20}, "distance-4": {"episodes": 20}}, {"mi-4": a, "distance-4": b})
+    assert c["paired"]["mi-4_vs_distance-4"]["only_a"] == 6 and "mi-4_vs_all-all" not in c["paired"]
+
+
 def test_grid_has_no_duplicates_and_budget_zero_is_cheap() -> None:
     cells = grid(["mi", "distance", "hybrid", "all", "cheap"], [0, 1, 2, 4, 8, None])
     labels = [cell_label(s, b) for s, b in cells]
