@@ -444,6 +444,53 @@ def mutual_information(
     return np.asarray(w @ kl)
 
 
+MI_REFERENCES: Final = ("marginal", "query_mixture")
+"""What the conditionals are compared with in `mutual_information`: the model's marginal prediction
+(``"marginal"``, paper Eq. 3) or `query_mixture`, the conditionals averaged over the queries."""
+
+
+def query_mixture(query_weights: NDArrayFloat, conditionals: TrajectoryGMM) -> TrajectoryGMM:
+    """The targets' predictions averaged over the queries: ``sum_q w_q p(S^n | s_q)``.
+
+    This is the marginal that the query distribution implies, so with it as the reference the score is
+    the exact mutual information between the (discrete) query and the target's future: it is >= 0 and
+    exactly 0 for a target whose conditionals do not depend on the query, whatever the model's own
+    marginal head predicts. With the marginal head as the reference (the paper's Eq. 3), any
+    disagreement between the two heads adds to every target's score, query-independent or not.
+
+    Args:
+        query_weights: (Q,) non-negative query weights (normalised here).
+        conditionals: (Q, N) mixtures with K modes.
+
+    Returns:
+        (N,) mixtures with Q * K modes (mode q * K + k is query q's mode k, weight w_q pi_qk).
+
+    Raises:
+        ValueError: weights of the wrong shape, negative, non-finite or all zero.
+    """
+    w = np.asarray(query_weights, dtype=np.float64)
+    if len(conditionals.batch_shape) != 2 or w.shape != conditionals.batch_shape[:1]:
+        raise ValueError(f"query_weights: expected shape {conditionals.batch_shape[:1]} for conditionals of batch "
+                         f"(Q, N), got {w.shape} and {conditionals.batch_shape}")
+    if np.any(w < 0.0) or not np.all(np.isfinite(w)) or w.sum() <= 0.0:
+        raise ValueError("query_weights: must be finite, non-negative and not all zero")
+    q, n = conditionals.batch_shape
+    k, f = conditionals.num_modes, conditionals.num_steps
+    with np.errstate(divide="ignore"):
+        log_w = np.log(w / w.sum())
+    logits = log_w[:, None, None] + conditionals.log_mode_probs().astype(np.float64)  # (Q, N, K)
+
+    def to_targets(a: NDArrayFloat, tail: tuple[int, ...]) -> NDArrayFloat:
+        return np.moveaxis(np.asarray(a), 0, 1).reshape((n, q * k, *tail))
+
+    return TrajectoryGMM(
+        logits=np.maximum(to_targets(logits, ()), -1e30),  # a zero-weight query: finite, never drawn
+        means=to_targets(conditionals.means, (f, 2)),
+        log_sigmas=to_targets(conditionals.log_sigmas, (f, 2)),
+        rho=to_targets(conditionals.rho, (f,)),
+    )
+
+
 def query_modes(query_marginal: TrajectoryGMM, top_k: int = TOP_MODES) -> tuple[NDArrayFloat, NDArrayFloat]:
     """The conditional queries of the MI estimate: the query agent's most likely marginal modes.
 

@@ -49,7 +49,15 @@ from cbp_prio.config import TOP_MODES
 from cbp_prio.fast_select import KL_NAME, FusedResult
 from cbp_prio.features import SceneFeatures, stack_features
 from cbp_prio.gmm import TrajectoryGMM
-from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, kl_matrix, mutual_information
+from cbp_prio.interactivity import (
+    DEFAULT_ESTIMATOR,
+    DEFAULT_NUM_SAMPLES,
+    ESTIMATORS,
+    MI_REFERENCES,
+    kl_matrix,
+    mutual_information,
+    query_mixture,
+)
 from cbp_prio.runtime import EncodedScene, Predictor, check_trajectories
 from cbp_prio.scene import Scene, SceneError
 
@@ -80,6 +88,14 @@ class SelectionConfig:
         context_marginals: always fill `Selection.context_marginals`, with one extra marginal call
             when the strategy did not predict every agent already (``distance``). False: filled only
             when free (``mi``, ``hybrid``: sliced from the all-agents marginal they compute).
+        mi_reference: what the conditionals are compared with (`cbp_prio.interactivity.MI_REFERENCES`):
+            ``"marginal"``, the model's marginal head (paper Eq. 3; the fused graph computes this), or
+            ``"query_mixture"``, the conditionals averaged over the ego's modes
+            (`cbp_prio.interactivity.query_mixture`: the exact MI of the query and the target, 0 for
+            a target the query does not move); the latter runs on the staged calls.
+
+    Raises:
+        ValueError: an unknown ``estimator`` or ``mi_reference``, or counts below 1.
     """
 
     top_modes: int = TOP_MODES
@@ -88,6 +104,18 @@ class SelectionConfig:
     hybrid_radius_m: float = 3.0
     fast: bool = True
     context_marginals: bool = False
+    mi_reference: str = "marginal"
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"SelectionConfig.estimator: expected one of {sorted(ESTIMATORS)}, got {self.estimator!r}")
+        if self.mi_reference not in MI_REFERENCES:
+            raise ValueError(
+                f"SelectionConfig.mi_reference: expected one of {MI_REFERENCES}, got {self.mi_reference!r}"
+            )
+        if self.top_modes < 1 or self.num_samples < 1:
+            raise ValueError(f"SelectionConfig: top_modes and num_samples must be >= 1, got {self.top_modes} and "
+                             f"{self.num_samples}")
 
     @staticmethod
     def reference() -> SelectionConfig:
@@ -235,8 +263,10 @@ class _Context:
             t0 = time.perf_counter()
             rng = np.random.default_rng(self.seed)
             estimator = KL_NAME if self.config.fast else self.config.estimator
+            reference = (query_mixture(ego.weights, out.conditional) if self.config.mi_reference == "query_mixture"
+                         else out.marginal)
             self._mi = mutual_information(
-                ego.weights, out.conditional, out.marginal, self.config.num_samples, rng, estimator
+                ego.weights, out.conditional, reference, self.config.num_samples, rng, estimator
             )
             self.timings["mi"] += _ms(t0)
         return self._mi
@@ -445,7 +475,8 @@ def _fused_run(
         SceneError: the graph produced non-finite outputs (inputs beyond what float32 holds).
     """
     graph = pred.fused
-    if not config.fast or graph is None or strategy not in FUSED_STRATEGIES or graph.top_modes != config.top_modes:
+    if (not config.fast or graph is None or strategy not in FUSED_STRATEGIES or graph.top_modes != config.top_modes
+            or config.mi_reference != "marginal"):
         return None
     inputs = stack_features([feats])
     t0 = time.perf_counter()

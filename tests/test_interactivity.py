@@ -14,6 +14,7 @@ from cbp_prio.interactivity import (
     kl_divergence,
     kl_matrix,
     mutual_information,
+    query_mixture,
     query_modes,
 )
 
@@ -198,3 +199,45 @@ def test_empty_target_set() -> None:
     marginal = random_marginal((0,), 4, 6, rng)
     mi = mutual_information(np.full(2, 0.5), marginal.broadcast_to((2, 0)), marginal, 16, rng)
     assert mi.shape == (0,)
+
+
+@pytest.mark.parametrize("estimator", ALL)
+def test_query_mixture_reference_is_zero_for_a_target_the_query_does_not_move(estimator: str) -> None:
+    """With the query mixture as the reference, a target whose conditionals are the same for every query
+    scores 0 even where the model's marginal head disagrees with them (which the paper's reference
+    turns into a positive score for every target); a target the query moves keeps a positive score."""
+    rng = np.random.default_rng(7)
+    nq, n, k, f = 5, 6, 4, 12
+    w = rng.dirichlet(np.ones(nq))
+    base = random_marginal((n,), k, f, rng)
+    moved = perturbed(base, rng, 6.0, 1.0, batch=(nq,))  # (Q, N): every target reacts
+    still = perturbed(base, rng, 6.0, 1.0, batch=(1,)).broadcast_to((nq, n))  # ignores the query
+    keep = np.arange(n) < n // 2
+    cond = TrajectoryGMM(*(np.where(keep.reshape((1, n) + (1,) * (a.ndim - 2)), a, b) for a, b in (
+        (still.logits, moved.logits), (still.means, moved.means), (still.log_sigmas, moved.log_sigmas),
+        (still.rho, moved.rho))))
+    head = perturbed(base, rng, 3.0, 0.5, batch=(1,)).reshape((n,))  # a marginal head that disagrees
+    mix = query_mixture(w, cond)
+    assert mix.batch_shape == (n,) and mix.num_modes == nq * k
+    np.testing.assert_allclose(mix.mode_probs().sum(-1), 1.0)
+    mi_mix = mutual_information(w, cond, mix, 16, np.random.default_rng(0), estimator)
+    mi_head = mutual_information(w, cond, head, 16, np.random.default_rng(0), estimator)
+    np.testing.assert_allclose(mi_mix[keep], 0.0, atol=1e-6)
+    assert np.all(mi_head[keep] > 1.0)  # the paper's reference: a floor from the heads' disagreement
+    assert np.all(mi_mix[~keep] > 0.1)
+
+
+def test_query_mixture_matches_the_explicit_mixture_and_refuses_bad_weights() -> None:
+    rng = np.random.default_rng(8)
+    nq, k, f = 3, 2, 5
+    w = np.array([2.0, 1.0, 1.0])  # normalised inside
+    cond = random_marginal((nq, 1), k, f, rng)
+    mix = query_mixture(w, cond)
+    expected = np.log(w / w.sum())[:, None] + cond.log_mode_probs()[:, 0]
+    np.testing.assert_allclose(mix.log_mode_probs()[0], expected.reshape(nq * k), atol=1e-9)
+    np.testing.assert_array_equal(mix.means[0], cond.means[:, 0].reshape(nq * k, f, 2))
+    for bad in (np.ones(2), np.array([1.0, -1.0, 1.0]), np.zeros(3), np.array([1.0, np.nan, 1.0])):
+        with pytest.raises(ValueError, match="query_weights"):
+            query_mixture(bad, cond)
+    one = query_mixture(np.array([1.0, 0.0, 0.0]), cond)  # a zero-weight query is never drawn
+    np.testing.assert_allclose(one.mode_probs()[0, k:], 0.0, atol=1e-12)

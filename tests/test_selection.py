@@ -122,6 +122,31 @@ def test_context_marginals_and_query_rows(predictor: Predictor, strategy: str) -
     np.testing.assert_allclose(ctx.means, want.means, atol=1e-6)
 
 
+def test_query_mixture_reference(predictor: Predictor) -> None:
+    """``mi_reference="query_mixture"`` scores every candidate against the conditionals averaged over the
+    ego's modes, on the staged calls (the fused graph computes only the paper's reference): the scores
+    equal that MI recomputed here and are never below 0 beyond rounding; bad configs are refused."""
+    from cbp_prio.interactivity import mutual_information, query_mixture
+
+    scene = synthetic_scene(14, seed=5)
+    cfg = SelectionConfig(mi_reference="query_mixture")
+    sel = cbp_prio.select(scene, 4, predictor=predictor, config=cfg, seed=2)
+    enc = sel.encoded
+    assert enc is not None
+    cands = np.array([i for i in range(enc.num_agents) if i != 0])
+    ego = predictor.mode_queries(enc, 0, cfg.top_modes, marginal=predictor.marginal(enc)[0])
+    out = predictor.conditional_and_marginal(enc, 0, ego.xy, cands)
+    mi = mutual_information(ego.weights, out.conditional, query_mixture(ego.weights, out.conditional),
+                            cfg.num_samples, np.random.default_rng(2), "variational")
+    np.testing.assert_allclose([sel.scores[int(enc.ids[c])] for c in cands], mi, rtol=1e-6, atol=1e-9)
+    assert min(mi) > -1e-6
+    paper = cbp_prio.select(scene, 4, predictor=predictor, seed=2)
+    assert not np.allclose([paper.scores[int(i)] for i in enc.ids[cands]], mi)  # another reference
+    for bad in ({"mi_reference": "mean"}, {"estimator": "exact"}, {"num_samples": 0}):
+        with pytest.raises(ValueError, match="SelectionConfig"):
+            SelectionConfig(**bad)  # type: ignore[arg-type]
+
+
 def test_select_is_deterministic(predictor: Predictor) -> None:
     scene = synthetic_scene(18, seed=4)
     a = cbp_prio.select(scene, 6, predictor=predictor, seed=3)

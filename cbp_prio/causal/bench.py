@@ -27,7 +27,9 @@ removal branch, that the model keeps):
   and against removing that same (matched) number of non-causal agents (``remove_non_causal_matched_m``).
 - ``mi_nats_by_label``: the MI score of ``select`` (nats) of the labelled agents, median and quartiles
   per causal label and for ``neither`` (an agent no ego plan moves and whose removal does not move the
-  ego: its MI should be near 0).
+  ego: its MI should be near 0); ``mi_nats_by_label_query_mixture`` the same for the ``mi_mixture``
+  score (the conditionals compared with their average over the ego's modes instead of the marginal
+  head: `cbp_prio.interactivity.query_mixture`). ``mi_mixture`` is also ranked like the others.
 """
 
 from __future__ import annotations
@@ -48,10 +50,10 @@ from cbp_prio.config import TOP_MODES
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.runtime import EncodedScene, Predictor
 from cbp_prio.scene import Scene
-from cbp_prio.selection import influence, select
+from cbp_prio.selection import SelectionConfig, influence, select
 from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, CounterfactualRecord, Intervention
 
-STRATEGIES: Final = ("mi", "distance", "hybrid", "influence")
+STRATEGIES: Final = ("mi", "mi_mixture", "distance", "hybrid", "influence")
 LABELS: Final = ("reacts_to_ego", "affects_ego", "either")
 AT_N: Final = (1, 2, 4, 8)
 
@@ -167,23 +169,29 @@ def _mean_xy(gmm: TrajectoryGMM) -> NDArrayFloat:
     return np.einsum("...k,...kfd->...fd", gmm.mode_probs().astype(np.float64), gmm.means.astype(np.float64))
 
 
-def _strategy_orders(scene: Scene, lab_idx: NDArrayInt, predictor: Predictor, record: CounterfactualRecord,
-                     labels: SceneLabels, seed: int) -> tuple[dict[str, NDArrayInt], NDArrayFloat]:
-    """Order (best first) of the labelled agents (positions into ``lab_idx``) per strategy, and their MI [nats].
+def _strategy_orders(
+    scene: Scene, lab_idx: NDArrayInt, predictor: Predictor, record: CounterfactualRecord, labels: SceneLabels,
+    seed: int,
+) -> tuple[dict[str, NDArrayInt], dict[str, NDArrayFloat]]:
+    """Order (best first) of the labelled agents (positions into ``lab_idx``) per strategy, and their MI [nats]
+    per reference (``"mi"``: the model's marginal head, ``"mi_mixture"``: the query mixture).
 
-    The MI is NaN for a labelled agent that ``select`` did not score (beyond the model's agent cap).
+    ``mi_mixture`` is ``select``'s ``mi`` with ``SelectionConfig(mi_reference="query_mixture")``. The MI is
+    NaN for a labelled agent that ``select`` did not score (beyond the model's agent cap).
     """
     ids = scene.ids[lab_idx]
     orders: dict[str, NDArrayInt] = {}
-    mi_scores: Mapping[int, float] = {}
-    for strategy in ("mi", "distance", "hybrid"):
-        sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed)
+    mi: dict[str, NDArrayFloat] = {}
+    paper, mixture = SelectionConfig(), SelectionConfig(mi_reference="query_mixture")
+    for name, strategy, config in (("mi", "mi", paper), ("mi_mixture", "mi", mixture),
+                                   ("distance", "distance", paper), ("hybrid", "hybrid", paper)):
+        sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed, config=config)
         pos = {int(i): k for k, i in enumerate(sel.selected_ids)}
         rank = np.asarray([pos.get(int(i), len(pos)) for i in ids], dtype=np.float64)
-        orders[strategy] = np.lexsort((labels.distance_m[lab_idx], rank)).astype(np.int64)
-        if strategy == "mi":
-            mi_scores = sel.scores
-    mi = np.asarray([mi_scores.get(int(i), np.nan) for i in ids], dtype=np.float64)
+        orders[name] = np.lexsort((labels.distance_m[lab_idx], rank)).astype(np.int64)
+        if name.startswith("mi"):
+            scores: Mapping[int, float] = sel.scores
+            mi[name] = np.asarray([scores.get(int(i), np.nan) for i in ids], dtype=np.float64)
     plans = np.flatnonzero(np.isin(record.kind, [int(k) for k in EGO_PLANS]))
     xy = np.stack([_plan_xy(record, int(b), scene.dt_s) for b in plans])
     kl, kl_ids = influence(scene, xy, predictor, agent_ids=ids, seed=seed)
@@ -340,7 +348,7 @@ def run_bench(
     inv: dict[str, list[float]] = {"non_causal": [], "causal": [], "non_causal_matched": []}
     inv_scenes = 0
     num_pairs = scenes = 0
-    mi_values: list[float] = []
+    mi_values: dict[str, list[float]] = {"mi": [], "mi_mixture": []}
     mi_labels: list[tuple[bool, bool]] = []
     rng = np.random.default_rng(seed)
     bar = tqdm(total=total, unit="scene", disable=not progress)
@@ -354,7 +362,8 @@ def run_bench(
         num_pairs += int(lab_idx.size)
         if lab_idx.size:
             orders, mi = _strategy_orders(scene, lab_idx, predictor, record, lab, seed)
-            mi_values += mi.tolist()
+            for key, values in mi.items():
+                mi_values[key] += values.tolist()
             mi_labels += list(zip(lab.reacts_to_ego[lab_idx].tolist(), lab.affects_ego[lab_idx].tolist(), strict=True))
             kind_acc = by_kind.setdefault(lab.network_kind, {s: {n: _Acc() for n in LABELS} for s in STRATEGIES})
             for s, order in orders.items():
@@ -376,7 +385,8 @@ def run_bench(
         },
         "interventional": _interventional_summary(pairs),
         "non_causal_invariance": _invariance_summary(inv, inv_scenes),
-        "mi_nats_by_label": _mi_by_label(mi_values, mi_labels),
+        "mi_nats_by_label": _mi_by_label(mi_values["mi"], mi_labels),
+        "mi_nats_by_label_query_mixture": _mi_by_label(mi_values["mi_mixture"], mi_labels),
         "pairs": num_pairs,
         "scenes": scenes,
         "label_stats": label_stats(data_dir, thresholds, max_scenes=scenes, index=index),
@@ -566,11 +576,13 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
     for name in ("remove_non_causal", "remove_non_causal_matched", "remove_causal"):
         lines.append(f"| {name.replace('remove_', '')} | {nc[name + '_agents']} | {_f(nc[name + '_m'])} ± "
                      f"{_f(nc[name + '_se'])} | {_f(nc[name + '_signed_m'])} |")
-    mi = summary.get("mi_nats_by_label")
-    if mi:
-        lines += ["", "## MI of the labelled agents by causal label [nats]", "",
-                  "| label | agents | median | p25 | p75 |", "|---|---|---|---|---|"]
-        for name, m in mi.items():
-            lines.append(f"| {name} | {m['pairs']} | {_f(m['median'])} | {_f(m['p25'])} | {_f(m['p75'])} |")
+    for key, what in (("mi_nats_by_label", "reference: the marginal head (paper Eq. 3)"),
+                      ("mi_nats_by_label_query_mixture", "reference: the query mixture (`mi_mixture`)")):
+        mi = summary.get(key)
+        if mi:
+            lines += ["", f"## MI of the labelled agents by causal label [nats]; {what}", "",
+                      "| label | agents | median | p25 | p75 |", "|---|---|---|---|---|"]
+            for name, m in mi.items():
+                lines.append(f"| {name} | {m['pairs']} | {_f(m['median'])} | {_f(m['p25'])} | {_f(m['p75'])} |")
     lines += ["", "## Figures", ""] + [f"![{p.stem}]({p.name})" for p in figures] + [""]
     return "\n".join(lines)

@@ -69,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
     nc = result.summary["non_causal_invariance"]
     print(f"non-causal invariance: remove non-causal {nc['remove_non_causal_m']:.3f} m, "
           f"remove causal {nc['remove_causal_m']:.3f} m")
-    mi = result.summary["mi_nats_by_label"]
-    print("MI median [nats]: " + ", ".join(f"{k} {v['median']:.3f} ({v['pairs']})" for k, v in mi.items()))
+    for key, what in (("mi_nats_by_label", "marginal head"), ("mi_nats_by_label_query_mixture", "query mixture")):
+        mi = result.summary[key]
+        print(f"MI median [nats], {what}: " + ", ".join(f"{k} {v['median']:.3f} ({v['pairs']})" for k, v in mi.items()))
     print(f"wrote {args.json} and {md}")
     return 0

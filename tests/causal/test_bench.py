@@ -52,7 +52,7 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, tmp_path: Path) -> None
     assert set(res) >= {"ranking", "interventional", "non_causal_invariance", "pairs", "scenes", "label_stats",
                         "model_version"}
     assert res["scenes"] == 4 and res["pairs"] > 0
-    for strategy in ("mi", "distance", "hybrid", "influence"):
+    for strategy in ("mi", "mi_mixture", "distance", "hybrid", "influence"):
         for label in ("reacts_to_ego", "affects_ego", "either"):
             m = res["ranking"][strategy][label]
             assert "auroc" in m and "average_precision" in m
@@ -68,11 +68,15 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, tmp_path: Path) -> None
     assert set(mi) == {"neither", "reacts_to_ego", "affects_ego", "either"}
     assert mi["neither"]["pairs"] + mi["either"]["pairs"] == res["pairs"]  # every labelled agent is scored
     assert mi["either"]["pairs"] >= max(mi["reacts_to_ego"]["pairs"], mi["affects_ego"]["pairs"])
+    mix = res["mi_nats_by_label_query_mixture"]
+    assert {k: v["pairs"] for k, v in mix.items()} == {k: v["pairs"] for k, v in mi.items()}
+    assert all(v["p25"] > -1e-6 for v in mix.values() if v["pairs"])  # the exact MI of a mixture is >= 0
     ls = res["label_stats"]
     assert 0.0 <= ls["reacts_to_ego_fraction"] <= 1.0 and 0.0 <= ls["affects_ego_fraction"] <= 1.0
     assert ls["rate_scenes_per_min"] > 0
     assert res["model_version"]
     page = out.with_suffix(".md").read_text()
-    assert "| mi | reacts_to_ego |" in page
+    assert "| mi | reacts_to_ego |" in page and "| mi_mixture | reacts_to_ego |" in page
+    assert "reference: the query mixture" in page
     assert (tmp_path / "bench_roc.png").stat().st_size > 1000
     assert (tmp_path / "bench_endpoint_shift.png").stat().st_size > 1000
