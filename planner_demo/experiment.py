@@ -38,6 +38,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Final
 
+import numpy as np
+
 from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic, write_text_atomic
 from planner_demo.cli import DEFAULT_WORKDIR, DEMO_SCENARIOS, parse_budget
 from planner_demo.closed_loop import EpisodeMetrics, EpisodeResult
@@ -217,6 +219,38 @@ def result_from(rec: dict[str, Any]) -> EpisodeResult:
                          cycle_times_ms=tuple(rec.get("cycle_times_ms", ())))
 
 
+def _sign_test_p(wins: int, losses: int) -> float:
+    """Exact two-sided sign test (binomial, p = 1/2) of ``wins`` against ``losses``; 1.0 with neither."""
+    n, k = wins + losses, min(wins, losses)
+    return min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n) if n else 1.0
+
+
+PAIRED_METRICS: Final = ("min_distance_m", "min_ttc_s", "progress_m")
+"""Per-episode figures that the paired comparison also tests (larger is better for each)."""
+
+
+def paired_metric(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]], key: str) -> dict[str, Any]:
+    """One per-episode figure of two cells on the episodes both ran, with a sign test.
+
+    Where collisions are too rare to separate two strategies, the smallest gap, the smallest
+    time-to-collision and the progress of the same episodes still can.
+
+    Args:
+        a: stored records of the first cell, by episode index.
+        b: stored records of the second cell.
+        key: a key of the episode metrics (None values, e.g. no TTC, are left out).
+
+    Returns:
+        ``episodes`` (paired with both values), ``a_higher``, ``b_higher`` (ties left out),
+        ``median_difference`` (a - b) and ``p_value``.
+    """
+    diffs = [float(a[i]["metrics"][key]) - float(b[i]["metrics"][key]) for i in sorted(set(a) & set(b))
+             if a[i]["metrics"].get(key) is not None and b[i]["metrics"].get(key) is not None]
+    hi, lo = sum(d > 1e-9 for d in diffs), sum(d < -1e-9 for d in diffs)
+    return {"episodes": len(diffs), "a_higher": hi, "b_higher": lo,
+            "median_difference": float(np.median(diffs)) if diffs else None, "p_value": _sign_test_p(hi, lo)}
+
+
 def paired_at_fault(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """At-fault outcomes of two cells on the episodes both ran (the same scenario and seed in every
     cell), with an exact two-sided sign test on the discordant episodes (McNemar's exact test).
@@ -231,7 +265,7 @@ def paired_at_fault(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) 
 
     Returns:
         ``episodes`` (paired), ``both``, ``only_a``, ``only_b``, ``neither`` and ``p_value`` (1.0 with no
-        discordant episode).
+        discordant episode), and ``metrics``: `paired_metric` of each of `PAIRED_METRICS`.
     """
     common = sorted(set(a) & set(b))
     fa = [bool(a[i]["metrics"].get("at_fault", False)) for i in common]
@@ -239,10 +273,9 @@ def paired_at_fault(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) 
     only_a = sum(x and not y for x, y in zip(fa, fb, strict=True))
     only_b = sum(y and not x for x, y in zip(fa, fb, strict=True))
     both = sum(x and y for x, y in zip(fa, fb, strict=True))
-    n, k = only_a + only_b, min(only_a, only_b)
-    p = min(1.0, 2.0 * sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n) if n else 1.0
     return {"episodes": len(common), "both": both, "only_a": only_a, "only_b": only_b,
-            "neither": len(common) - both - only_a - only_b, "p_value": p}
+            "neither": len(common) - both - only_a - only_b, "p_value": _sign_test_p(only_a, only_b),
+            "metrics": {key: paired_metric(a, b, key) for key in PAIRED_METRICS}}
 
 
 def comparisons(
@@ -436,12 +469,19 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"`{args.cheap_tier}`).\n\n")
     records = {label: {i: r for i, r in recs.items() if i in wanted} for label, recs in done.items()}
     compared = comparisons(summaries, records)
+    def metric_text(m: dict[str, Any], key: str) -> str:
+        med = "n/a" if m["median_difference"] is None else f"{m['median_difference']:+.3g}"
+        return f"{key} higher in {m['a_higher']} / {m['b_higher']} (median difference {med}, p = {m['p_value']:.3g})"
+
     paired = "".join(
         f"\n- {key.replace('_vs_', ' vs ')}: {r['episodes']} paired episodes; at fault in both {r['both']}, "
-        f"only the first {r['only_a']}, only the second {r['only_b']}; exact sign test p = {r['p_value']:.3g}"
+        f"only the first {r['only_a']}, only the second {r['only_b']}; exact sign test p = {r['p_value']:.3g}; "
+        + "; ".join(metric_text(m, k) for k, m in r["metrics"].items())
         for key, r in compared.get("paired", {}).items())
     if paired:
-        table += "\n\nAt-fault collisions paired by episode (the same scenario and seed in every cell):\n" + paired
+        table += ("\n\nPaired by episode (the same scenario and seed in every cell): at-fault collisions, and the "
+                  "episode's smallest gap, smallest TTC and progress (first cell higher / second higher, "
+                  "exact sign tests):\n" + paired)
     notes = "".join(f"\n- `{s}` unavailable: {msg}" for s, msg in unavailable.items())
     notes += "".join(f"\n- failed episode: {e}" for e in errors)
     write_text_atomic(args.out / "planner_experiment.md",

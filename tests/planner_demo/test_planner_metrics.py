@@ -174,6 +174,17 @@ def test_paired_at_fault_counts_discordant_episodes_with_an_exact_sign_test() ->
     assert r["p_value"] == 1.0  # 1 vs 1 discordant: min(1, 2 * 3/4)
     c = comparisons({"mi-4": {"episodes": 20}, "distance-4": {"episodes": 20}}, {"mi-4": a, "distance-4": b})
     assert c["paired"]["mi-4_vs_distance-4"]["only_a"] == 6 and "mi-4_vs_all-all" not in c["paired"]
+    assert c["paired"]["mi-4_vs_distance-4"]["metrics"]["min_ttc_s"]["episodes"] == 0  # no such figure stored
+
+
+def test_paired_metric_sign_test_skips_ties_and_missing_values() -> None:
+    from planner_demo.experiment import paired_metric
+
+    a = {i: {"metrics": {"min_ttc_s": v}} for i, v in enumerate([2.0, 3.0, 1.0, 5.0, None, 4.0, 6.0, 7.0, 8.0])}
+    b = {i: {"metrics": {"min_ttc_s": v}} for i, v in enumerate([1.0, 2.0, 1.0, 4.0, 1.0, 3.0, 5.0, 6.0])}
+    r = paired_metric(a, b, "min_ttc_s")  # episode 4: None, 8: not in b, 2: a tie
+    assert (r["episodes"], r["a_higher"], r["b_higher"]) == (7, 6, 0)
+    assert r["median_difference"] == pytest.approx(1.0) and r["p_value"] == pytest.approx(2 / 2**6)
 
 
 def test_grid_has_no_duplicates_and_budget_zero_is_cheap() -> None:
