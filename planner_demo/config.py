@@ -124,6 +124,9 @@ class OptimizerConfig:
         max_iter: IPOPT ``max_iter``: the solve's real budget (a solve that hits it is a failure).
         refine_top: how many of the best-ranked candidates are refined.
         tol: IPOPT ``tol``.
+        threads: threads the refinements run in (each with its own solver; CasADi releases the GIL
+            while IPOPT runs). Measured on 100 pairs of recorded ``merge`` solves, idle 2 cores: 25 ms
+            a pair in 2 threads vs 33-42 ms one after the other, identical solutions. 1: one by one.
     """
 
     steps: int = 20
@@ -132,6 +135,12 @@ class OptimizerConfig:
     max_iter: int = 60
     refine_top: int = 2
     tol: float = 1e-3
+    threads: int = 2
+
+    def __post_init__(self) -> None:
+        if self.threads < 1 or self.refine_top < 1 or self.max_iter < 1:
+            raise ValueError(f"OptimizerConfig: threads, refine_top and max_iter must be >= 1, got {self.threads}, "
+                             f"{self.refine_top} and {self.max_iter}")
 
 
 @dataclass(frozen=True)

@@ -227,6 +227,9 @@ def _sign_test_p(wins: int, losses: int) -> float:
 
 PAIRED_METRICS: Final = ("min_distance_m", "min_ttc_s", "progress_m")
 """Per-episode figures that the paired comparison also tests (larger is better for each)."""
+PAIRED_TIE: Final = 1e-3
+"""Differences smaller than this (1 mm, 1 ms) are ties: two cells whose plans differ by rounding drive the
+same episode."""
 
 
 def paired_metric(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]], key: str) -> dict[str, Any]:
@@ -241,12 +244,12 @@ def paired_metric(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]], ke
         key: a key of the episode metrics (None values, e.g. no TTC, are left out).
 
     Returns:
-        ``episodes`` (paired with both values), ``a_higher``, ``b_higher`` (ties left out),
+        ``episodes`` (paired with both values), ``a_higher``, ``b_higher`` (ties, within `PAIRED_TIE`, left out),
         ``median_difference`` (a - b) and ``p_value``.
     """
     diffs = [float(a[i]["metrics"][key]) - float(b[i]["metrics"][key]) for i in sorted(set(a) & set(b))
              if a[i]["metrics"].get(key) is not None and b[i]["metrics"].get(key) is not None]
-    hi, lo = sum(d > 1e-9 for d in diffs), sum(d < -1e-9 for d in diffs)
+    hi, lo = sum(d > PAIRED_TIE for d in diffs), sum(d < -PAIRED_TIE for d in diffs)
     return {"episodes": len(diffs), "a_higher": hi, "b_higher": lo,
             "median_difference": float(np.median(diffs)) if diffs else None, "p_value": _sign_test_p(hi, lo)}
 

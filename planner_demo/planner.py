@@ -7,8 +7,9 @@ One cycle (`PredictivePlanner.compute_planner_trajectory`):
 3. every candidate is scored with the cost of `planner_demo.optimizer` evaluated in numpy on its
    own predictions (progress, speed towards the limit, comfort, lane change, leaving the route,
    collision risk); candidates failing the safety test go to the back;
-4. the best ``refine_top`` candidates are refined by `TrajectoryOptimizer`; among the successful,
-   safe refinements the cheapest wins;
+4. the best ``refine_top`` candidates are refined by `TrajectoryOptimizer` (in ``optimizer.threads``
+   threads, each with its own solver: the same results as one by one); among the successful, safe
+   refinements the cheapest wins;
 5. otherwise (IPOPT failed or hit its time limit, nothing safe, no lane, any exception, a non-finite
    plan) the fallback is used and counted: comfortable braking along the current lane, or hard braking
    when comfortable braking itself fails the safety test.
@@ -26,6 +27,7 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -156,6 +158,12 @@ class PredictivePlanner(AbstractPlanner):
         self.cfg = cfg or PlannerConfig()
         self.optimizer = TrajectoryOptimizer(self.cfg)
         self.optimizer.warm_up()
+        oc = self.cfg.optimizer
+        # one solver per refinement thread (a CasADi function is not called from two threads at once)
+        self._solvers = [self.optimizer] + [TrajectoryOptimizer(self.cfg) for _ in range(1, oc.threads)]
+        for solver in self._solvers[1:]:
+            solver.warm_up()
+        self._pool = ThreadPoolExecutor(oc.threads, thread_name_prefix="refine") if oc.threads > 1 else None
         self.counters: Counter[str] = Counter()
 
     def name(self) -> str:
@@ -264,9 +272,9 @@ class PredictivePlanner(AbstractPlanner):
         best: tuple[float, int, PlannedTrajectory, float] | None = None
         statuses: list[str] = []
         any_success = False
-        for p in order[: cfg.optimizer.refine_top]:
-            p = int(p)
-            res = self.optimizer.solve(self._problem(inp.ego, cands, p, ctx))
+        refine = [int(p) for p in order[: cfg.optimizer.refine_top]]
+        solved = self._solve_all([self._problem(inp.ego, cands, p, ctx) for p in refine])
+        for p, res in zip(refine, solved, strict=True):
             statuses.append(res.status)
             if not res.success:
                 self.counters["ipopt_failed"] += 1
@@ -307,6 +315,21 @@ class PredictivePlanner(AbstractPlanner):
             candidate_costs=costs,
             candidate_unsafe=unsafe,
         )
+
+    def _solve_all(self, problems: list[OptimizerProblem]) -> list[OptimizerResult]:
+        """Solve the refinements, in ``optimizer.threads`` threads (CasADi releases the GIL while IPOPT
+        runs; each thread has its own solver, so the results are those of solving them one by one)."""
+        if self._pool is None or len(problems) < 2:
+            return [self.optimizer.solve(pr) for pr in problems]
+        n = len(self._solvers)
+        chunks = [problems[i::n] for i in range(n)]
+        futures = [self._pool.submit(lambda s, c: [s.solve(pr) for pr in c], solver, chunk)
+                   for solver, chunk in zip(self._solvers, chunks, strict=True) if chunk]
+        done = [f.result() for f in futures]
+        out: list[OptimizerResult] = [None] * len(problems)  # type: ignore[list-item]
+        for i, results in enumerate(done):
+            out[i::n] = results
+        return out
 
     def _cost(
         self, ego: EgoState, progress_m: float, speed: NDArrayFloat, accel: NDArrayFloat, lateral: NDArrayFloat,

@@ -58,6 +58,27 @@ def test_stopped_car_is_avoided(highway_graph: LaneGraph, make_scene: Fixture, e
         assert ((np.abs(rel[:, 0]) > 4.8) | (np.abs(rel[:, 1]) > 2.0)).all()
 
 
+@pytest.mark.parametrize("refine_top", [2, 3])
+def test_refinements_in_threads_equal_one_by_one(
+    highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture, refine_top: int
+) -> None:
+    """``optimizer.threads`` > 1 solves the refinements concurrently (one solver per thread); the chosen
+    plan, the solver statuses and the costs are those of solving them one after the other."""
+    ego = ego_on_m0(60.0, 15.0)
+    inp = PlannerInput(ego, make_scene(ego, [_ahead(ego, 30.0), _ahead(ego, 70.0)]), ROUTE, budget=8)
+    outs = []
+    for threads in (1, 2):
+        cfg = PlannerConfig()
+        cfg = replace(cfg, optimizer=replace(cfg.optimizer, threads=threads, refine_top=refine_top))
+        outs.append(PredictivePlanner(highway_graph, make_provider("cv"), cfg).compute_planner_trajectory(inp))
+    one, two = outs
+    assert len(one.solver_status) == refine_top and one.solver_status == two.solver_status
+    assert one.chosen == two.chosen and one.fallback == two.fallback
+    np.testing.assert_array_equal(one.trajectory.xy, two.trajectory.xy)
+    with pytest.raises(ValueError, match="threads"):
+        OptimizerConfig(threads=0)
+
+
 def test_free_road_keeps_going(highway_graph: LaneGraph, make_scene: Fixture, ego_on_m0: Fixture) -> None:
     ego = ego_on_m0(60.0, 15.0)
     out = PredictivePlanner(highway_graph, make_provider("cv")).compute_planner_trajectory(
