@@ -350,7 +350,7 @@ def save_plot(
     xs = {b: i for i, b in enumerate(budgets)}
     strategies = [s for s in dict.fromkeys(s for s, _ in cells) if s not in ("all", "cheap")]
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
-    for key, ax, title in (("at_fault_rate", axes[0], "at-fault collision rate (Wilson 95%)"),
+    for key, ax, panel in (("at_fault_rate", axes[0], "at-fault collision rate (Wilson 95%)"),
                            ("cycle_ms_p50", axes[1], "planner cycle p50 [ms]")):
         for j, strategy in enumerate(strategies):
             pts: list[tuple[float, float, list[float]]] = []
@@ -374,7 +374,7 @@ def save_plot(
                 ax.plot(x, y, "o-", label=strategy)
         ax.set_xticks(range(len(budgets)), ["all" if b is None else str(b) for b in budgets])
         ax.set_xlabel("budget (agents with plan-conditional prediction; 0 = cheap tier only)")
-        ax.set_title(title)
+        ax.set_title(panel)
         ax.grid(alpha=0.3)
         ax.set_ylim(bottom=0.0)
     axes[0].legend()
