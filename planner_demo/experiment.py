@@ -325,6 +325,32 @@ def comparisons(
     return out
 
 
+def paired_markdown(compared: dict[str, Any]) -> str:
+    """The paired comparisons of `comparisons` as Markdown, to follow the study's table.
+
+    Args:
+        compared: the output of `comparisons` (with or without ``paired``).
+
+    Returns:
+        A paragraph and one bullet per comparison, or "" without paired comparisons.
+    """
+
+    def metric_text(m: dict[str, Any], key: str) -> str:
+        med = "n/a" if m["median_difference"] is None else f"{m['median_difference']:+.3g}"
+        return f"{key} higher in {m['a_higher']} / {m['b_higher']} (median difference {med}, p = {m['p_value']:.3g})"
+
+    paired = "".join(
+        f"\n- {key.replace('_vs_', ' vs ')}: {r['episodes']} paired episodes; at fault in both {r['both']}, "
+        f"only the first {r['only_a']}, only the second {r['only_b']}; exact sign test p = {r['p_value']:.3g}; "
+        + "; ".join(metric_text(m, k) for k, m in r["metrics"].items())
+        for key, r in compared.get("paired", {}).items())
+    if not paired:
+        return ""
+    return ("\n\nPaired by episode (the same scenario and seed in every cell): at-fault collisions, and the "
+            "episode's smallest gap, smallest TTC and progress (first cell higher / second higher, "
+            "exact sign tests):\n" + paired)
+
+
 def save_plot(
     summaries: dict[str, dict[str, Any]], cells: list[tuple[str, int | None]], path: Path, title: str = ""
 ) -> Path:
@@ -459,32 +485,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             with (runs_dir / f"{rec['label']}.jsonl").open("a") as fh:  # one line per episode: resumable
                 fh.write(json.dumps(rec) + "\n")
             done[rec["label"]][int(rec["episode"])] = rec
-    wanted = {i for i, _, _ in episodes}
-    summaries = {cell_label(s, b): summarize([result_from(r) for i, r in sorted(done[cell_label(s, b)].items())
-                                              if i in wanted]) for s, b in cells}
+    # `load_cell` keeps only this study's episodes (index, scenario, seed, length), so `done` needs no filter
+    summaries = {cell_label(s, b): summarize([result_from(r) for _, r in sorted(done[cell_label(s, b)].items())])
+                 for s, b in cells}
     for strategy, msg in unavailable.items():
         for s, b in cells:
             if s == strategy:
                 summaries[cell_label(s, b)]["unavailable"] = msg
-    table = format_table([(label, summaries[label]) for label in summaries])
+    compared = comparisons(summaries, done)
+    table = format_table([(label, summaries[label]) for label in summaries]) + paired_markdown(compared)
     header = (f"# {args.title}\n\n{args.episodes} episodes per cell ({', '.join(scenarios)}; seeds "
               f"{args.seed}..{args.seed + args.episodes - 1}; {args.duration_s:.0f} s each; cheap tier "
               f"`{args.cheap_tier}`).\n\n")
-    records = {label: {i: r for i, r in recs.items() if i in wanted} for label, recs in done.items()}
-    compared = comparisons(summaries, records)
-    def metric_text(m: dict[str, Any], key: str) -> str:
-        med = "n/a" if m["median_difference"] is None else f"{m['median_difference']:+.3g}"
-        return f"{key} higher in {m['a_higher']} / {m['b_higher']} (median difference {med}, p = {m['p_value']:.3g})"
-
-    paired = "".join(
-        f"\n- {key.replace('_vs_', ' vs ')}: {r['episodes']} paired episodes; at fault in both {r['both']}, "
-        f"only the first {r['only_a']}, only the second {r['only_b']}; exact sign test p = {r['p_value']:.3g}; "
-        + "; ".join(metric_text(m, k) for k, m in r["metrics"].items())
-        for key, r in compared.get("paired", {}).items())
-    if paired:
-        table += ("\n\nPaired by episode (the same scenario and seed in every cell): at-fault collisions, and the "
-                  "episode's smallest gap, smallest TTC and progress (first cell higher / second higher, "
-                  "exact sign tests):\n" + paired)
     notes = "".join(f"\n- `{s}` unavailable: {msg}" for s, msg in unavailable.items())
     notes += "".join(f"\n- failed episode: {e}" for e in errors)
     write_text_atomic(args.out / "planner_experiment.md",
