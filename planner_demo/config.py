@@ -125,8 +125,9 @@ class OptimizerConfig:
         refine_top: how many of the best-ranked candidates are refined.
         tol: IPOPT ``tol``.
         threads: threads the refinements run in (each with its own solver; CasADi releases the GIL
-            while IPOPT runs). Measured on 100 pairs of recorded ``merge`` solves, idle 2 cores: 25 ms
-            a pair in 2 threads vs 33-42 ms one after the other, identical solutions. 1: one by one.
+            while IPOPT runs). Measured on 100 pairs of recorded ``merge`` solves, 2 cores, nothing else
+            running (load average 1.54, decaying): 25 ms a pair in 2 threads vs 33-42 ms one after the other,
+            identical solutions. 1: one by one.
     """
 
     steps: int = 20
