@@ -14,6 +14,12 @@ FUTURE_STEPS: Final = 40
 """Future steps predicted (8 s at 5 Hz)."""
 TOP_MODES: Final = 6
 """Modes kept for metrics and the MI estimate, per the paper."""
+MI_REFERENCE: Final = "query_mixture"
+"""What `select`'s MI compares the conditionals with by default (`cbp_prio.interactivity.MI_REFERENCES`): their
+average over the ego's modes, the marginal the model's own conditionals imply (0 for an agent no ego plan moves;
+measured against the marginal head on the causal benchmark: docs/interactivity.md)."""
+FAST_KL_STRIDE: Final = 4
+"""The fast MI's KL uses every 4th future step by default (`SelectionConfig.kl_stride`; agreement: docs/runtime.md)."""
 
 
 @unique

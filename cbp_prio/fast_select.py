@@ -3,10 +3,11 @@
 A models folder may hold a third graph, ``cbp_select.onnx`` (written by ``export.select_graph``,
 listed in ``manifest.json`` as ``graphs.select`` with its sha256). It chains encoder -> marginal
 of every agent -> the ego's top modes -> conditionals of every candidate -> closed-form MI
-(variational KL over all F steps) -> the marginal of the best S candidates, so `cbp_prio.select`
-needs one graph call instead of four with numpy in between. `FusedSelect.load` checks the file
-against the manifest's sha256 and creates its session once (immutable afterwards, thread-safe);
-`FusedSelect.run` runs it on the batched arrays of `cbp_prio.features.stack_features`.
+(variational KL over every k-th future step, k the graph's ``kl_stride``) -> the marginal of the
+best S candidates, so `cbp_prio.select` needs one graph call instead of four with numpy in between.
+`FusedSelect.load` checks the file against the manifest's sha256 and creates its session once
+(immutable afterwards, thread-safe); `FusedSelect.run` runs it on the batched arrays of
+`cbp_prio.features.stack_features`.
 
 Shapes: A agents (ego first), C = A - 1 candidates, S final slots, K modes, F future steps,
 D embedding width.
@@ -27,6 +28,7 @@ from cbp_prio.array_types import NDArrayFloat32, NDArrayFloat64, NDArrayInt
 from cbp_prio.errors import ModelFileError
 from cbp_prio.features import ENCODER_INPUTS
 from cbp_prio.gmm import TrajectoryGMM
+from cbp_prio.interactivity import MI_REFERENCES
 from cbp_prio.io_utils import sha256_bytes
 
 SELECT_FILE: Final = "cbp_select.onnx"
@@ -53,8 +55,12 @@ METADATA_KL: Final = "cbp_select.kl"
 """ONNX metadata key: the KL estimator inside the graph (`KL_NAME`)."""
 METADATA_MODEL_VERSION: Final = "cbp_select.model_version"
 """ONNX metadata key: the model version of the weights in the graph."""
+METADATA_KL_STRIDE: Final = "cbp_select.kl_stride"
+"""ONNX metadata key: the KL's step stride (`cbp_prio.interactivity.kl_step_indices`; absent: 1, all steps)."""
+METADATA_MI_REFERENCE: Final = "cbp_select.mi_reference"
+"""ONNX metadata key: the MI's reference (`cbp_prio.interactivity.MI_REFERENCES`; absent: ``"marginal"``)."""
 KL_NAME: Final = "variational"
-"""The graph's KL: `cbp_prio.interactivity`'s ``"variational"`` estimator (closed form, all F steps)."""
+"""The graph's KL: `cbp_prio.interactivity`'s ``"variational"`` estimator (closed form, the stride's steps)."""
 _MANIFEST_FILE: Final = "manifest.json"
 
 
@@ -131,7 +137,15 @@ class FusedSelect:
         where: the graph file (or a label), for messages.
     """
 
-    def __init__(self, session: Any, top_modes: int, model_version: str = "", where: str = SELECT_FILE) -> None:
+    def __init__(
+        self,
+        session: Any,
+        top_modes: int,
+        model_version: str = "",
+        where: str = SELECT_FILE,
+        kl_stride: int = 1,
+        mi_reference: str = "marginal",
+    ) -> None:
         """Wrap something that runs the graph (an onnxruntime session, or the torch-eager twin).
 
         Args:
@@ -139,9 +153,13 @@ class FusedSelect:
             top_modes: the graph's ego modes.
             model_version: the model version of its weights.
             where: label for messages.
+            kl_stride: the graph's KL step stride.
+            mi_reference: the graph's MI reference.
         """
         self._session = session
         self.top_modes = int(top_modes)
+        self.kl_stride = int(kl_stride)
+        self.mi_reference = str(mi_reference)
         self.model_version = str(model_version)
         self.where = where
 
@@ -172,7 +190,17 @@ class FusedSelect:
         if meta.get(METADATA_KL) != KL_NAME:
             got = meta.get(METADATA_KL)
             raise ModelFileError(f"{where}: metadata {METADATA_KL!r} is {got!r}, expected {KL_NAME!r}")
-        return cls(session, top_modes, str(meta.get(METADATA_MODEL_VERSION, "")), where)
+        try:
+            kl_stride = int(meta.get(METADATA_KL_STRIDE, "1"))
+        except ValueError as e:
+            raise ModelFileError(f"{where}: metadata {METADATA_KL_STRIDE!r} is not an int ({e})") from e
+        if kl_stride < 1:
+            raise ModelFileError(f"{where}: metadata {METADATA_KL_STRIDE!r} is {kl_stride}, expected >= 1")
+        mi_reference = meta.get(METADATA_MI_REFERENCE, "marginal")
+        if mi_reference not in MI_REFERENCES:
+            raise ModelFileError(f"{where}: metadata {METADATA_MI_REFERENCE!r} is {mi_reference!r}, expected one "
+                                 f"of {MI_REFERENCES}")
+        return cls(session, top_modes, str(meta.get(METADATA_MODEL_VERSION, "")), where, kl_stride, mi_reference)
 
     @classmethod
     def load(cls, models_dir: str | os.PathLike[str], threads: int = 1) -> FusedSelect:
@@ -232,4 +260,6 @@ class FusedSelect:
         )
 
     def __repr__(self) -> str:
-        return f"FusedSelect(top_modes={self.top_modes}, model_version={self.model_version!r}, where={self.where!r})"
+        return (f"FusedSelect(top_modes={self.top_modes}, kl_stride={self.kl_stride}, "
+                f"mi_reference={self.mi_reference!r}, "
+                f"model_version={self.model_version!r}, where={self.where!r})")

@@ -176,6 +176,18 @@ class TrajectoryGMM:
         """
         return self[index]
 
+    def at_steps(self, steps: Any) -> TrajectoryGMM:
+        """The mixtures at a subset of future steps (weights unchanged: the marginal over the other steps).
+
+        Args:
+            steps: (F',) step indices (numpy indexing of the step axis).
+
+        Returns:
+            The mixtures with F' steps.
+        """
+        idx = np.asarray(steps)
+        return TrajectoryGMM(self.logits, self.means[..., idx, :], self.log_sigmas[..., idx, :], self.rho[..., idx])
+
     def reshape(self, batch_shape: Sequence[int]) -> TrajectoryGMM:
         """Reshape the batch dimensions.
 

@@ -444,6 +444,29 @@ def mutual_information(
     return np.asarray(w @ kl)
 
 
+def kl_step_indices(num_steps: int, stride: int) -> NDArrayInt:
+    """Future steps a strided KL uses: every ``stride``-th step, ending at the horizon.
+
+    A KL between trajectory mixtures over a subset of the steps is the KL of their marginals on those
+    steps, a lower bound of the full one (data processing); the fast select path (``SelectionConfig.
+    kl_stride``, the fused graph's metadata) ranks with it because the ranking, not the value, decides.
+
+    Args:
+        num_steps: F.
+        stride: >= 1 (1: all steps).
+
+    Returns:
+        (F',) int64 indices ``stride - 1, 2 stride - 1, ...`` (F' = F // stride; the last is F - 1 when
+        ``stride`` divides F).
+
+    Raises:
+        ValueError: ``stride`` < 1 or > F.
+    """
+    if not 1 <= stride <= num_steps:
+        raise ValueError(f"KL stride: expected 1 <= stride <= F = {num_steps}, got {stride}")
+    return np.arange(stride - 1, num_steps, stride, dtype=np.int64)
+
+
 MI_REFERENCES: Final = ("marginal", "query_mixture")
 """What the conditionals are compared with in `mutual_information`: the model's marginal prediction
 (``"marginal"``, paper Eq. 3) or `query_mixture`, the conditionals averaged over the queries."""

@@ -45,7 +45,7 @@ from typing import Any, Final
 import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat, NDArrayInt
-from cbp_prio.config import TOP_MODES
+from cbp_prio.config import FAST_KL_STRIDE, MI_REFERENCE, TOP_MODES
 from cbp_prio.fast_select import KL_NAME, FusedResult
 from cbp_prio.features import SceneFeatures, stack_features
 from cbp_prio.gmm import TrajectoryGMM
@@ -55,6 +55,7 @@ from cbp_prio.interactivity import (
     ESTIMATORS,
     MI_REFERENCES,
     kl_matrix,
+    kl_step_indices,
     mutual_information,
     query_mixture,
 )
@@ -79,7 +80,7 @@ class SelectionConfig:
         estimator: KL estimator name (`cbp_prio.interactivity.ESTIMATORS`).
         hybrid_radius_m: ``hybrid`` gives priority to agents whose most likely marginal mode comes
             this close to the ego's most likely mode at the same time step (current step included).
-        fast: the fast MI (default): the closed-form variational KL over all F steps
+        fast: the fast MI (default): the closed-form variational KL over the steps of ``kl_stride``
             (`cbp_prio.interactivity` ``"variational"``), computed with everything else of
             ``mi``/``hybrid`` in ONE run of the models folder's fused select graph
             (`cbp_prio.fast_select`); a folder without that graph runs the same estimator on the
@@ -89,10 +90,17 @@ class SelectionConfig:
             when the strategy did not predict every agent already (``distance``). False: filled only
             when free (``mi``, ``hybrid``: sliced from the all-agents marginal they compute).
         mi_reference: what the conditionals are compared with (`cbp_prio.interactivity.MI_REFERENCES`):
-            ``"marginal"``, the model's marginal head (paper Eq. 3; the fused graph computes this), or
-            ``"query_mixture"``, the conditionals averaged over the ego's modes
-            (`cbp_prio.interactivity.query_mixture`: the exact MI of the query and the target, 0 for
-            a target the query does not move); the latter runs on the staged calls.
+            ``"query_mixture"`` (default, `cbp_prio.config.MI_REFERENCE`), the conditionals averaged
+            over the ego's modes (`cbp_prio.interactivity.query_mixture`: the marginal that the model's
+            conditionals and the ego's mode probabilities imply, so the score is the exact MI of the
+            ego's mode and the target, 0 for a target no ego mode moves), or ``"marginal"``, the model's
+            marginal head (the paper's Eq. 3 read literally; it adds the two heads' disagreement to
+            every score). The fused graph serves the reference its metadata records.
+        kl_stride: the fast MI's KL uses every ``kl_stride``-th future step, ending at the horizon
+            (`cbp_prio.interactivity.kl_step_indices`; default 4, `cbp_prio.config.FAST_KL_STRIDE`;
+            1: all F steps). A KL over a subset of the steps is the KL of the step marginals, a lower
+            bound of the full one, and ranks alike (measured: docs/runtime.md); the fused graph serves
+            the stride its metadata records. The reference ignores it (all steps).
 
     Raises:
         ValueError: an unknown ``estimator`` or ``mi_reference``, or counts below 1.
@@ -104,7 +112,8 @@ class SelectionConfig:
     hybrid_radius_m: float = 3.0
     fast: bool = True
     context_marginals: bool = False
-    mi_reference: str = "marginal"
+    mi_reference: str = MI_REFERENCE
+    kl_stride: int = FAST_KL_STRIDE
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -113,9 +122,9 @@ class SelectionConfig:
             raise ValueError(
                 f"SelectionConfig.mi_reference: expected one of {MI_REFERENCES}, got {self.mi_reference!r}"
             )
-        if self.top_modes < 1 or self.num_samples < 1:
-            raise ValueError(f"SelectionConfig: top_modes and num_samples must be >= 1, got {self.top_modes} and "
-                             f"{self.num_samples}")
+        if self.top_modes < 1 or self.num_samples < 1 or self.kl_stride < 1:
+            raise ValueError(f"SelectionConfig: top_modes, num_samples and kl_stride must be >= 1, got "
+                             f"{self.top_modes}, {self.num_samples} and {self.kl_stride}")
 
     @staticmethod
     def reference() -> SelectionConfig:
@@ -263,10 +272,14 @@ class _Context:
             t0 = time.perf_counter()
             rng = np.random.default_rng(self.seed)
             estimator = KL_NAME if self.config.fast else self.config.estimator
-            reference = (query_mixture(ego.weights, out.conditional) if self.config.mi_reference == "query_mixture"
+            conditional = out.conditional
+            reference = (query_mixture(ego.weights, conditional) if self.config.mi_reference == "query_mixture"
                          else out.marginal)
+            if self.config.fast and self.config.kl_stride > 1:
+                steps = kl_step_indices(conditional.num_steps, self.config.kl_stride)
+                conditional, reference = conditional.at_steps(steps), reference.at_steps(steps)
             self._mi = mutual_information(
-                ego.weights, out.conditional, reference, self.config.num_samples, rng, estimator
+                ego.weights, conditional, reference, self.config.num_samples, rng, estimator
             )
             self.timings["mi"] += _ms(t0)
         return self._mi
@@ -476,7 +489,7 @@ def _fused_run(
     """
     graph = pred.fused
     if (not config.fast or graph is None or strategy not in FUSED_STRATEGIES or graph.top_modes != config.top_modes
-            or config.mi_reference != "marginal"):
+            or config.mi_reference != graph.mi_reference or graph.kl_stride != config.kl_stride):
         return None
     inputs = stack_features([feats])
     t0 = time.perf_counter()

@@ -8,13 +8,18 @@ with numpy in between:
 1. ``agent_emb = encode(scene tensors)``;
 2. the marginal of every agent (Q = 1, N = A); the ego's (agent 0) ``top_modes`` most likely modes
    become the queries, weighted by their renormalised probabilities (softmax of their logits);
-3. one query-head call over the candidates 1..A-1 with Q = 1 + ``top_modes`` rows: row 0 marginal,
-   rows 1.. conditioned on the ego following each mode (same predicted set, as in `select`);
-4. ``MI_n = sum_q w_q KL[p(S^n | s_q) || p(S^n)]`` with the KL in closed form: the Hershey & Olsen
-   (2007) variational approximation of `cbp_prio.interactivity` (estimator ``"variational"``),
-   written here in torch with the same quadratic-form arithmetic (`variational_kl`), all F steps.
-   Deterministic (no sampling); measured against the reference estimator (``stratified_cv``,
-   16 samples, 40 steps) in docs/runtime.md;
+3. one query-head call over the candidates 1..A-1 with the ``top_modes`` rows conditioned on the ego
+   following each mode (same predicted set, as in `select`), plus, for the ``"marginal"`` reference,
+   a marginal row 0;
+4. ``MI_n = sum_q w_q KL[p(S^n | s_q) || p_ref(S^n)]`` with ``p_ref`` the graph's ``mi_reference``
+   (`cbp_prio.selection.SelectionConfig`): the query mixture ``sum_q w_q p(S^n | s_q)`` (default;
+   `variational_kl_to_mixture`) or the marginal row (`variational_kl_to_row`). The KL is in closed
+   form: the Hershey & Olsen (2007) variational approximation of `cbp_prio.interactivity` (estimator
+   ``"variational"``), written here in torch with the same quadratic-form arithmetic, over every
+   ``kl_stride``-th future step (`cbp_prio.interactivity.kl_step_indices`; 1: all F steps); the
+   conditionals are decoded only at those steps (`CBPModel.query_head`'s ``decode_steps``).
+   Deterministic (no sampling); measured against the reference estimator (``stratified_cv``, all
+   40 steps) in docs/runtime.md;
 5. the candidates ranked by MI (``order``, TopK) and the marginal of the ``S`` best predicted with
    only them in the predicted set (``S`` = length of the ``select_slots`` input, 1 <= S <= A - 1).
 
@@ -45,10 +50,12 @@ import onnx
 import torch
 from torch import Tensor, nn
 
-from cbp_prio.config import TOP_MODES, FeatureConfig
+from cbp_prio.config import FAST_KL_STRIDE, MI_REFERENCE, TOP_MODES, FeatureConfig
 from cbp_prio.fast_select import (
     KL_NAME,
     METADATA_KL,
+    METADATA_KL_STRIDE,
+    METADATA_MI_REFERENCE,
     METADATA_MODEL_VERSION,
     METADATA_TOP_MODES,
     SELECT_EXTRA_INPUTS,
@@ -58,6 +65,7 @@ from cbp_prio.fast_select import (
 )
 from cbp_prio.features import ENCODER_INPUTS, build_features, stack_features
 from cbp_prio.gmm import LOG_2PI
+from cbp_prio.interactivity import MI_REFERENCES, kl_step_indices
 from cbp_prio.io_utils import sha256_bytes, write_bytes_atomic
 from cbp_prio.manifest import GraphSpec
 from cbp_prio.model.network import CBPModel
@@ -74,7 +82,10 @@ _MAX_DIM: Final = 1 << 16
 EXAMPLE_SIZES: Final = {"A": 7, "L": 5, "S": 3}
 """Example sizes the select graph is traced with (pairwise different, so no axis is frozen)."""
 SCORE_RTOL: Final = 2e-3
-"""Largest allowed |graph - numpy| / (|numpy| + 1e-2 nats) of the MI scores in `verify_select_graph`."""
+"""Relative part of the MI tolerance of `verify_select_graph`: |graph - numpy| <= RTOL |numpy| + ATOL."""
+SCORE_ATOL_NATS: Final = 5e-4
+"""Absolute part [nats]: float32 rounding of the closed form (the numpy estimator in float32 is off its
+float64 value by ~1e-4 nats on 64 agents; the graph likewise), far below the score gaps that rank."""
 
 
 # ---------------------------------------------------------------------- closed-form KL
@@ -173,6 +184,43 @@ def variational_kl_to_row(rows: tuple[Tensor, Tensor, Tensor, Tensor], base: int
     return (torch.exp(pp.log_w) * (num - den)).sum(dim=-1)
 
 
+def variational_kl_to_mixture(rows: tuple[Tensor, Tensor, Tensor, Tensor], weights: Tensor) -> Tensor:
+    """Closed-form variational KL of every query row from the rows' mixture ``sum_q w_q p_q``, per target.
+
+    ``KL[p_q(S^n) || sum_j w_j p_j(S^n)]`` for all q, n: the estimate of
+    ``cbp_prio.interactivity.kl_matrix(rows, query_mixture(weights, rows), estimator="variational")``
+    (the reference ``SelectionConfig(mi_reference="query_mixture")``), centred on the mixture's mean
+    trajectory per target. The mixture's Q K components are the rows' own, so one prepared batch
+    gives every component-pair KL: one (Q K, D) @ (D, Q K) product per target.
+
+    Args:
+        rows: (logits (Q, N, K), means (Q, N, K, F, 2), log_sigmas (Q, N, K, F, 2), rho (Q, N, K, F)).
+        weights: (Q,) query weights (summing to 1).
+
+    Returns:
+        (Q, N) estimates [nats].
+    """
+    Q, N, K = rows[0].shape
+    probs = torch.softmax(rows[0], dim=-1)  # (Q, N, K)
+    mix_w = weights[:, None, None] * probs  # (Q, N, K) mixture weight of component (q, k)
+    centre = (mix_w[..., None, None] * rows[1]).sum(dim=(0, 2))[:, None]  # (N, 1, F, 2)
+    pp = _quadratic(*rows, centre=centre)
+    ef = _expected_features(pp)  # (Q, N, K, D)
+    neg_h = pp.neg_entropy[..., None]  # (Q, N, K, 1)
+    kl_pp = neg_h - (pp.c[..., None, :] - torch.matmul(ef, pp.W.transpose(-1, -2)))  # (Q, N, K, K)
+    num = torch.logsumexp(pp.log_w[..., None, :] - kl_pp, dim=-1)  # (Q, N, K)
+    D = ef.shape[-1]
+    ef_n = ef.permute(1, 0, 2, 3).reshape(N, Q * K, D)
+    w_n = pp.W.permute(1, 0, 2, 3).reshape(N, Q * K, D)
+    c_n = pp.c.permute(1, 0, 2).reshape(N, 1, Q * K)
+    cross = torch.matmul(ef_n, w_n.transpose(-1, -2))  # (N, QK, QK): E_{f_a}[phi] . W_b
+    log_mix = torch.log(mix_w).permute(1, 0, 2).reshape(N, 1, Q * K)
+    neg_h_n = pp.neg_entropy.permute(1, 0, 2).reshape(N, Q * K, 1)
+    den = torch.logsumexp(log_mix - (neg_h_n - (c_n - cross)), dim=-1)  # (N, QK)
+    den = den.reshape(N, Q, K).permute(1, 0, 2)  # (Q, N, K)
+    return (torch.exp(pp.log_w) * (num - den)).sum(dim=-1)
+
+
 def variational_kl(
     p: tuple[Tensor, Tensor, Tensor, Tensor],
     q: tuple[Tensor, Tensor, Tensor, Tensor],
@@ -194,16 +242,36 @@ def variational_kl(
 class SelectGraph(nn.Module):
     """The fused select computation of the module docstring, as one exportable module."""
 
-    def __init__(self, model: CBPModel, top_modes: int = TOP_MODES) -> None:
+    kl_steps: Tensor
+
+    def __init__(
+        self,
+        model: CBPModel,
+        top_modes: int = TOP_MODES,
+        kl_stride: int = FAST_KL_STRIDE,
+        mi_reference: str = MI_REFERENCE,
+    ) -> None:
         """Wrap a model.
 
         Args:
             model: the trained network (eval mode).
             top_modes: ego modes used as conditional queries (capped at K).
+            kl_stride: the KL uses every ``kl_stride``-th future step (1: all F).
+            mi_reference: ``"marginal"`` (KL from the marginal row of the same call) or
+                ``"query_mixture"`` (from the conditionals averaged over the queries; no marginal row).
+
+        Raises:
+            ValueError: ``kl_stride`` outside 1..F, or an unknown ``mi_reference``.
         """
         super().__init__()
+        if mi_reference not in MI_REFERENCES:
+            raise ValueError(f"mi_reference: expected one of {MI_REFERENCES}, got {mi_reference!r}")
         self.model = model
         self.top_modes = min(int(top_modes), int(model.config.num_modes))
+        self.kl_stride = int(kl_stride)
+        self.mi_reference = mi_reference
+        steps = kl_step_indices(model.features.future_steps, self.kl_stride)
+        self.register_buffer("kl_steps", torch.from_numpy(steps), persistent=False)
 
     def _head(
         self,
@@ -214,6 +282,7 @@ class SelectGraph(nn.Module):
         query_xy: Tensor,
         query_agent: Tensor,
         predict_index: Tensor,
+        decode_steps: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         refined, _ = self.model.query_head(
             emb,
@@ -225,6 +294,7 @@ class SelectGraph(nn.Module):
             predict_index,
             torch.ones_like(predict_index, dtype=emb.dtype),
             with_first=False,
+            decode_steps=decode_steps,
         )
         return refined.logits, refined.means, refined.log_sigmas, refined.rho
 
@@ -280,9 +350,17 @@ class SelectGraph(nn.Module):
             [torch.full((1,), -1, dtype=torch.int64), torch.zeros(self.top_modes, dtype=torch.int64)]
         )[None]
         candidates = every[:, 1:]  # (1, C)
-        out = self._head(emb, agent_xy, agent_heading, agent_speed, query_xy, query_agent, candidates)
-        kl = variational_kl_to_row(tuple(t[0] for t in out), 0)  # type: ignore[arg-type]  # (1 + Q, C)
-        scores = torch.matmul(torch.cat([torch.zeros(1, dtype=weights.dtype), weights])[None], kl)  # (1, C)
+        steps = self.kl_steps if self.kl_stride > 1 else None
+        if self.mi_reference == "query_mixture":  # the queries' rows only: their mixture is the reference
+            out = self._head(
+                emb, agent_xy, agent_heading, agent_speed, query_xy[:, 1:], query_agent[:, 1:], candidates, steps
+            )
+            kl = variational_kl_to_mixture(tuple(t[0] for t in out), weights)  # type: ignore[arg-type]  # (Q, C)
+            scores = torch.matmul(weights[None], kl)  # (1, C)
+        else:
+            out = self._head(emb, agent_xy, agent_heading, agent_speed, query_xy, query_agent, candidates, steps)
+            kl = variational_kl_to_row(tuple(t[0] for t in out), 0)  # type: ignore[arg-type]  # (1 + Q, C)
+            scores = torch.matmul(torch.cat([torch.zeros(1, dtype=weights.dtype), weights])[None], kl)  # (1, C)
         _, order = torch.topk(scores, select_slots.shape[1], dim=1)  # (1, S)
         final = self._head(emb, agent_xy, agent_heading, agent_speed, query_xy[:, :1], query_agent[:, :1], order + 1)
         return (emb, *marg, scores, order, *final)
@@ -310,20 +388,29 @@ def _dynamic_axes(inputs: Sequence[str]) -> dict[str, str]:
     return axes
 
 
-def build_select_proto(model: CBPModel, model_version: str, top_modes: int = TOP_MODES) -> onnx.ModelProto:
+def build_select_proto(
+    model: CBPModel,
+    model_version: str,
+    top_modes: int = TOP_MODES,
+    kl_stride: int = FAST_KL_STRIDE,
+    mi_reference: str = MI_REFERENCE,
+) -> onnx.ModelProto:
     """Export `SelectGraph` of a model to ONNX (torch dynamo exporter, the export's opset).
 
-    The graph's ``metadata_props`` record ``top_modes``, the KL estimator and the model version.
+    The graph's ``metadata_props`` record ``top_modes``, the KL estimator, its step stride, the MI
+    reference and the model version.
 
     Args:
         model: the network (eval mode).
         model_version: the models folder's model version.
         top_modes: ego modes used as conditional queries.
+        kl_stride: the KL's step stride.
+        mi_reference: the MI's reference distribution (`SelectGraph`).
 
     Returns:
         The ONNX model, inputs ``(*ENCODER_INPUTS, *SELECT_EXTRA_INPUTS)``, outputs `SELECT_OUTPUTS`.
     """
-    module = SelectGraph(model, top_modes).eval()
+    module = SelectGraph(model, top_modes, kl_stride, mi_reference).eval()
     inputs = _example_inputs(model.features)
     axes = _dynamic_axes(list(inputs))
     Dim = torch.export.Dim
@@ -348,6 +435,8 @@ def build_select_proto(model: CBPModel, model_version: str, top_modes: int = TOP
     for key, value in (
         (METADATA_TOP_MODES, str(module.top_modes)),
         (METADATA_KL, KL_NAME),
+        (METADATA_KL_STRIDE, str(module.kl_stride)),
+        (METADATA_MI_REFERENCE, module.mi_reference),
         (METADATA_MODEL_VERSION, model_version),
     ):
         entry = proto.metadata_props.add()
@@ -356,7 +445,12 @@ def build_select_proto(model: CBPModel, model_version: str, top_modes: int = TOP
 
 
 def export_select_graph(
-    model: CBPModel, out_dir: str | Path, model_version: str, top_modes: int = TOP_MODES
+    model: CBPModel,
+    out_dir: str | Path,
+    model_version: str,
+    top_modes: int = TOP_MODES,
+    kl_stride: int = FAST_KL_STRIDE,
+    mi_reference: str = MI_REFERENCE,
 ) -> dict[str, Any]:
     """Write ``cbp_select.onnx`` into a models folder (atomically) and return its manifest entry.
 
@@ -365,11 +459,13 @@ def export_select_graph(
         out_dir: the models folder.
         model_version: the folder's model version (recorded in the graph's metadata).
         top_modes: ego modes used as conditional queries.
+        kl_stride: the KL's step stride.
+        mi_reference: the MI's reference distribution (`SelectGraph`).
 
     Returns:
         The ``manifest["graphs"]["select"]`` object: file, sha256, bytes, inputs, outputs.
     """
-    proto = build_select_proto(model, model_version, top_modes)
+    proto = build_select_proto(model, model_version, top_modes, kl_stride, mi_reference)
     data = proto.SerializeToString()
     write_bytes_atomic(Path(out_dir) / SELECT_FILE, data)
     inputs, outputs = _io_spec(proto)
@@ -383,7 +479,8 @@ class SelectCheck:
     Attributes:
         name: the case.
         agents: A.
-        score_rel: max |graph - numpy| / (|numpy| + 1e-2) of the MI scores.
+        score_rel: max |graph - numpy| / (|numpy| + 1e-2) of the MI scores (numpy in float64).
+        score_excess_nats: max of |graph - numpy| - `SCORE_RTOL` |numpy| (must be <= `SCORE_ATOL_NATS`).
         final_means_m: max |means| difference of the final marginal [m].
         marginal_means_m: max |means| difference of the all-agent marginal [m].
         same_order: the graph's top-S candidates equal the numpy ranking of the numpy scores.
@@ -392,6 +489,7 @@ class SelectCheck:
     name: str
     agents: int
     score_rel: float
+    score_excess_nats: float
     final_means_m: float
     marginal_means_m: float
     same_order: bool
@@ -404,7 +502,7 @@ def verify_select_graph(
 
     Args:
         predictor: `cbp_prio.runtime.Predictor` of the models folder (encoder + query head).
-        fused: `cbp_prio.fast_select.FusedSelect` to check.
+        fused: `cbp_prio.fast_select.FusedSelect` to check (its ``kl_stride`` is the numpy side's too).
         scenes: (name, `cbp_prio.Scene`) cases with at least 2 kept agents.
         slots: final slots S (capped at A - 1).
 
@@ -413,9 +511,10 @@ def verify_select_graph(
 
     Raises:
         ExportVerificationError: final or marginal means differ by more than the export's tolerance,
-            or a score differs by more than `SCORE_RTOL` (relative), or an output is not finite.
+            or a score differs by more than ``SCORE_RTOL |numpy| + SCORE_ATOL_NATS`` from the numpy
+            estimate in float64, or an output is not finite.
     """
-    from cbp_prio.interactivity import mutual_information
+    from cbp_prio.interactivity import mutual_information, query_mixture
 
     pred = predictor
     checks = []
@@ -433,13 +532,18 @@ def verify_select_graph(
         queries = pred.mode_queries(enc, 0, fused.top_modes, marginal=marg[0])
         cand = np.arange(1, A, dtype=np.int64)
         out = pred.conditional_and_marginal(enc, 0, queries.xy, cand)
-        mi = mutual_information(queries.weights, out.conditional, out.marginal, estimator="variational")
+        steps = kl_step_indices(out.conditional.num_steps, fused.kl_stride)
+        cond = _float64(out.conditional.at_steps(steps))
+        reference = query_mixture(queries.weights, cond) if fused.mi_reference == "query_mixture" else (
+            _float64(out.marginal.at_steps(steps)))
+        mi = mutual_information(queries.weights, cond, reference, estimator="variational")
         order = np.argsort(-mi, kind="stable")[:S]
         final = pred.marginal(enc, cand[res.order])
         check = SelectCheck(
             name=name,
             agents=A,
             score_rel=float(np.max(np.abs(res.scores - mi) / (np.abs(mi) + 1e-2))),
+            score_excess_nats=float(np.max(np.abs(res.scores - mi) - SCORE_RTOL * np.abs(mi))),
             final_means_m=float(np.abs(res.final.means - final.means).max()),
             marginal_means_m=float(np.abs(res.marginal.means - marg.means).max()),
             same_order=bool(set(order.tolist()) == set(res.order.tolist())),
@@ -447,11 +551,17 @@ def verify_select_graph(
         checks.append(check)
         if not (check.final_means_m <= MEANS_TOLERANCE_M and check.marginal_means_m <= MEANS_TOLERANCE_M):
             raise ExportVerificationError(f"select graph, case {name}: means differ from the query head: {check}")
-        if not check.score_rel <= SCORE_RTOL:
+        if not check.score_excess_nats <= SCORE_ATOL_NATS:
             raise ExportVerificationError(
                 f"select graph, case {name}: MI differs from the numpy variational estimate: {check}"
             )
     return checks
+
+
+def _float64(gmm: Any) -> Any:
+    from cbp_prio.gmm import TrajectoryGMM
+
+    return TrajectoryGMM(*(np.asarray(a, np.float64) for a in (gmm.logits, gmm.means, gmm.log_sigmas, gmm.rho)))
 
 
 def default_select_cases(
@@ -491,6 +601,9 @@ def add_to_models_dir(
     data_dir: str | Path | None = None,
     model: CBPModel | None = None,
     verify: bool = True,
+    top_modes: int = TOP_MODES,
+    kl_stride: int = FAST_KL_STRIDE,
+    mi_reference: str = MI_REFERENCE,
 ) -> list[SelectCheck]:
     """Export the fused graph of a models folder's model, verify it, then list it in the manifest.
 
@@ -502,6 +615,9 @@ def add_to_models_dir(
         data_dir: optional generated data folder for extra verification scenes.
         model: the network the folder was exported from (default: load ``model.pt`` of the folder).
         verify: compare with the two-graph path (`verify_select_graph`) before listing the graph.
+        top_modes: ego modes used as conditional queries.
+        kl_stride: the KL's step stride (`SelectionConfig.kl_stride` must match for `select` to use it).
+        mi_reference: the MI's reference (`SelectionConfig.mi_reference` must match too).
 
     Returns:
         The verification checks (empty without ``verify``).
@@ -526,7 +642,7 @@ def add_to_models_dir(
     model.eval()
     if manifest["graphs"].pop(SELECT_KEY, None) is not None:  # unlist the old graph before replacing its file
         write_json_atomic(manifest_path, manifest)
-    entry = export_select_graph(model, root, str(manifest["model_version"]))
+    entry = export_select_graph(model, root, str(manifest["model_version"]), top_modes, kl_stride, mi_reference)
     checks: list[SelectCheck] = []
     if verify:
         options = ort.SessionOptions()
@@ -555,15 +671,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m export.select_graph", description=main.__doc__)
     parser.add_argument("--models", required=True, help="models folder (model.pt + the two graphs + manifest)")
     parser.add_argument("--data", default=None, help="generated data folder; its first scenes join the verification")
+    parser.add_argument("--top-modes", type=int, default=TOP_MODES, help="ego modes used as conditional queries")
+    parser.add_argument("--kl-stride", type=int, default=FAST_KL_STRIDE,
+                        help="the KL uses every k-th future step (1: all; default: SelectionConfig's)")
+    parser.add_argument("--mi-reference", choices=MI_REFERENCES, default=MI_REFERENCE,
+                        help="the MI's reference (default: SelectionConfig's)")
     args = parser.parse_args(argv)
+    if args.top_modes < 1 or args.kl_stride < 1:
+        parser.error("--top-modes and --kl-stride must be >= 1")
     try:
-        checks = add_to_models_dir(args.models, args.data)
+        checks = add_to_models_dir(args.models, args.data, top_modes=args.top_modes, kl_stride=args.kl_stride,
+                                   mi_reference=args.mi_reference)
     except ExportVerificationError as e:
         print(f"SELECT GRAPH VERIFICATION FAILED: {e}", file=sys.stderr)
         return 1
     for c in checks:
         print(
-            f"{c.name:24s} A={c.agents:4d}  scores rel {c.score_rel:.1e}  final means {c.final_means_m:.1e} m  "
+            f"{c.name:24s} A={c.agents:4d}  scores rel {c.score_rel:.1e} (excess {c.score_excess_nats:.1e} nats)  "
+            f"final means {c.final_means_m:.1e} m  "
             f"marginal means {c.marginal_means_m:.1e} m  same top-S {c.same_order}"
         )
     print(f"wrote {Path(args.models) / SELECT_FILE} and graphs.{SELECT_KEY} in its manifest.json")

@@ -136,9 +136,11 @@ def golden_outputs(predictor: Predictor, scene: Scene) -> dict[str, np.ndarray]:
         name -> array: ``agent_emb`` (1, A, D); ``marginal_<field>`` (n, ...) of the first
         n = min(`GOLDEN_AGENTS`, A) agents; ``cond_<field>`` (6, n - 1, ...) of agents 1..n-1 given the
         ego's top-6 modes; ``mode_weights`` (6,); ``select_ids`` (B,) of
-        ``select(scene, GOLDEN_BUDGET)``; ``score_ids`` / ``scores`` (A - 1,): the reference MI of every
-        candidate (`cbp_prio.interactivity` defaults, seed 0, the ego's top-6 modes of its all-agents
-        marginal), whatever estimator ``select`` defaults to.
+        ``select(scene, GOLDEN_BUDGET)`` with the default config (regenerated 2026-12-18 when the default MI
+        became the query mixture at KL stride 4; the other arrays are the original machine's);
+        ``score_ids`` / ``scores`` (A - 1,): the reference MI of every candidate (`cbp_prio.interactivity`
+        defaults, seed 0, the ego's top-6 modes of its all-agents marginal, the marginal head as the
+        reference), whatever estimator ``select`` defaults to.
     """
     from cbp_prio.selection import select
 

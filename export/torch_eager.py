@@ -79,9 +79,9 @@ def torch_predictor(checkpoint: str | os.PathLike[str], reference: Predictor, th
         from cbp_prio.fast_select import SELECT_EXTRA_INPUTS, FusedSelect
         from export.select_graph import SelectGraph
 
-        top = reference.fused.top_modes
-        graph = TorchGraph(SelectGraph(model, top).eval(), (*ENCODER_INPUTS, *SELECT_EXTRA_INPUTS))
-        fused = FusedSelect(graph, top, manifest.model_version, "torch eager SelectGraph")
+        top, stride, mi_ref = reference.fused.top_modes, reference.fused.kl_stride, reference.fused.mi_reference
+        graph = TorchGraph(SelectGraph(model, top, stride, mi_ref).eval(), (*ENCODER_INPUTS, *SELECT_EXTRA_INPUTS))
+        fused = FusedSelect(graph, top, manifest.model_version, "torch eager SelectGraph", stride, mi_ref)
     return Predictor(
         manifest, TorchGraph(model.encode, ENCODER_INPUTS), TorchGraph(head, QUERY_HEAD_INPUTS), fused=fused
     )

@@ -454,6 +454,10 @@ class CbpProvider:
             self._predict_conditional = cbp_prio.predict_conditional
             self._predictor = Predictor.default()
             self.version = f"{self._predictor.model_version}"
+            if self.strategy in ("mi", "hybrid") and not (self.predict_all or self.cheap_only):
+                # the MI's settings decide the selection too: episodes of another MI are not reused
+                c = self._config
+                self.version += f"+mi={c.mi_reference},top{c.top_modes},kl{c.kl_stride}"
         except Exception as exc:  # noqa: BLE001 - any missing piece makes the strategy unavailable
             raise ProviderUnavailableError(
                 f"strategy {self.name or self.strategy!r} needs cbp_prio.select and "

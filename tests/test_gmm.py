@@ -163,3 +163,17 @@ def test_validation_names_field(field: str, kwargs: dict[str, np.ndarray]) -> No
     base.update(kwargs)
     with pytest.raises(ValueError, match=field):
         TrajectoryGMM(**base)
+
+
+def test_at_steps_keeps_weights_and_slices_every_step_field() -> None:
+    rng = np.random.default_rng(3)
+    g = TrajectoryGMM(
+        rng.normal(size=(2, 3)), rng.normal(size=(2, 3, 8, 2)), rng.normal(size=(2, 3, 8, 2)) * 0.1,
+        rng.uniform(-0.5, 0.5, size=(2, 3, 8)),
+    )
+    sub = g.at_steps([1, 5, 7])
+    assert sub.num_steps == 3 and sub.batch_shape == (2,)
+    np.testing.assert_array_equal(sub.logits, g.logits)
+    np.testing.assert_array_equal(sub.means, g.means[:, :, [1, 5, 7]])
+    np.testing.assert_array_equal(sub.log_sigmas, g.log_sigmas[:, :, [1, 5, 7]])
+    np.testing.assert_array_equal(sub.rho, g.rho[:, :, [1, 5, 7]])

@@ -13,6 +13,7 @@ from cbp_prio.interactivity import (
     delta_log_likelihood,
     kl_divergence,
     kl_matrix,
+    kl_step_indices,
     mutual_information,
     query_mixture,
     query_modes,
@@ -241,3 +242,24 @@ def test_query_mixture_matches_the_explicit_mixture_and_refuses_bad_weights() ->
             query_mixture(bad, cond)
     one = query_mixture(np.array([1.0, 0.0, 0.0]), cond)  # a zero-weight query is never drawn
     np.testing.assert_allclose(one.mode_probs()[0, k:], 0.0, atol=1e-12)
+
+
+def test_kl_step_indices_end_at_the_horizon_and_reject_bad_strides() -> None:
+    assert kl_step_indices(40, 1).tolist() == list(range(40))
+    assert kl_step_indices(40, 4).tolist() == [3, 7, 11, 15, 19, 23, 27, 31, 35, 39]
+    assert kl_step_indices(40, 40).tolist() == [39]
+    for bad in (0, -1, 41):
+        with pytest.raises(ValueError, match="stride"):
+            kl_step_indices(40, bad)
+
+
+@pytest.mark.parametrize("estimator", ["variational", "stratified_cv"])
+def test_kl_over_a_subset_of_steps_is_a_lower_bound(estimator: str) -> None:
+    """Single Gaussians: the KL of the step marginals is the sum over those steps (exact), below the full KL."""
+    rng = np.random.default_rng(11)
+    p, q = single(rng, 12, 2.0), single(rng, 12, 2.0)
+    steps = kl_step_indices(12, 3)
+    full = float(kl_divergence(p, q, estimator=estimator))
+    part = float(kl_divergence(p.at_steps(steps), q.at_steps(steps), estimator=estimator))
+    assert part == pytest.approx(gaussian_kl(p.at_steps(steps), q.at_steps(steps)), rel=1e-6)
+    assert 0.0 < part < full

@@ -123,13 +123,14 @@ def test_context_marginals_and_query_rows(predictor: Predictor, strategy: str) -
 
 
 def test_query_mixture_reference(predictor: Predictor) -> None:
-    """``mi_reference="query_mixture"`` scores every candidate against the conditionals averaged over the
-    ego's modes, on the staged calls (the fused graph computes only the paper's reference): the scores
-    equal that MI recomputed here and are never below 0 beyond rounding; bad configs are refused."""
+    """``mi_reference="query_mixture"`` (the default) scores every candidate against the conditionals averaged
+    over the ego's modes: over all steps (``kl_stride=1``) the scores equal that MI recomputed here and are
+    never below 0 beyond rounding; the marginal-head reference gives others; bad configs are refused."""
     from cbp_prio.interactivity import mutual_information, query_mixture
 
     scene = synthetic_scene(14, seed=5)
-    cfg = SelectionConfig(mi_reference="query_mixture")
+    cfg = SelectionConfig(mi_reference="query_mixture", kl_stride=1)
+    assert SelectionConfig().mi_reference == "query_mixture"
     sel = cbp_prio.select(scene, 4, predictor=predictor, config=cfg, seed=2)
     enc = sel.encoded
     assert enc is not None
@@ -140,7 +141,7 @@ def test_query_mixture_reference(predictor: Predictor) -> None:
                             cfg.num_samples, np.random.default_rng(2), "variational")
     np.testing.assert_allclose([sel.scores[int(enc.ids[c])] for c in cands], mi, rtol=1e-6, atol=1e-9)
     assert min(mi) > -1e-6
-    paper = cbp_prio.select(scene, 4, predictor=predictor, seed=2)
+    paper = cbp_prio.select(scene, 4, predictor=predictor, seed=2, config=SelectionConfig(mi_reference="marginal"))
     assert not np.allclose([paper.scores[int(i)] for i in enc.ids[cands]], mi)  # another reference
     for bad in ({"mi_reference": "mean"}, {"estimator": "exact"}, {"num_samples": 0}):
         with pytest.raises(ValueError, match="SelectionConfig"):

@@ -20,6 +20,7 @@ import argparse
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Final
 
@@ -31,6 +32,7 @@ HELP = "agreement of the fast select (fused graph, closed form KL) with the refe
 
 OVERLAP_TARGET: Final = 0.95
 SPEARMAN_TARGET: Final = 0.98
+DEFAULT_REFERENCE_SAMPLES: Final = 16
 
 
 def spearman(a: NDArrayFloat, b: NDArrayFloat) -> float:
@@ -96,35 +98,89 @@ def _summary(name: str, overlaps: list[float], rhos: list[float]) -> Agreement:
     )
 
 
+def fused_config(predictor: Any) -> Any:
+    """The `SelectionConfig` whose fast path runs a predictor's fused graph (its top modes, KL stride, MI reference).
+
+    Args:
+        predictor: `cbp_prio.runtime.Predictor`.
+
+    Returns:
+        The default config with the graph's ``top_modes``, ``kl_stride`` and ``mi_reference`` (the
+        default config when the predictor has no fused graph).
+    """
+    from dataclasses import replace
+
+    from cbp_prio.selection import SelectionConfig
+
+    graph = predictor.fused
+    if graph is None:
+        return SelectionConfig()
+    return replace(
+        SelectionConfig(), top_modes=graph.top_modes, kl_stride=graph.kl_stride, mi_reference=graph.mi_reference
+    )
+
+
+def _select_with(scene: Any, budget: int, predictor: Any, config: Any) -> Any:
+    from cbp_prio.selection import select
+
+    return select(scene, budget, predictor=predictor, config=config)
+
+
 def agreement(
     scenes: Iterable[Any],
     predictor: Any,
     budget: int = 8,
     progress: Callable[[int], None] | None = None,
+    variants: Mapping[str, Any] | None = None,
+    reference_samples: int = DEFAULT_REFERENCE_SAMPLES,
 ) -> dict[str, Any]:
     """Compare the fast default of `select` (and two controls) with the reference estimator.
+
+    The reference is `SelectionConfig.reference` with the MI reference of the predictor's fast path
+    (the same quantity, estimated with 16 samples over all steps and the paper's 6 modes).
 
     Args:
         scenes: held-out `cbp_prio.Scene`s (scenes with fewer than 2 candidates are skipped).
         predictor: `cbp_prio.runtime.Predictor` (with the fused graph for the fused path).
         budget: agents selected.
         progress: called with 1 after each scene.
+        variants: name -> predictor of other fast paths (e.g. fused graphs with fewer query modes or
+            a KL stride, `fused_config`), compared with the same reference on the same scenes; their
+            graphs must use the predictor's MI reference.
+        reference_samples: samples per KL of the reference (16: `SelectionConfig.reference`). With the
+            query-mixture reference MI values are small and 16 samples leave the reference's own noise
+            (``reference_seed_1``) above the fast path's error; more samples show what the fast path
+            agrees with.
 
     Returns:
-        ``{"fast": Agreement, "reference_seed_1": ..., "distance": ..., "fused": bool, "timings_ms": {...}}``
-        as JSON-ready dicts; ``timings_ms`` has the median ``total`` of the fast and reference calls.
+        ``{"fast": Agreement, "reference_seed_1": ..., "distance": ..., <variant>: ..., "fused": bool,
+        "timings_ms": {...}}`` as JSON-ready dicts; ``timings_ms`` has the median ``total`` of the
+        fast, variant and reference calls (wall clock, whatever else the machine runs).
+
+    Raises:
+        ValueError: a variant named like a rule, or one with another MI reference, or no usable scene.
     """
+    from dataclasses import replace
+
     from cbp_prio.selection import SelectionConfig, select
 
-    ref_cfg = SelectionConfig.reference()
+    fast_cfg = fused_config(predictor)
+    ref_cfg = replace(SelectionConfig.reference(), mi_reference=fast_cfg.mi_reference, num_samples=reference_samples)
     rules: dict[str, Callable[[Any], Any]] = {
-        "fast": lambda s: select(s, budget, predictor=predictor),
+        "fast": lambda s: select(s, budget, predictor=predictor, config=fast_cfg),
         "reference_seed_1": lambda s: select(s, budget, predictor=predictor, config=ref_cfg, seed=1),
         "distance": lambda s: select(s, budget, predictor=predictor, strategy="distance"),
     }
+    for name, other in (variants or {}).items():
+        if name in rules:
+            raise ValueError(f"agreement: variant name {name!r} is taken")
+        if fused_config(other).mi_reference != fast_cfg.mi_reference:
+            raise ValueError(f"agreement: variant {name!r} uses another MI reference than the predictor's fast path")
+        rules[name] = partial(_select_with, budget=budget, predictor=other, config=fused_config(other))
     overlaps: dict[str, list[float]] = {k: [] for k in rules}
     rhos: dict[str, list[float]] = {k: [] for k in rules}
-    totals: dict[str, list[float]] = {"fast": [], "reference": []}
+    timed = ("fast", *(variants or {}))
+    totals: dict[str, list[float]] = {k: [] for k in (*timed, "reference")}
     fused = False
     for scene in scenes:
         ref = select(scene, budget, predictor=predictor, config=ref_cfg, seed=0)
@@ -138,14 +194,18 @@ def agreement(
                 overlaps[name].append(len(ref_set & set(sel.selected_ids.tolist())) / len(ref_set))
                 if len(ids) >= 3:
                     rhos[name].append(spearman(np.array([sel.scores[i] for i in ids]), ref_scores))
+                if name in timed:
+                    totals[name].append(sel.timings_ms["total"])
                 if name == "fast":
-                    totals["fast"].append(sel.timings_ms["total"])
                     fused = fused or sel.timings_ms["fused"] > 0.0
         if progress is not None:
             progress(1)
     if not overlaps["fast"]:
         raise ValueError("agreement: no scene with at least 2 candidates")
     out: dict[str, Any] = {k: vars(_summary(k, overlaps[k], rhos[k])) for k in rules}
+    out["variants"] = list(variants or {})
+    out["mi_reference"] = fast_cfg.mi_reference
+    out["reference_samples"] = reference_samples
     out["fused"] = fused
     out["budget"] = budget
     out["timings_ms"] = {k: float(np.median(v)) for k, v in totals.items()}
@@ -180,6 +240,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", type=int, default=8)
     parser.add_argument("--models", default=None, help="models folder (default: the shipped model)")
     parser.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads")
+    parser.add_argument("--reference-samples", type=int, default=DEFAULT_REFERENCE_SAMPLES,
+                        help="samples per KL of the reference estimator (default 16, the issue's)")
+    parser.add_argument("--variants", nargs="*", default=[], metavar="DIR",
+                        help="other models folders whose fused graphs (top modes, KL stride) are compared too")
     parser.add_argument("--json", dest="json_out", default=None, help="also write the results here")
 
 
@@ -188,7 +252,7 @@ def _table(result: Mapping[str, Any]) -> str:
         "| rule vs reference | scenes | top-k overlap mean | min | same set | Spearman mean | min |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name in ("fast", "reference_seed_1", "distance"):
+    for name in ("fast", *result.get("variants", []), "reference_seed_1", "distance"):
         a = result[name]
         lines.append(
             f"| {name} | {a['scenes']} | {a['overlap_mean']:.4f} | {a['overlap_min']:.3f} | "
@@ -214,16 +278,28 @@ def run(args: argparse.Namespace) -> int:
     predictor = (
         Predictor.load(args.models, threads=args.threads) if args.models else Predictor.default(threads=args.threads)
     )
+    variants = {}
+    for folder in args.variants:
+        other = Predictor.load(folder, threads=args.threads)
+        cfg = fused_config(other)
+        variants[f"{Path(folder).name} (top {cfg.top_modes}, KL stride {cfg.kl_stride})"] = other
+    if args.reference_samples < 1:
+        raise SystemExit("--reference-samples must be >= 1")
     scenes = held_out_scenes(args.data, args.scenes)
     t0 = time.perf_counter()
     with tqdm(total=len(scenes), desc="agreement") as bar:
-        result = agreement(scenes, predictor, args.budget, progress=bar.update)
+        result = agreement(scenes, predictor, args.budget, progress=bar.update, variants=variants,
+                           reference_samples=args.reference_samples)
     result["data"] = str(args.data)
     result["model_version"] = predictor.model_version
     result["wall_s"] = time.perf_counter() - t0
     with open("/proc/loadavg") as fh:
         result["loadavg"] = fh.read().split()[:3]
     print(_table(result))
+    for name in result["variants"]:
+        v = result[name]
+        passed = v["overlap_mean"] >= OVERLAP_TARGET and v["spearman_mean"] >= SPEARMAN_TARGET
+        print(f"{name}: {'PASS' if passed else 'FAIL'}; median select total {result['timings_ms'][name]:.2f} ms")
     fast = result["fast"]
     ok = fast["overlap_mean"] >= OVERLAP_TARGET and fast["spearman_mean"] >= SPEARMAN_TARGET
     print(

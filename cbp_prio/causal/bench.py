@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
 
@@ -176,15 +176,20 @@ def _strategy_orders(
     """Order (best first) of the labelled agents (positions into ``lab_idx``) per strategy, and their MI [nats]
     per reference (``"mi"``: the model's marginal head, ``"mi_mixture"``: the query mixture).
 
-    ``mi_mixture`` is ``select``'s ``mi`` with ``SelectionConfig(mi_reference="query_mixture")``. The MI is
-    NaN for a labelled agent that ``select`` did not score (beyond the model's agent cap).
+    ``mi`` and ``mi_mixture`` are ``select``'s ``mi`` with ``SelectionConfig(mi_reference="marginal")`` and
+    ``"query_mixture"`` over the whole horizon (``kl_stride=1``: the MI values are the full-horizon MI that
+    issue 15's 0.1-nat floor is about; the deployed stride ranks within 0.004 AUROC of it, docs/interactivity.md),
+    all other knobs the default's; ``distance`` and ``hybrid`` run the default config. The MI is NaN for a
+    labelled agent that ``select`` did not score (beyond the model's agent cap).
     """
     ids = scene.ids[lab_idx]
     orders: dict[str, NDArrayInt] = {}
     mi: dict[str, NDArrayFloat] = {}
-    paper, mixture = SelectionConfig(), SelectionConfig(mi_reference="query_mixture")
+    default = SelectionConfig()
+    paper = replace(default, mi_reference="marginal", kl_stride=1)
+    mixture = replace(default, mi_reference="query_mixture", kl_stride=1)
     for name, strategy, config in (("mi", "mi", paper), ("mi_mixture", "mi", mixture),
-                                   ("distance", "distance", paper), ("hybrid", "hybrid", paper)):
+                                   ("distance", "distance", default), ("hybrid", "hybrid", default)):
         sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed, config=config)
         pos = {int(i): k for k, i in enumerate(sel.selected_ids)}
         rank = np.asarray([pos.get(int(i), len(pos)) for i in ids], dtype=np.float64)

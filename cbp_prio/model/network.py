@@ -344,6 +344,7 @@ class CBPModel(nn.Module):
         predict_index: Tensor,
         predict_valid: Tensor,
         with_first: bool = True,
+        decode_steps: Tensor | None = None,
     ) -> tuple[GMMTensors, GMMTensors | None]:
         """Decode GMMs of the predicted agents for each query.
 
@@ -358,9 +359,13 @@ class CBPModel(nn.Module):
             predict_valid: (B, N) float mask over ``predict_index``.
             with_first: also return the first decoding's full GMM (training's auxiliary loss);
                 inference passes False and skips it.
+            decode_steps: (F',) int64 future-step indices at which the refined GMM is decoded
+                (default all F): the same values as the full decoding at those steps, fewer to compute
+                (the fused select graph's strided KL, `export.select_graph`).
 
         Returns:
-            The refined GMM and the first decoding's GMM (or None), each (B, Q, N, ...).
+            The refined GMM and the first decoding's GMM (or None), each (B, Q, N, ...), the refined
+            one with F' steps when ``decode_steps`` is given.
         """
         B, Q, N = query_xy.shape[0], query_xy.shape[1], predict_index.shape[1]
         D = agent_emb.shape[-1]
@@ -466,7 +471,9 @@ class CBPModel(nn.Module):
         msg = msg + self.edge_value(agg_edges.reshape(B * Q, N, heads * 5))
         node = node + msg.reshape(B, Q, N, D)
         node = node + self.gnn_ff(node)
-        refined = self._gmm_from_raw(self._raw(self.decoder2, node), tgt_xy, cos, sin, tgt_speed, progress)
+        refined = self._gmm_from_raw(
+            self._raw(self.decoder2, node), tgt_xy, cos, sin, tgt_speed, progress, decode_steps
+        )
         return refined, first
 
     def _raw(self, decoder: nn.Module, h: Tensor) -> Tensor:
@@ -503,21 +510,33 @@ class CBPModel(nn.Module):
         return torch.stack([lx, _rows_matmul(coeff[..., 1], basis_t)], dim=-1)
 
     def _gmm_from_raw(
-        self, raw: Tensor, tgt_xy: Tensor, cos: Tensor, sin: Tensor, speed: Tensor, progress: Tensor | None = None
+        self,
+        raw: Tensor,
+        tgt_xy: Tensor,
+        cos: Tensor,
+        sin: Tensor,
+        speed: Tensor,
+        progress: Tensor | None = None,
+        steps: Tensor | None = None,
     ) -> GMMTensors:
         """Raw decoder outputs → GMM in the ego frame; geometry tensors are (B, N[, 2]).
 
         With ``progress`` (B, Q, F, lags) from `_query_progress`, each mode's along-track offset
         also gets ``sum_l g_kl p_l(t)``, gains ``g`` decoded per target and mode (a follower that
-        copies its leader's slowing down, with a lag, is one linear term away).
+        copies its leader's slowing down, with a lag, is one linear term away). ``steps`` (F',)
+        decodes only those future steps (default all F).
         """
         B, Q, N, K = raw.shape[0], raw.shape[1], raw.shape[2], raw.shape[3]
         logits = raw[..., 0]
         coeff = raw[..., 1 : 1 + self.n_mean].reshape(B, Q, N, K, self.config.poly_degree, 2)
         s_end = 1 + self.n_mean + self.n_sigma
         s_coeff = raw[..., 1 + self.n_mean : s_end].reshape(B, Q, N, K, self.config.sigma_degree + 1, 3)
-        basis_t = self.mean_basis.T * 10.0  # (degree, F)
-        cv = speed[:, None, :, None, None] * self.time_s  # (B, 1, N, 1, F)
+        mean_basis, sigma_basis, time_s = self.mean_basis, self.sigma_basis, self.time_s
+        if steps is not None:
+            mean_basis, sigma_basis, time_s = mean_basis[steps], sigma_basis[steps], time_s[steps]
+            progress = None if progress is None else progress[:, :, steps]
+        basis_t = mean_basis.T * 10.0  # (degree, F)
+        cv = speed[:, None, :, None, None] * time_s  # (B, 1, N, 1, F)
         lx = _rows_matmul(coeff[..., 0], basis_t) + cv
         if progress is not None and self.n_lags:
             lx = lx + _progress_term(raw[..., s_end:], progress)
@@ -527,7 +546,7 @@ class CBPModel(nn.Module):
         x = tgt_xy[:, None, :, None, None, 0] + c * lx - s * ly
         y = tgt_xy[:, None, :, None, None, 1] + s * lx + c * ly
         means = torch.stack([x, y], dim=-1)
-        sig = [_rows_matmul(s_coeff[..., i], self.sigma_basis.T) for i in range(3)]  # 3 x (B, Q, N, K, F)
+        sig = [_rows_matmul(s_coeff[..., i], sigma_basis.T) for i in range(3)]  # 3 x (B, Q, N, K, F)
         lo, hi = self.config.log_sigma_min, self.config.log_sigma_max
         log_a = lo + (hi - lo) * torch.sigmoid(sig[0] + 0.5)
         log_b = lo + (hi - lo) * torch.sigmoid(sig[1])

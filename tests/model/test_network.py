@@ -141,3 +141,22 @@ def test_progress_gains_start_at_zero_and_copy_the_query_once_set() -> None:
     progress_change = -0.5 * torch.linalg.vector_norm(base[0, 0, -1] - 0.0)  # straight path from the origin
     # the GNN/late-fusion path also moves the means; the copied term dominates at the end
     assert (along[:, -1] < 0.5 * float(progress_change)).all()
+
+
+@pytest.mark.parametrize("fusion", [Fusion.LATE, Fusion.EARLY], ids=["late", "early"])
+def test_decode_steps_equal_the_full_decoding_at_those_steps(fusion: Fusion) -> None:
+    model = _model(fusion)
+    f, t = _inputs()
+    q_xy = torch.randn(1, 3, 40, 2) * 5.0
+    q_agent = torch.tensor([[-1, 0, 0]])
+    predict = torch.arange(1, 5)[None]
+    steps = torch.tensor([3, 19, 39])
+    with torch.no_grad():
+        emb = model.encode(*(t[k] for k in ENC))
+        args = (emb, t["agent_xy"], t["agent_heading"], t["agent_speed"], q_xy, q_agent, predict, torch.ones(1, 4))
+        full, _ = model.query_head(*args, with_first=False)
+        part, _ = model.query_head(*args, with_first=False, decode_steps=steps)
+    torch.testing.assert_close(part.logits, full.logits)
+    torch.testing.assert_close(part.means, full.means[..., steps, :])
+    torch.testing.assert_close(part.log_sigmas, full.log_sigmas[..., steps, :])
+    torch.testing.assert_close(part.rho, full.rho[..., steps])
