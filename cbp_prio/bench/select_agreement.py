@@ -137,7 +137,7 @@ def agreement(
     """Compare the fast default of `select` (and two controls) with the reference estimator.
 
     The reference is `SelectionConfig.reference` with the MI reference of the predictor's fast path
-    (the same quantity, estimated with 16 samples over all steps and the paper's 6 modes).
+    (the same quantity, estimated with ``reference_samples`` samples over all steps and the paper's 6 modes).
 
     Args:
         scenes: held-out `cbp_prio.Scene`s (scenes with fewer than 2 candidates are skipped).
@@ -172,11 +172,12 @@ def agreement(
         "distance": lambda s: select(s, budget, predictor=predictor, strategy="distance"),
     }
     for name, other in (variants or {}).items():
+        other_cfg = fused_config(other)
         if name in rules:
             raise ValueError(f"agreement: variant name {name!r} is taken")
-        if fused_config(other).mi_reference != fast_cfg.mi_reference:
+        if other_cfg.mi_reference != fast_cfg.mi_reference:
             raise ValueError(f"agreement: variant {name!r} uses another MI reference than the predictor's fast path")
-        rules[name] = partial(_select_with, budget=budget, predictor=other, config=fused_config(other))
+        rules[name] = partial(_select_with, budget=budget, predictor=other, config=other_cfg)
     overlaps: dict[str, list[float]] = {k: [] for k in rules}
     rhos: dict[str, list[float]] = {k: [] for k in rules}
     timed = ("fast", *(variants or {}))
