@@ -149,6 +149,17 @@ def _quadratic(logits: Tensor, means: Tensor, log_sigmas: Tensor, rho: Tensor, c
     )
 
 
+def _logsumexp(x: Tensor, dim: int = -1) -> Tensor:
+    """``log sum exp`` over ``dim`` as max + exp + sum + log (the twin of `cbp_prio.gmm.logsumexp`).
+
+    Exported as six elementwise/reduce nodes instead of ``ReduceLogSumExp``, which onnxruntime's CPU
+    kernel runs about 3x slower on the (N, QK, QK) mixture tensor (0.46 vs 0.14 ms, A = 64, one thread).
+    Every row here has a finite entry (the component itself), so the max is finite.
+    """
+    top = x.amax(dim=dim, keepdim=True)
+    return torch.log(torch.exp(x - top).sum(dim=dim)) + top.squeeze(dim)
+
+
 def _expected_features(p: _Quadratic) -> Tensor:
     """(..., K, 5F) ``E_{f_k}[phi(x)]``, phi = [x^2, y^2, -x y, -x, -y] (the twin of interactivity's)."""
     ex2 = p.mx * p.mx + p.sx * p.sx
@@ -179,8 +190,8 @@ def variational_kl_to_row(rows: tuple[Tensor, Tensor, Tensor, Tensor], base: int
     neg_h = pp.neg_entropy[..., None]
     kl_pp = neg_h - (pp.c[..., None, :] - torch.matmul(ef, pp.W.transpose(-1, -2)))  # (R, N, K, K)
     kl_pq = neg_h - (pp.c[base][None, :, None, :] - torch.matmul(ef, pp.W[base].transpose(-1, -2)[None]))
-    num = torch.logsumexp(pp.log_w[..., None, :] - kl_pp, dim=-1)
-    den = torch.logsumexp(pp.log_w[base][None, :, None, :] - kl_pq, dim=-1)
+    num = _logsumexp(pp.log_w[..., None, :] - kl_pp, dim=-1)
+    den = _logsumexp(pp.log_w[base][None, :, None, :] - kl_pq, dim=-1)
     return (torch.exp(pp.log_w) * (num - den)).sum(dim=-1)
 
 
@@ -208,7 +219,7 @@ def variational_kl_to_mixture(rows: tuple[Tensor, Tensor, Tensor, Tensor], weigh
     ef = _expected_features(pp)  # (Q, N, K, D)
     neg_h = pp.neg_entropy[..., None]  # (Q, N, K, 1)
     kl_pp = neg_h - (pp.c[..., None, :] - torch.matmul(ef, pp.W.transpose(-1, -2)))  # (Q, N, K, K)
-    num = torch.logsumexp(pp.log_w[..., None, :] - kl_pp, dim=-1)  # (Q, N, K)
+    num = _logsumexp(pp.log_w[..., None, :] - kl_pp, dim=-1)  # (Q, N, K)
     D = ef.shape[-1]
     ef_n = ef.permute(1, 0, 2, 3).reshape(N, Q * K, D)
     w_n = pp.W.permute(1, 0, 2, 3).reshape(N, Q * K, D)
@@ -216,7 +227,7 @@ def variational_kl_to_mixture(rows: tuple[Tensor, Tensor, Tensor, Tensor], weigh
     cross = torch.matmul(ef_n, w_n.transpose(-1, -2))  # (N, QK, QK): E_{f_a}[phi] . W_b
     log_mix = torch.log(mix_w).permute(1, 0, 2).reshape(N, 1, Q * K)
     neg_h_n = pp.neg_entropy.permute(1, 0, 2).reshape(N, Q * K, 1)
-    den = torch.logsumexp(log_mix - (neg_h_n - (c_n - cross)), dim=-1)  # (N, QK)
+    den = _logsumexp(log_mix - (neg_h_n - (c_n - cross)), dim=-1)  # (N, QK)
     den = den.reshape(N, Q, K).permute(1, 0, 2)  # (Q, N, K)
     return (torch.exp(pp.log_w) * (num - den)).sum(dim=-1)
 
