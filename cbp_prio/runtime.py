@@ -819,7 +819,11 @@ def rotate_translate(gmm: TrajectoryGMM, yaw_rad: float, origin_xy: NDArrayFloat
     """Rotate mixtures by ``yaw_rad`` and translate them by ``origin_xy``: ``x' = R x + o``, ``S' = R S R^T``.
 
     Same result as ``TrajectoryGMM.transform(R, o)`` for the rotation R of ``yaw_rad`` (correlations
-    clipped to +-`cbp_prio.gmm.RHO_LIMIT` likewise), computed element-wise in float64.
+    clipped to +-`cbp_prio.gmm.RHO_LIMIT` likewise), computed element-wise in float64. Written with
+    in-place operations on six buffers: on a planner batch (32 plans x 8 agents x 6 modes x 40
+    steps) every fresh temporary is half a megabyte that the allocator maps and the kernel faults in
+    page by page, which cost as much as the arithmetic in the straightforward version (1,770 page
+    faults per call, system time equal to user time).
 
     Args:
         gmm: mixtures of batch shape (...).
@@ -830,20 +834,39 @@ def rotate_translate(gmm: TrajectoryGMM, yaw_rad: float, origin_xy: NDArrayFloat
         The transformed mixtures, batch shape (...), float64.
     """
     c, s = float(np.cos(yaw_rad)), float(np.sin(yaw_rad))
-    m = gmm.means.astype(np.float64)
-    means = np.empty_like(m)
-    means[..., 0] = c * m[..., 0] - s * m[..., 1] + origin_xy[0]
-    means[..., 1] = s * m[..., 0] + c * m[..., 1] + origin_xy[1]
-    ls = gmm.log_sigmas.astype(np.float64)
-    a2 = np.exp(2.0 * ls[..., 0])
-    b2 = np.exp(2.0 * ls[..., 1])
-    ab = gmm.rho.astype(np.float64) * np.exp(ls[..., 0] + ls[..., 1])
-    sxx = c * c * a2 - 2.0 * c * s * ab + s * s * b2
-    syy = s * s * a2 + 2.0 * c * s * ab + c * c * b2
-    sxy = c * s * (a2 - b2) + (c * c - s * s) * ab
-    log_sigmas = np.stack([0.5 * np.log(sxx), 0.5 * np.log(syy)], axis=-1)
-    rho = np.clip(sxy / np.sqrt(sxx * syy), -RHO_LIMIT, RHO_LIMIT)
-    return TrajectoryGMM(gmm.logits.astype(np.float64), means, log_sigmas, rho)
+    means = gmm.means.astype(np.float64)  # (..., F, 2)
+    mx, my = means[..., 0].copy(), means[..., 1].copy()  # (..., F); reused as scratch below
+    tmp = np.empty_like(mx)
+    np.multiply(mx, c, out=means[..., 0])
+    means[..., 0] -= np.multiply(my, s, out=tmp)
+    means[..., 0] += origin_xy[0]
+    np.multiply(mx, s, out=means[..., 1])
+    means[..., 1] += np.multiply(my, c, out=tmp)
+    means[..., 1] += origin_xy[1]
+    var = gmm.log_sigmas.astype(np.float64)  # (..., F, 2): log sigmas -> sigmas -> variances
+    np.exp(var, out=var)
+    ab = np.multiply(gmm.rho, var[..., 0], out=mx)  # the covariance sigma_x sigma_y rho
+    ab *= var[..., 1]
+    np.square(var, out=var)
+    a2, b2 = var[..., 0], var[..., 1]
+    out = np.empty_like(var)  # (sxx, syy), then their half logs
+    sxx, syy = out[..., 0], out[..., 1]
+    np.multiply(a2, c * c, out=sxx)
+    sxx += np.multiply(b2, s * s, out=tmp)
+    sxx -= np.multiply(ab, 2.0 * c * s, out=tmp)
+    np.multiply(a2, s * s, out=syy)
+    syy += np.multiply(b2, c * c, out=tmp)
+    syy += np.multiply(ab, 2.0 * c * s, out=tmp)
+    rho = np.subtract(a2, b2, out=my)  # sxy = c s (a2 - b2) + (c^2 - s^2) ab
+    rho *= c * s
+    rho += np.multiply(ab, c * c - s * s, out=tmp)
+    np.multiply(sxx, syy, out=tmp)
+    np.sqrt(tmp, out=tmp)
+    rho /= tmp
+    np.clip(rho, -RHO_LIMIT, RHO_LIMIT, out=rho)
+    np.log(out, out=out)
+    out *= 0.5
+    return TrajectoryGMM(gmm.logits.astype(np.float64), means, out, rho)
 
 
 @functools.lru_cache(maxsize=4)

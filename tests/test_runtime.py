@@ -158,9 +158,17 @@ def test_rotate_translate_matches_transform(yaw: float) -> None:
     )
     rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
     origin = np.array([1234.5, -678.9])
+    inputs = [t.copy() for t in (g.logits, g.means, g.log_sigmas, g.rho)]
     a, b = g.transform(rot, origin), rotate_translate(g, yaw, origin)
     for x, y in ((a.means, b.means), (a.log_sigmas, b.log_sigmas), (a.rho, b.rho), (a.logits, b.logits)):
         np.testing.assert_allclose(x, y, atol=1e-9)
+    # the in-place arithmetic works on copies: the input mixtures are unchanged
+    for before, after in zip(inputs, (g.logits, g.means, g.log_sigmas, g.rho), strict=True):
+        np.testing.assert_array_equal(before, after)
+    g32 = TrajectoryGMM(*(t.astype(np.float32) for t in (g.logits, g.means, g.log_sigmas, g.rho)))
+    c = rotate_translate(g32, yaw, origin)  # the runtime's graphs give float32
+    assert c.means.dtype == np.float64 and c.rho.dtype == np.float64
+    np.testing.assert_allclose(c.means, g32.transform(rot, origin).means, atol=1e-9)
 
 
 def test_predict_rejects_bad_ids_and_queries(predictor: Predictor) -> None:
