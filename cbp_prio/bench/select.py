@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
+import platform
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -262,6 +264,7 @@ def run(args: argparse.Namespace) -> int:
         "model_version": ort_pred.model_version,
         "threads": args.threads,
         "strategy": args.strategy,
+        "machine": machine_summary(),
     }
     if args.memory:
         result["memory"] = bench_memory(ort_pred, max(100, args.calls))
@@ -299,9 +302,31 @@ def run(args: argparse.Namespace) -> int:
                     f"predict_conditional [{name}, {v} encoding]: 1 plan {pl[f'{v}_one_plan_p50_ms']:.2f} ms, "
                     f"{args.plans} plans {pl[f'{v}_many_plans_p50_ms']:.2f} ms p50 -> {pl[f'{v}_ratio']:.2f}x"
                 )
+    result["machine"]["loadavg_after"] = load_average()
+    print(f"load average {result['machine']['loadavg_before']} before, {result['machine']['loadavg_after']} after")
     if args.json_out:
         write_json_atomic(args.json_out, result if args.memory else issue_json(result, args.plans))
     return 0
+
+
+def load_average() -> list[float]:
+    """The 1, 5 and 15 minute load averages (NaN where the platform has none)."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except (AttributeError, OSError):
+        return [math.nan] * 3
+
+
+def machine_summary() -> dict[str, Any]:
+    """What a timing needs beside it: CPU model, logical CPUs, load average now (``loadavg_before``)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            names = [ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    return {"cpu": cpu, "logical_cpus": os.cpu_count(), "loadavg_before": load_average()}
 
 
 def issue_json(result: Mapping[str, Any], plans: int) -> dict[str, Any]:
@@ -313,7 +338,8 @@ def issue_json(result: Mapping[str, Any], plans: int) -> dict[str, Any]:
 
     Returns:
         ``{"cases": [{"agents", "budget", "ort_p50_ms", "ort_p99_ms", "torch_p50_ms", "torch_p99_ms",
-        "stages_ms"}], "predict_conditional": {"plans_1_ms", "plans_<P>_ms"}}``: onnxruntime stage
+        "stages_ms"}], "predict_conditional": {"plans_1_ms", "plans_<P>_ms"}, "model_version", "threads",
+        "machine": {"cpu", "logical_cpus", "loadavg_before", "loadavg_after"}}``: onnxruntime stage
         medians, torch values None when the torch side did not run, plans timed on the cached encoding.
     """
     cases = []
@@ -336,4 +362,7 @@ def issue_json(result: Mapping[str, Any], plans: int) -> dict[str, Any]:
             "plans_1_ms": pl["cached_one_plan_p50_ms"],
             f"plans_{plans}_ms": pl["cached_many_plans_p50_ms"],
         },
+        "model_version": result.get("model_version"),
+        "threads": result.get("threads"),
+        "machine": result.get("machine"),
     }

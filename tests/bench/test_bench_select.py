@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -52,14 +53,15 @@ def test_bench_memory_counts_calls(tiny_models: Path) -> None:
     assert m["calls"] == 100 and m["rss_100_mb"] > 0 and m["rss_end_mb"] > 0
 
 
-def test_bench_select_no_torch_never_imports_torch(tiny_models: Path) -> None:
+def test_bench_select_no_torch_never_imports_torch(tiny_models: Path, tmp_path: Path) -> None:
+    doc_path = tmp_path / "bench.json"
     code = textwrap.dedent(
         f"""
         import sys
         sys.modules["torch"] = None
         from cbp_prio.cli import main
         rc = main(["bench-select", "--models", {str(tiny_models)!r}, "--no-torch", "--agents", "6",
-                   "--budgets", "2", "--repeats", "2", "--plans", "2"])
+                   "--budgets", "2", "--repeats", "2", "--plans", "2", "--json", {str(doc_path)!r}])
         assert rc == 0
         assert not any(m.startswith(("cbp_prio.model", "export")) for m in sys.modules), "torch side imported"
         """
@@ -67,6 +69,11 @@ def test_bench_select_no_torch_never_imports_torch(tiny_models: Path) -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "| A | budget | onnxruntime p50 ms" in out.stdout
+    assert "load average" in out.stdout
+    # every timing carries the machine and its load before and after
+    machine = json.loads(doc_path.read_text())["machine"]
+    assert machine["logical_cpus"] >= 1 and machine["cpu"]
+    assert len(machine["loadavg_before"]) == 3 and len(machine["loadavg_after"]) == 3
 
 
 def test_bench_select_without_torch_says_how_to_skip_it(tiny_models: Path) -> None:

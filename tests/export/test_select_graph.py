@@ -274,7 +274,7 @@ def test_bench_json_has_the_issue_layout(predictor: Predictor) -> None:
     rows = bench_select({"onnxruntime": predictor}, [6], [2], repeats=2, warmup=1)
     assert rows[0]["onnxruntime_stages_ms"]["fused"] > 0.0
     doc = issue_json({"select": rows, "plans_onnxruntime": bench_plans(predictor, 4, 2, num_agents=6, budget=2)}, 4)
-    assert set(doc) == {"cases", "predict_conditional"}
+    assert set(doc) == {"cases", "predict_conditional", "model_version", "threads", "machine"}
     assert set(doc["cases"][0]) == {
         "agents",
         "budget",
