@@ -7,7 +7,5 @@
 # (~10 min, rank 0). Every generator resumes from its index, so re-running this redoes nothing.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-source training/prepare_data.sh
-$CBP counterfactuals --out data/cf-train --scenes 1000 --seed 7 --workers 2 --removals 0 --shard-size 50 --no-progress
-.venv/bin/python -m cbp_prio.model.interventional --cf data/cf-train --out data/cf-train-scenes
+source training/prepare_interventional_data.sh
 exec training/cbp_v3/run.sh --resume "$@"

@@ -6,8 +6,6 @@
 #   training/cbp_v4/prepare.sh [--no-progress]
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-source training/prepare_data.sh
-$CBP counterfactuals --out data/cf-train --scenes 1000 --seed 7 --workers 2 --removals 0 --shard-size 50 --no-progress
-.venv/bin/python -m cbp_prio.model.interventional --cf data/cf-train --out data/cf-train-scenes
+source training/prepare_interventional_data.sh
 if [ -f training/cbp_v4/checkpoint.pt ]; then exec training/cbp_v4/run.sh --resume "$@"; fi
 exec training/cbp_v4/run.sh "$@"
