@@ -27,6 +27,7 @@ from typing import Any, Final
 import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat
+from cbp_prio.bench.select import load_average, machine_summary
 
 HELP = "agreement of the fast select (fused graph, closed form KL) with the reference MI estimator"
 
@@ -287,6 +288,7 @@ def run(args: argparse.Namespace) -> int:
     if args.reference_samples < 1:
         raise SystemExit("--reference-samples must be >= 1")
     scenes = held_out_scenes(args.data, args.scenes)
+    machine = machine_summary()
     t0 = time.perf_counter()
     with tqdm(total=len(scenes), desc="agreement") as bar:
         result = agreement(scenes, predictor, args.budget, progress=bar.update, variants=variants,
@@ -294,8 +296,9 @@ def run(args: argparse.Namespace) -> int:
     result["data"] = str(args.data)
     result["model_version"] = predictor.model_version
     result["wall_s"] = time.perf_counter() - t0
-    with open("/proc/loadavg") as fh:
-        result["loadavg"] = fh.read().split()[:3]
+    machine["loadavg_after"] = load_average()
+    result["machine"] = machine
+    result["loadavg"] = machine["loadavg_after"]
     print(_table(result))
     for name in result["variants"]:
         v = result[name]
@@ -308,7 +311,7 @@ def run(args: argparse.Namespace) -> int:
         f"overlap {fast['overlap_mean']:.4f} (target >= {OVERLAP_TARGET}), "
         f"Spearman {fast['spearman_mean']:.4f} (target >= {SPEARMAN_TARGET}): {'PASS' if ok else 'FAIL'}; "
         f"median select total fast {result['timings_ms']['fast']:.2f} ms, "
-        f"reference {result['timings_ms']['reference']:.2f} ms (load {' '.join(result['loadavg'])})"
+        f"reference {result['timings_ms']['reference']:.2f} ms (load {result['loadavg']})"
     )
     if args.json_out:
         write_json_atomic(args.json_out, result)

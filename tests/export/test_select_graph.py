@@ -193,6 +193,29 @@ def test_agreement_compares_variants_with_the_same_reference(predictor: Predicto
         agreement(scenes, predictor, budget=3, variants={"fast": predictor})
 
 
+
+def test_agreement_command_records_the_machine_and_its_load(
+    fused_models: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`cbp-prio select-agreement --json`: the CPU and the load before/after as numbers beside the timings, also
+    where the platform has no /proc (the load average is read through `os.getloadavg`)."""
+    import json
+
+    from cbp_prio.bench import select_agreement
+    from cbp_prio.cli import main
+
+    scenes = [synthetic_scene(a, seed=a) for a in (4, 9)]
+    monkeypatch.setattr(select_agreement, "held_out_scenes", lambda data, count: scenes[:count])
+    out = tmp_path / "agreement.json"
+    rc = main(["select-agreement", "--data", str(tmp_path), "--scenes", "2", "--budget", "3",
+               "--models", str(fused_models), "--reference-samples", "2", "--json", str(out)])
+    result = json.loads(out.read_text())
+    assert rc in (0, 1) and result["fast"]["scenes"] == 2
+    machine = result["machine"]
+    assert machine["logical_cpus"] >= 1 and isinstance(machine["cpu"], str)
+    assert all(isinstance(x, float) for x in machine["loadavg_before"] + machine["loadavg_after"])
+    assert result["loadavg"] == machine["loadavg_after"]
+
 def _random_gmm(rng: np.random.Generator, batch: tuple[int, ...], K: int = 4, F: int = 7) -> TrajectoryGMM:
     return TrajectoryGMM(
         rng.normal(0.0, 1.0, batch + (K,)),
