@@ -61,7 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         d = case.diffs
         print(
             f"{case.name:32s} {dict(case.sizes)}  means {d['means']:.2e} m  logits {d['logits']:.2e}  "
-            f"log_sigmas {d['log_sigmas']:.2e}  rho {d['rho']:.2e}  emb {d['agent_emb']:.2e}"
+            f"log_sigmas {d['log_sigmas']:.2e}  rho {d['rho']:.2e}  emb {d['agent_emb']:.2e}  "
+            f"end to end {d['means_end_to_end']:.2e} m (float32 error vs float64: onnxruntime "
+            f"{d['means_float32_error_onnxruntime']:.2e}, torch {d['means_float32_error_torch']:.2e})"
         )
     print(f"wrote {Path(args.out) / 'manifest.json'} (model_version {manifest.model_version})")
     return 0

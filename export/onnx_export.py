@@ -12,10 +12,19 @@ The graphs (torch dynamo exporter, onnxscript, opset 18) are the two halves of `
 Both are traced with example sizes that are >= 2 and differ from each other (A=7, L=5, Q=3, N=4)
 so that no dimension is frozen. After writing, `verify_export` runs ``onnx.checker`` (full check)
 and compares onnxruntime with torch on generated and AV2 scenes at several sizes (one agent, no
-lanes, 200 agents, padded rows, 1 and 64 queries); a mean difference above `MEANS_TOLERANCE_M` or
-any non-finite output fails the export (`ExportVerificationError`, naming the case and the
-difference). The manifest is written last, so a folder whose verification failed never gets a new
-manifest. All files are written atomically.
+lanes, 200 agents, padded rows, 1 and 64 queries), in two ways:
+
+- **graph parity**: each graph against its torch module on the same inputs (the query head fed
+  torch's embedding); a mean difference above `MEANS_TOLERANCE_M` fails the export;
+- **end to end** (onnxruntime's encoder feeding its query head, as the runtime runs them) against
+  the same model in float64: onnxruntime's float32 error may not exceed
+  ``max(MEANS_TOLERANCE_M, E2E_ERROR_FACTOR x torch float32's error)``. The absolute 1e-4 m cannot be
+  the end-to-end bar: the query head amplifies the encoder's last-bit rounding, and torch's own
+  float32 result is 2-6e-4 m from float64 on the AV2 and 200-agent cases of the shipped models.
+
+Any non-finite output fails too (`ExportVerificationError`, naming the case and the difference).
+Everything is written into a staging folder beside the destination and moved into it only after
+the verification passed, so a failed export leaves an existing models folder as it was.
 """
 
 from __future__ import annotations
@@ -62,6 +71,8 @@ from cbp_prio.sources.synthetic import synthetic_scene
 
 OPSET: Final = 18
 MEANS_TOLERANCE_M: Final = 1e-4
+E2E_ERROR_FACTOR: Final = 2.0
+"""End to end, onnxruntime's float32 error (vs float64) may be this many times torch float32's."""
 """Largest allowed |onnxruntime - torch| of predicted means [m]."""
 EXAMPLE_SIZES: Final = {"A": 7, "L": 5, "Q": 3, "N": 4}
 """Sizes of the example inputs the graphs are traced with (>= 2 and pairwise different)."""
@@ -289,9 +300,11 @@ class _Case:
     pad_predict: int = 0
 
 
-def _torch_run(module: nn.Module, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+def _torch_run(module: nn.Module, feeds: dict[str, np.ndarray], float64: bool = False) -> list[np.ndarray]:
+    """Run a graph module on numpy feeds (float32 feeds cast to float64 with ``float64``)."""
+    cast = (lambda v: v.astype(np.float64) if v.dtype == np.float32 else v) if float64 else (lambda v: v)
     with torch.no_grad():
-        out = module(*(torch.from_numpy(v) for v in feeds.values()))
+        out = module(*(torch.from_numpy(cast(v)) for v in feeds.values()))
     outs = out if isinstance(out, tuple) else (out,)
     return [o.numpy() for o in outs]
 
@@ -435,12 +448,17 @@ def verify_export(
         tolerance_m: largest allowed max abs difference of the means [m].
 
     Returns:
-        One result per case.
+        One result per case; ``diffs`` holds each output's graph-parity difference (same inputs),
+        ``means_end_to_end`` (onnxruntime's encoder and head vs torch's), and the end-to-end float32
+        errors against float64, ``means_float32_error_onnxruntime`` / ``means_float32_error_torch`` [m].
 
     Raises:
-        ExportVerificationError: a graph fails ``onnx.checker``, an output is non-finite, or the
-            means differ by more than ``tolerance_m`` (the message names the case and the value).
+        ExportVerificationError: a graph fails ``onnx.checker``, an output is non-finite, the means
+            differ by more than ``tolerance_m`` on the same inputs, or onnxruntime's end-to-end error
+            exceeds ``max(tolerance_m, E2E_ERROR_FACTOR x torch's)`` (the message names the case).
     """
+    import copy
+
     import onnxruntime as ort
 
     sessions = {}
@@ -454,6 +472,8 @@ def verify_export(
         opts.log_severity_level = 3
         sessions[name] = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
     enc_t, qh_t = EncoderGraph(model).eval(), QueryHeadGraph(model).eval()
+    model64 = copy.deepcopy(model).double().eval()
+    enc_64, qh_64 = EncoderGraph(model64).eval(), QueryHeadGraph(model64).eval()
     F = model.features.future_steps
     results = []
     for case in cases:
@@ -476,16 +496,23 @@ def verify_export(
             predict = np.concatenate([predict, np.zeros(case.pad_predict, np.int64)])
             valid = np.concatenate([valid, np.zeros(case.pad_predict, np.float32)])
         feeds_t = _query_feeds(arrays, emb_t, q_xy, q_agent, predict[None], valid[None])
-        feeds_o = dict(feeds_t, agent_emb=emb_o)
-        out_o = sessions[QUERY_HEAD_FILE].run(list(QUERY_HEAD_OUTPUTS), feeds_o)
+        out_o = sessions[QUERY_HEAD_FILE].run(list(QUERY_HEAD_OUTPUTS), feeds_t)
+        out_e2e = sessions[QUERY_HEAD_FILE].run(list(QUERY_HEAD_OUTPUTS), dict(feeds_t, agent_emb=emb_o))
         out_t = _torch_run(qh_t, feeds_t)
+        (emb_64,) = _torch_run(enc_64, enc_feeds, float64=True)
+        out_64 = _torch_run(qh_64, dict(feeds_t, agent_emb=emb_64), float64=True)
         diffs = {"agent_emb": float(np.abs(emb_o - emb_t).max()) if emb_o.size else 0.0}
-        for name, o, t in zip(QUERY_HEAD_OUTPUTS, out_o, out_t, strict=True):
-            if not np.isfinite(o).all():
+        for name, o, o_e2e, t in zip(QUERY_HEAD_OUTPUTS, out_o, out_e2e, out_t, strict=True):
+            if not (np.isfinite(o).all() and np.isfinite(o_e2e).all()):
                 raise ExportVerificationError(f"case {case.name}: onnxruntime output {name} is not finite")
             diffs[name] = float(np.abs(o - t).max())
         if not np.isfinite(emb_o).all():
             raise ExportVerificationError(f"case {case.name}: onnxruntime agent_emb is not finite")
+        i_means = QUERY_HEAD_OUTPUTS.index("means")
+        means_e2e, means_t, means_64 = out_e2e[i_means], out_t[i_means], out_64[i_means]
+        diffs["means_end_to_end"] = float(np.abs(means_e2e - means_t).max())
+        diffs["means_float32_error_onnxruntime"] = float(np.abs(means_e2e - means_64).max())
+        diffs["means_float32_error_torch"] = float(np.abs(means_t - means_64).max())
         sizes = {
             "A": A,
             "L": int(arrays["lane_valid"].shape[1]),
@@ -496,7 +523,15 @@ def verify_export(
         if not diffs["means"] <= tolerance_m:
             raise ExportVerificationError(
                 f"case {case.name} {sizes}: max |means onnxruntime - torch| = {diffs['means']:.3g} m "
-                f"> {tolerance_m:g} m (all diffs: {diffs})"
+                f"> {tolerance_m:g} m on the same inputs (all diffs: {diffs})"
+            )
+        e2e_bar = max(tolerance_m, E2E_ERROR_FACTOR * diffs["means_float32_error_torch"])
+        if not diffs["means_float32_error_onnxruntime"] <= e2e_bar:
+            raise ExportVerificationError(
+                f"case {case.name} {sizes}: end to end, max |means onnxruntime - float64| = "
+                f"{diffs['means_float32_error_onnxruntime']:.3g} m > {e2e_bar:.3g} m = max({tolerance_m:g}, "
+                f"{E2E_ERROR_FACTOR:g} x torch float32's {diffs['means_float32_error_torch']:.3g} m) "
+                f"(all diffs: {diffs})"
             )
     return results
 
@@ -516,7 +551,8 @@ def export_model(
 
     Args:
         checkpoint: ``model.pt`` (or a folder holding it).
-        out_dir: destination folder (created); the checkpoint is copied there when it lives elsewhere.
+        out_dir: destination folder (created); the checkpoint is copied there. Its files are replaced
+            only once everything is written and verified.
         eval_json: optional output of ``cbp-prio evaluate`` stored as the manifest's ``evaluation``.
         av2_dir: AV2 scenario folder for the verification (None: skip that case).
         data_dir: generated data folder whose first scenes join the verification (None: skip).
@@ -530,17 +566,45 @@ def export_model(
         The manifest written (format `cbp_prio.manifest.MODEL_FORMAT_VERSION`).
 
     Raises:
-        ExportVerificationError: verification failed (graphs are left, the manifest is not written).
+        ExportVerificationError: verification failed (``out_dir`` is left as it was).
         ModelFileError: the checkpoint does not match the manifest beside it, or the exported model
             disagrees with the runtime's constants (`cbp_prio.manifest.check_consistency`).
     """
-    import json
+    import os
+    import shutil
 
     ckpt = Path(checkpoint)
     if ckpt.is_dir():
         ckpt = ckpt / CHECKPOINT_FILE
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = out.parent / f".{out.name}.export-{os.getpid()}"
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir()
+    try:
+        _export_into(ckpt, stage, eval_json, av2_dir, data_dir, model_version, verify, select_graph)
+        out.mkdir(exist_ok=True)
+        # graphs and checkpoint first, the manifest that names them last (each move atomic)
+        for path in sorted(stage.iterdir(), key=lambda f: f.name == MANIFEST_FILE):
+            os.replace(path, out / path.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return read_manifest(out)
+
+
+def _export_into(
+    ckpt: Path,
+    out: Path,
+    eval_json: str | Path | None,
+    av2_dir: str | Path | None,
+    data_dir: str | Path | None,
+    model_version: str | None,
+    verify: bool,
+    select_graph: bool,
+) -> Manifest:
+    """`export_model`'s work, written into the (staging) folder ``out``."""
+    import json
+
     ckpt_bytes = ckpt.read_bytes()
     ckpt_sha = sha256_bytes(ckpt_bytes)
     model, config, meta = load_model(ckpt)
@@ -561,8 +625,7 @@ def export_model(
         write_bytes_atomic(out / file, data)
         inputs, outputs = _io_spec(proto)
         graphs[key] = GraphSpec(file, sha256_bytes(data), len(data), inputs, outputs)
-    if ckpt.resolve().parent != out.resolve():
-        write_bytes_atomic(out / CHECKPOINT_FILE, ckpt_bytes)
+    write_bytes_atomic(out / CHECKPOINT_FILE, ckpt_bytes)
 
     results: list[CaseResult] = []
     if verify:

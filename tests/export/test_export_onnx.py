@@ -178,6 +178,10 @@ def test_onnx_matches_torch_on_all_cases(tiny_models: Path, torch_model, av2_sce
     assert by_name["generated_16_agents_64_queries"].sizes["Q"] == 64
     for r in results:
         assert r.diffs["means"] <= MEANS_TOLERANCE_M, r
+        # end to end against float64: onnxruntime's float32 error, and torch's beside it
+        assert 0.0 <= r.diffs["means_end_to_end"] < 1e-2 and r.diffs["means_float32_error_torch"] < 1e-2, r
+        bar = max(MEANS_TOLERANCE_M, 2 * r.diffs["means_float32_error_torch"])
+        assert r.diffs["means_float32_error_onnxruntime"] <= bar, r
 
 
 def test_verification_fails_loudly_on_mismatch(tiny_models: Path, torch_model) -> None:  # type: ignore[no-untyped-def]
@@ -221,6 +225,36 @@ def test_export_command_copies_checkpoint_and_fails_with_nonzero_exit(
     (out / MANIFEST_FILE).unlink()
     assert main(["--checkpoint", str(ckpt), "--out", str(out), "--av2", str(tmp_path / "none")]) == 1
     assert not (out / MANIFEST_FILE).exists()  # a failed verification never writes a manifest
+
+
+def test_failed_export_leaves_the_models_folder_as_it_was(
+    tmp_path: Path, tiny_models: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Everything is staged beside the folder and moved in only after the verification passed."""
+    import onnx
+
+    import export.onnx_export as ox
+    from export.__main__ import main
+
+    def reuse(module: object, inputs: dict[str, object], dynamic: object, output_names: object) -> onnx.ModelProto:
+        return onnx.load(str(tiny_models / (ENCODER_FILE if "agent_history" in inputs else QUERY_HEAD_FILE)))
+
+    def broken(*args: object, **kwargs: object) -> list[object]:
+        raise ox.ExportVerificationError("case x: max |means onnxruntime - torch| = 1 m")
+
+    monkeypatch.setattr(ox, "_export_one", reuse)
+    out = tmp_path / "models"
+    assert main(["--checkpoint", str(tiny_models / CHECKPOINT_FILE), "--out", str(out), "--no-verify",
+                 "--av2", str(tmp_path / "none")]) == 0
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    assert MANIFEST_FILE in before and ENCODER_FILE in before
+    other = tmp_path / "other.pt"
+    other.write_bytes(before[CHECKPOINT_FILE])  # same weights in another file, exported under another version
+    monkeypatch.setattr(ox, "verify_export", broken)
+    assert main(["--checkpoint", str(other), "--out", str(out), "--av2", str(tmp_path / "none"),
+                 "--model-version", "cbp-other"]) == 1
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["models", "other.pt"]  # no staging folder left
 
 
 def test_padded_rows_stay_finite(tiny_models: Path) -> None:
