@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduce the shipped model (cbp-e7efbd972584) and Table I from scratch on this CPU, into runs/repro/
+# Reproduce the shipped model (cbp-3cc24fd14e07) and Table I from scratch on this CPU, into runs/repro/
 # (the committed runs in training/ and reports/table1_runs/ are not touched until the final export):
 #   data -> the four Table I fusion variants (pre-issue-15 recipe) -> the issue-15 recipe on observational
 #   scenes (training/cbp_v2: a 23,440-step schedule stopped at step 5,800) -> fine-tune on counterfactual
