@@ -30,8 +30,10 @@ def test_controls(fusion: Fusion) -> None:
     )
     assert s["brake_test"]["pairs"] > 0
     if fusion == Fusion.NONE:
-        assert s["conditional"]["wade6"] == pytest.approx(s["marginal"]["wade6"], rel=1e-9)
-        assert s["conditional_shuffled"]["wade6"] == pytest.approx(s["conditional"]["wade6"], rel=1e-9)
+        # a query-blind model gains nothing from any query; the rows differ only by float32 rounding, which
+        # depends on the batch shape and the CPU's kernels (2e-9 relative seen on one machine)
+        assert s["conditional"]["wade6"] == pytest.approx(s["marginal"]["wade6"], rel=1e-6)
+        assert s["conditional_shuffled"]["wade6"] == pytest.approx(s["conditional"]["wade6"], rel=1e-6)
         assert s["brake_test"]["predicted_shift_m_median"] == pytest.approx(0.0, abs=1e-6)
     else:  # an untrained network still reads the query: the brake plan moves its output
         assert s["brake_test"]["predicted_shift_m_median"] > 1e-4
