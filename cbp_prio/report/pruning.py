@@ -67,7 +67,10 @@ class ScenePruning:
         delta: (mode, strategy) -> (B,) ego wADE(pruned) - wADE(full) [m].
         selected: strategy -> ids ranked best first (the first max(budgets)).
         num_candidates: other agents the selection could choose from.
-        mi_scores: id -> MI with the ego of every candidate, as `cbp_prio.select` computed it.
+        mi_scores: id -> MI with the ego of every candidate, as `cbp_prio.select` computes the report's MI
+            (against the marginal head, the sampled reference estimator: ``SelectionConfig(mi_reference=
+            "marginal", fast=False)``), the cross-check of the report's pair MI; the pruning's own ``mi``
+            strategy runs `select`'s default (the query-mixture reference).
     """
 
     baseline_wade: float
@@ -125,7 +128,7 @@ def prune_scene(predictor: Predictor, scene: Scene, config: PruningConfig = Prun
         The result, or None when the scene does not qualify (ego future not fully known, or fewer
         than ``min_candidates`` other agents).
     """
-    from cbp_prio.selection import select
+    from cbp_prio.selection import SelectionConfig, select
 
     enc = predictor.encode(scene)
     f = enc.features
@@ -149,7 +152,9 @@ def prune_scene(predictor: Predictor, scene: Scene, config: PruningConfig = Prun
         sel = select(scene, budget, strategy=strategy, predictor=predictor, seed=config.seed)
         ranked = np.asarray(sel.selected_ids, dtype=np.int64)
         if strategy == "mi":
-            mi_scores = dict(sel.scores)
+            same_definition = SelectionConfig(mi_reference="marginal", fast=False)
+            same = select(scene, budget, predictor=predictor, seed=config.seed, config=same_definition)
+            mi_scores = dict(same.scores)
         selected[strategy] = ranked
         removed = np.zeros(len(config.budgets))
         context = np.zeros(len(config.budgets))

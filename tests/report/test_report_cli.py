@@ -79,6 +79,8 @@ def test_report_writes_page_figures_and_json(
     assert results["pruning"]["scenes"] == 4 and len(results["pruning"]["context"]["mi"]["mean"]) == 8
     assert len(results["bands"]["mi"]["bands"]) == 4
     assert -1.0 <= results["spearman"]["mi_delta_wade"] <= 1.0
+    # the cross-check compares the same MI (marginal-head reference, sampled) from the report and from select
+    assert results["spearman"]["ego_query_mi_vs_select"] > 0.9, results["spearman"]
     assert results["table1"]["early"]["conditional"]["wade6"] == 2.5
     names = [t["name"] for t in results["targets"]]
     assert len(names) == 4 and results["targets"][0]["met"] is True  # 2.5 vs 3.0: 16.7% lower
