@@ -71,9 +71,9 @@ from cbp_prio.sources.synthetic import synthetic_scene
 
 OPSET: Final = 18
 MEANS_TOLERANCE_M: Final = 1e-4
+"""Largest allowed |onnxruntime - torch| of predicted means [m]."""
 E2E_ERROR_FACTOR: Final = 2.0
 """End to end, onnxruntime's float32 error (vs float64) may be this many times torch float32's."""
-"""Largest allowed |onnxruntime - torch| of predicted means [m]."""
 EXAMPLE_SIZES: Final = {"A": 7, "L": 5, "Q": 3, "N": 4}
 """Sizes of the example inputs the graphs are traced with (>= 2 and pairwise different)."""
 _MAX_DIM: Final = 1 << 16

@@ -160,7 +160,7 @@ def test_shipped_checkpoint_matches_its_manifest() -> None:
 
 
 def test_onnx_matches_torch_on_all_cases(tiny_models: Path, torch_model, av2_scenario_dir: Path) -> None:  # type: ignore[no-untyped-def]
-    from export.onnx_export import MEANS_TOLERANCE_M, default_cases, verify_export
+    from export.onnx_export import E2E_ERROR_FACTOR, MEANS_TOLERANCE_M, default_cases, verify_export
 
     cases = default_cases(torch_model.features, av2_scenario_dir, None)
     names = {c.name for c in cases}
@@ -180,7 +180,7 @@ def test_onnx_matches_torch_on_all_cases(tiny_models: Path, torch_model, av2_sce
         assert r.diffs["means"] <= MEANS_TOLERANCE_M, r
         # end to end against float64: onnxruntime's float32 error, and torch's beside it
         assert 0.0 <= r.diffs["means_end_to_end"] < 1e-2 and r.diffs["means_float32_error_torch"] < 1e-2, r
-        bar = max(MEANS_TOLERANCE_M, 2 * r.diffs["means_float32_error_torch"])
+        bar = max(MEANS_TOLERANCE_M, E2E_ERROR_FACTOR * r.diffs["means_float32_error_torch"])
         assert r.diffs["means_float32_error_onnxruntime"] <= bar, r
 
 

@@ -193,7 +193,6 @@ def test_agreement_compares_variants_with_the_same_reference(predictor: Predicto
         agreement(scenes, predictor, budget=3, variants={"fast": predictor})
 
 
-
 def test_agreement_command_records_the_machine_and_its_load(
     fused_models: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -215,6 +214,7 @@ def test_agreement_command_records_the_machine_and_its_load(
     assert machine["logical_cpus"] >= 1 and isinstance(machine["cpu"], str)
     assert all(isinstance(x, float) for x in machine["loadavg_before"] + machine["loadavg_after"])
     assert result["loadavg"] == machine["loadavg_after"]
+
 
 def _random_gmm(rng: np.random.Generator, batch: tuple[int, ...], K: int = 4, F: int = 7) -> TrajectoryGMM:
     return TrajectoryGMM(
