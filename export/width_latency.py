@@ -26,13 +26,6 @@ from typing import Any
 import numpy as np
 
 
-def _load_average() -> list[float]:
-    try:
-        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
-    except OSError:  # no /proc (not Linux)
-        return []
-
-
 def width_latency(
     models: str | Path,
     widths: Sequence[int],
@@ -64,6 +57,7 @@ def width_latency(
     import torch
 
     import cbp_prio
+    from cbp_prio.bench.select import load_average
     from cbp_prio.model.network import CBPModel
     from cbp_prio.model.train import load_model
     from cbp_prio.runtime import Predictor
@@ -90,7 +84,7 @@ def width_latency(
             export_model(folder / "model.pt", folder / "models", verify=False)
             predictors[f"random_h{w}"] = Predictor.load(folder / "models", threads=1)
             parameters[f"random_h{w}"] = sum(p.numel() for p in model.parameters())
-        before = _load_average()
+        before = load_average()
         cases: dict[str, dict[str, dict[str, float]]] = {}
         for a in agents:
             scene = synthetic_scene(int(a), seed=1000 + int(a))
@@ -113,7 +107,7 @@ def width_latency(
         "repeats": repeats,
         "cases": cases,
         "loadavg_before": before,
-        "loadavg_after": _load_average(),
+        "loadavg_after": load_average(),
     }
 
 
