@@ -23,8 +23,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 
 def width_latency(
     models: str | Path,
@@ -57,7 +55,7 @@ def width_latency(
     import torch
 
     import cbp_prio
-    from cbp_prio.bench.select import load_average
+    from cbp_prio.bench.select import load_average, percentiles_ms
     from cbp_prio.model.network import CBPModel
     from cbp_prio.model.train import load_model
     from cbp_prio.runtime import Predictor
@@ -96,8 +94,10 @@ def width_latency(
                     dt = time.perf_counter() - t0
                     if r >= warmup:
                         times[name].append(dt)
-            cases[str(a)] = {n: {"p50_ms": 1e3 * float(np.median(t)), "p99_ms": 1e3 * float(np.percentile(t, 99))}
-                             for n, t in times.items()}
+            cases[str(a)] = {}
+            for name, t in times.items():
+                p50, p99 = percentiles_ms(t)
+                cases[str(a)][name] = {"p50_ms": p50, "p99_ms": p99}
     return {
         "models": str(models),
         "model_version": predictors["trained"].model_version,

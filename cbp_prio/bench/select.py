@@ -38,7 +38,8 @@ TORCH_ADAPTER = "export.torch_eager"
 
 
 # ---------------------------------------------------------------------- measurement helpers
-def _percentiles(times_s: Sequence[float]) -> tuple[float, float]:
+def percentiles_ms(times_s: Sequence[float]) -> tuple[float, float]:
+    """p50 and p99 [ms] of durations given in seconds."""
     a = np.asarray(times_s) * 1e3
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
@@ -104,7 +105,7 @@ def bench_select(
                     stages[name].append(sel.timings_ms)
             row: dict[str, Any] = {"A": A, "budget": budget}
             for name, ts in times.items():
-                row[f"{name}_p50_ms"], row[f"{name}_p99_ms"] = _percentiles(ts)
+                row[f"{name}_p50_ms"], row[f"{name}_p99_ms"] = percentiles_ms(ts)
                 st = stages[name]
                 row[f"{name}_stages_ms"] = {k: float(np.median([s[k] for s in st])) for k in st[0]}
                 row[f"{name}_model_p50_ms"] = float(np.median([sum(s[k] for k in MODEL_STAGES) for s in st]))
@@ -154,7 +155,7 @@ def bench_plans(
             if i >= 3:
                 one.append(t1 - t0)
                 many.append(t2 - t1)
-        p1, pn = _percentiles(one)[0], _percentiles(many)[0]
+        p1, pn = percentiles_ms(one)[0], percentiles_ms(many)[0]
         out.update({f"{variant}_one_plan_p50_ms": p1, f"{variant}_many_plans_p50_ms": pn, f"{variant}_ratio": pn / p1})
     return out
 
