@@ -42,6 +42,11 @@ class ModelConfig:
         query_offset_lags: number of lags (0, 1 s, 2 s, ...) of the query's along-path progress
             deviation that each mode's along-track mean may copy with decoded gains (issue 15; 0 is
             the legacy decoder of the Table I fusion runs).
+        mode_compat: each refined mode's probability is re-weighted by its geometric compatibility
+            with the query: a small MLP (zero-initialised output) reads, at the GNN summary steps, the
+            query's position relative to the mode's (stop-gradient) mean in the target's frame and a
+            closeness kernel, and adds a logit per mode (a target mode that drives through where the
+            query will be becomes unlikely). False: the decoder of every model before 2026-12-20.
     """
 
     hidden: int = 96
@@ -57,6 +62,7 @@ class ModelConfig:
     log_sigma_max: float = 4.0
     query_relative: bool = True
     query_offset_lags: int = 3
+    mode_compat: bool = False
 
 
 @dataclass(frozen=True)
@@ -155,7 +161,7 @@ class ExperimentConfig:
 
 
 LEGACY: dict[str, dict[str, Any]] = {
-    "model": {"query_relative": False, "query_offset_lags": 0},
+    "model": {"query_relative": False, "query_offset_lags": 0, "mode_compat": False},
     "loss": {"step_mean": False},
     "train": {
         "queries_per_scene": 1,

@@ -40,6 +40,10 @@ from cbp_prio.model.config import Fusion, ModelConfig
 _MASK_NEG = -1e4
 QUERY_LAG_STEPS = 5
 """Steps between the lags of the query-progress term (1 s at 5 Hz)."""
+COMPAT_HIDDEN = 32
+"""Width of the query-mode compatibility MLP (``ModelConfig.mode_compat``)."""
+COMPAT_RADIUS_M = 2.5
+"""Length scale of the compatibility's closeness kernel exp(-d^2 / (2 r^2)) [m]."""
 
 
 @dataclass(frozen=True)
@@ -186,6 +190,7 @@ class CBPModel(nn.Module):
     sigma_basis: Tensor
     time_s: Tensor
     summary_index: Tensor
+    mode_compat: nn.Sequential  # only with ``config.mode_compat``
 
     def __init__(self, config: ModelConfig, features: FeatureConfig) -> None:
         super().__init__()
@@ -244,6 +249,14 @@ class CBPModel(nn.Module):
         self.gnn_norm = nn.LayerNorm(D)
         self.gnn_attn = MaskedAttention(D, config.heads)
         self.gnn_ff = nn.Sequential(nn.LayerNorm(D), _mlp(D, 2 * D, D))
+        if config.mode_compat and config.fusion != Fusion.NONE:
+            # query-mode compatibility -> a logit per refined mode; zero output: starts as the model without it
+            self.mode_compat = _mlp(3 * self.summary_steps, COMPAT_HIDDEN, 1)
+            out_layer = self.mode_compat[2]
+            assert isinstance(out_layer, nn.Linear)
+            with torch.no_grad():
+                out_layer.weight.zero_()
+                out_layer.bias.zero_()
 
     def forward(
         self,
@@ -379,6 +392,8 @@ class CBPModel(nn.Module):
         fusion = self.config.fusion
         q_feat = None
         progress: Tensor | None = None
+        q_sum_local: Tensor | None = None
+        compat_gate: Tensor | None = None
         if fusion != Fusion.NONE:
             stride = self.config.query_stride
             q_pts = query_xy[:, :, stride - 1 :: stride, :]  # (B, Q, F', 2)
@@ -424,6 +439,12 @@ class CBPModel(nn.Module):
             if self.n_lags:
                 progress = self._query_progress(query_xy, q_xy, torch.gather(agent_speed, 1, q_idx))
                 progress = progress * conditional  # (B, Q, F, lags)
+            if self.config.mode_compat:
+                q_sum = query_xy[:, :, self.summary_index, :]  # (B, Q, S, 2)
+                q_sum_local = _to_local(
+                    q_sum[:, :, None], tgt_xy[:, None, :, None, :], cos[:, None, :, None], sin[:, None, :, None]
+                )  # (B, Q, N, S, 2), target frame
+                compat_gate = conditional[..., 0] * (1.0 - is_self)  # (B, Q, N)
 
         if q_feat is not None and fusion in (Fusion.EARLY, Fusion.EARLY_LATE):
             h = tgt_emb[:, None].expand(B, Q, N, D)
@@ -471,10 +492,35 @@ class CBPModel(nn.Module):
         msg = msg + self.edge_value(agg_edges.reshape(B * Q, N, heads * 5))
         node = node + msg.reshape(B, Q, N, D)
         node = node + self.gnn_ff(node)
-        refined = self._gmm_from_raw(
-            self._raw(self.decoder2, node), tgt_xy, cos, sin, tgt_speed, progress, decode_steps
-        )
+        raw2 = self._raw(self.decoder2, node)
+        if q_sum_local is not None and compat_gate is not None:
+            raw2 = self._compat_logits(raw2, tgt_speed, progress, q_sum_local, compat_gate)
+        refined = self._gmm_from_raw(raw2, tgt_xy, cos, sin, tgt_speed, progress, decode_steps)
         return refined, first
+
+    def _compat_logits(
+        self, raw: Tensor, speed: Tensor, progress: Tensor | None, q_local: Tensor, gate: Tensor
+    ) -> Tensor:
+        """Add to each mode's logit a learned function of its compatibility with the query.
+
+        Args:
+            raw: (B, Q, N, K, C) raw decoder outputs (logit first).
+            speed: (B, N) target speeds [m/s].
+            progress: (B, Q, F, lags) query-progress term or None.
+            q_local: (B, Q, N, S, 2) the query at the summary steps in each target's frame [m].
+            gate: (B, Q, N) 1 where the row is conditional and the target is not the query agent.
+
+        Returns:
+            ``raw`` with the logits shifted, (B, Q, N, K, C). The mode means enter without gradient:
+            the compatibility re-weights modes, it does not move them.
+        """
+        means = self._local_means(raw, speed, self.summary_index, progress).detach()  # (B, Q, N, K, S, 2)
+        d = q_local[:, :, :, None] - means
+        close = torch.exp((d * d).sum(-1) * (-0.5 / COMPAT_RADIUS_M**2))  # (B, Q, N, K, S)
+        B, Q, N, K = raw.shape[0], raw.shape[1], raw.shape[2], raw.shape[3]
+        feat = torch.cat([d.reshape(B, Q, N, K, -1) / 10.0, close], dim=-1)
+        delta = self.mode_compat(feat)[..., 0] * gate[..., None]  # (B, Q, N, K)
+        return torch.cat([raw[..., :1] + delta[..., None], raw[..., 1:]], dim=-1)
 
     def _raw(self, decoder: nn.Module, h: Tensor) -> Tensor:
         """h (B, Q, N, D) → raw decoder outputs (B, Q, N, K, 1 + mean + sigma coefficients)."""

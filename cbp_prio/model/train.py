@@ -27,7 +27,7 @@ from cbp_prio.errors import ModelFileError
 from cbp_prio.features import ENCODER_INPUTS
 from cbp_prio.io_utils import atomic_path, sha256_bytes
 from cbp_prio.manifest import MANIFEST_FILE, read_manifest
-from cbp_prio.model.config import ExperimentConfig
+from cbp_prio.model.config import ExperimentConfig, ModelConfig
 from cbp_prio.model.data import FeatureArrays, concat_batches, sample_batch
 from cbp_prio.model.losses import closest_mode_nll, overlap_loss
 from cbp_prio.model.network import CBPModel, GMMTensors
@@ -371,6 +371,22 @@ def load_model(
     return model, config, blob.get("meta", {})
 
 
+def _warm_start_additions(old: ModelConfig, new: ModelConfig) -> tuple[str, ...] | None:
+    """Parameter-name prefixes a warm start from ``old`` to ``new`` may leave at their initial values.
+
+    The configs must be equal except for switches that only add zero-initialised modules (so the warm
+    started model computes exactly what ``old`` did at step 0): today ``mode_compat`` False -> True.
+
+    Returns:
+        The prefixes (empty for equal configs), or None where the warm start is impossible.
+    """
+    if old == new:
+        return ()
+    if not old.mode_compat and new.mode_compat and replace(old, mode_compat=True) == new:
+        return ("mode_compat.",)
+    return None
+
+
 def train(
     data_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -450,9 +466,14 @@ def train(
     prior: dict[str, Any] = {}
     if init_from is not None:
         init_model, init_config, prior = load_model(init_from)
-        if init_config.model != config.model:
+        added = _warm_start_additions(init_config.model, config.model)
+        if added is None:
             raise ValueError(f"{init_from}: model config differs from the one given; cannot warm start")
-        model.load_state_dict(init_model.state_dict())
+        missing, unexpected = model.load_state_dict(init_model.state_dict(), strict=False)
+        if unexpected or any(not k.startswith(added) for k in missing):
+            raise ValueError(
+                f"{init_from}: weights do not match the model (missing {missing}, unexpected {unexpected})"
+            )
         prior = {
             "init_from": str(init_from),
             "prior_steps": int(prior.get("steps", 0)) + int(prior.get("prior_steps", 0)),

@@ -32,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fusion", choices=[f.value for f in Fusion], default=d.model.fusion.value)
     parser.add_argument("--hidden", type=int, default=d.model.hidden)
     parser.add_argument("--modes", type=int, default=d.model.num_modes)
+    parser.add_argument(
+        "--mode-compat",
+        action="store_true",
+        help="re-weight each refined mode by its geometric compatibility with the query (ModelConfig.mode_compat); "
+        "a warm start (--init-from) from a model without it starts from that model's exact predictions",
+    )
     parser.add_argument("--overlap-weight", type=float, default=d.loss.overlap_weight)
     parser.add_argument("--overlap-alpha", type=float, default=d.loss.overlap_alpha_m2, help="overlap alpha [m^2]")
     parser.add_argument("--grad-clip", type=float, default=d.train.grad_clip)
@@ -90,7 +96,13 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
             interventional_fraction=args.interventional_fraction,
         )
     return ExperimentConfig(
-        model=replace(model, fusion=Fusion(args.fusion), hidden=args.hidden, num_modes=args.modes),
+        model=replace(
+            model,
+            fusion=Fusion(args.fusion),
+            hidden=args.hidden,
+            num_modes=args.modes,
+            mode_compat=args.mode_compat or model.mode_compat,
+        ),
         loss=replace(loss, overlap_alpha_m2=args.overlap_alpha),
         train=replace(
             train,

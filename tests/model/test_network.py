@@ -160,3 +160,71 @@ def test_decode_steps_equal_the_full_decoding_at_those_steps(fusion: Fusion) -> 
     torch.testing.assert_close(part.means, full.means[..., steps, :])
     torch.testing.assert_close(part.log_sigmas, full.log_sigmas[..., steps, :])
     torch.testing.assert_close(part.rho, full.rho[..., steps])
+
+
+def _compat_model() -> CBPModel:
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    return CBPModel(replace(cfg.model, mode_compat=True), cfg.features).eval()
+
+
+def test_mode_compat_starts_as_the_model_without_it() -> None:
+    """Zero-initialised output: same weights with and without the module give the same GMM."""
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    plain = CBPModel(cfg.model, cfg.features).eval()
+    compat = _compat_model()
+    missing, unexpected = compat.load_state_dict(plain.state_dict(), strict=False)
+    assert unexpected == [] and missing and all(k.startswith("mode_compat.") for k in missing)
+    f, t = _inputs()
+    q_xy = torch.randn(1, 3, 40, 2) * 5.0
+    q_agent = torch.tensor([[-1, 0, 2]])
+    predict = torch.arange(1, 5)[None]
+    _, a, _ = _run(plain, t, q_xy, q_agent, predict)
+    _, b, _ = _run(compat, t, q_xy, q_agent, predict)
+    torch.testing.assert_close(a.logits, b.logits, rtol=0, atol=0)
+    torch.testing.assert_close(a.means, b.means, rtol=0, atol=0)
+
+
+def test_mode_compat_reweights_only_conditional_rows_of_other_agents() -> None:
+    """Once trained away from zero, the compatibility changes the logits of conditional rows only
+    (not the marginal row, not the query agent's own row) and leaves every mode's trajectory as is."""
+    model = _compat_model()
+    f, t = _inputs()
+    q_xy = torch.randn(1, 3, 40, 2) * 5.0
+    q_agent = torch.tensor([[-1, 0, 2]])
+    predict = torch.arange(1, 5)[None]  # agents 1..4: agent 2 is row 2's query agent
+    _, before, _ = _run(model, t, q_xy, q_agent, predict)
+    with torch.no_grad():
+        model.mode_compat[2].weight.normal_()  # type: ignore[union-attr]
+    _, after, _ = _run(model, t, q_xy, q_agent, predict)
+    torch.testing.assert_close(after.means, before.means, rtol=0, atol=0)
+    changed = (after.logits - before.logits).abs().amax(-1)[0]  # (Q, N)
+    assert float(changed[0].max()) == 0.0  # marginal row
+    assert float(changed[2, 1]) == 0.0  # the query agent itself
+    assert float(changed[1].min()) > 1e-4 and float(changed[2, [0, 2, 3]].min()) > 1e-4
+
+
+def test_mode_compat_penalises_the_mode_the_query_drives_through() -> None:
+    """With a hand-set compatibility "logit -= 5 x closeness at the last summary step", the mode whose
+    mean ends where the query ends loses probability to the others (against the same query with the
+    compatibility at zero)."""
+    model = _compat_model()
+    f, t = _inputs()
+    predict = torch.tensor([[1]])
+    _, marg, _ = _run(model, t, torch.zeros(1, 1, 40, 2), torch.tensor([[-1]]), predict)
+    k_target = int(marg.logits[0, 0, 0].argmax())
+    q_xy = marg.means[:, :, 0, k_target].clone()  # (1, 1, 40, 2): the query follows that mode's mean
+    _, plain, _ = _run(model, t, q_xy, torch.tensor([[0]]), predict)  # compatibility still zero
+    S = model.summary_steps
+    with torch.no_grad():
+        first, last = model.mode_compat[0], model.mode_compat[2]  # type: ignore[index]
+        first.weight.zero_()
+        first.bias.zero_()
+        first.weight[0, 2 * S + S - 1] = 1.0  # the closeness kernel at the last summary step
+        last.weight.zero_()
+        last.weight[0, 0] = -5.0
+    _, cond, _ = _run(model, t, q_xy, torch.tensor([[0]]), predict)
+    p_plain = torch.softmax(plain.logits[0, 0, 0], -1)
+    p_cond = torch.softmax(cond.logits[0, 0, 0], -1)
+    assert float(p_cond[k_target]) < 0.5 * float(p_plain[k_target])

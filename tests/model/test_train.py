@@ -117,3 +117,25 @@ def test_warm_start_begins_where_the_model_left_off(tiny_data: Path, tmp_path: P
     assert warm["loss"] < fresh["loss"]
     meta = torch.load(tmp_path / "warm" / "model.pt", weights_only=False)["meta"]
     assert meta["init_from"] == str(first) and meta["prior_steps"] == 40
+
+
+def test_warm_start_adds_mode_compat_and_refuses_other_changes(tiny_data: Path, tmp_path: Path) -> None:
+    """A model without the query-mode compatibility warm-starts one with it (the new module from
+    zero, so its first step sees the same predictions); any other architecture change is refused."""
+    cfg = tiny_config(steps=10, log_every=5, checkpoint_every=10)
+    first = train(tiny_data, tmp_path / "first", cfg, progress=False)
+    short = tiny_config(steps=5, log_every=5, checkpoint_every=5)
+    compat = replace(short, model=replace(short.model, mode_compat=True))
+    train(tiny_data, tmp_path / "plain", short, init_from=first, progress=False)
+    train(tiny_data, tmp_path / "compat", compat, init_from=first, progress=False)
+    row = {n: json.loads((tmp_path / n / METRICS_NAME).read_text().splitlines()[0]) for n in ("plain", "compat")}
+    assert row["compat"]["loss"] == pytest.approx(row["plain"]["loss"], rel=0.05)
+    saved = torch.load(tmp_path / "compat" / "model.pt", weights_only=False)
+    assert saved["config"]["model"]["mode_compat"] is True
+    assert any(k.startswith("mode_compat.") for k in saved["model"])
+    wider = replace(short, model=replace(short.model, hidden=short.model.hidden + 8))
+    with pytest.raises(ValueError, match="model config differs"):
+        train(tiny_data, tmp_path / "wider", wider, init_from=first, progress=False)
+    back = replace(short, model=replace(short.model, mode_compat=False))
+    with pytest.raises(ValueError, match="model config differs"):
+        train(tiny_data, tmp_path / "back", back, init_from=tmp_path / "compat" / "model.pt", progress=False)

@@ -1,0 +1,24 @@
+#!/bin/bash
+# Issue 15, the query-mode compatibility (ModelConfig.mode_compat) measured against its control: two
+# fine-tunes of the shipped model (training/cbp_v4's end, cbp_prio/shipped_model/model.pt, 1,500,160
+# scene-samples) with the same recipe, data mix (half ordinary scenes of data/train, half counterfactual
+# ego-plan branches of data/cf-train-scenes), schedule (2,000 steps x 32 scenes, one process, peak lr 3e-4,
+# 50 warm-up steps, one cosine) and seed; they differ only in --mode-compat:
+#   training/cbp_v5/run.sh compat  [--resume] [--no-progress]   the new module (zero-initialised)
+#   training/cbp_v5/run.sh control [--resume] [--no-progress]   the same steps without it
+# The two run side by side, one core each. Needs the data folders of training/prepare_interventional_data.sh.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+arm="${1:?usage: training/cbp_v5/run.sh compat|control [--resume] [--no-progress]}"
+shift
+case "$arm" in
+  compat) extra=(--mode-compat) ;;
+  control) extra=() ;;
+  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat or control)" >&2; exit 2 ;;
+esac
+OMP_NUM_THREADS=1 exec nice -n 5 .venv/bin/cbp-prio train \
+  --data data/train --out "training/cbp_v5/$arm" --init-from cbp_prio/shipped_model/model.pt \
+  --steps 2000 --warmup-steps 50 --lr 3e-4 --seed 5 --batch-size 32 --threads 1 \
+  --interventional-data data/cf-train-scenes --interventional-fraction 0.5 \
+  --checkpoint-every 250 --log-every 20 --control-data data/test --control-scenes 48 \
+  --control-counterfactuals data/cf-head "${extra[@]}" "$@"
