@@ -108,6 +108,9 @@ class TrainConfig:
             vehicles that lead, follow or cross a target (`cbp_prio.model.pairs`); the rest uniform.
         interventional_fraction: share of every batch drawn from the interventional data
             (counterfactual ego-plan branches); 0 trains on ordinary scenes only.
+        new_module_lr_scale: learning-rate multiplier of the modules a warm start adds at their
+            initial values (`cbp_prio.model.train` ``--init-from`` a model without ``mode_compat``):
+            a zero-initialised head learns from scratch while the rest is only fine-tuned.
         checkpoint_every: steps between atomic checkpoints.
         log_every: steps between metrics-log lines.
         seed: seed of parameters and sampling.
@@ -126,6 +129,7 @@ class TrainConfig:
     ego_query_fraction: float = 0.5
     interacting_query_fraction: float = 0.5
     interventional_fraction: float = 0.0
+    new_module_lr_scale: float = 1.0
     checkpoint_every: int = 250
     log_every: int = 25
     seed: int = 0

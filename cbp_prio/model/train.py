@@ -387,6 +387,18 @@ def _warm_start_additions(old: ModelConfig, new: ModelConfig) -> tuple[str, ...]
     return None
 
 
+def _param_groups(model: torch.nn.Module, added: tuple[str, ...], scale: float) -> list[dict[str, Any]]:
+    """The optimiser's parameter groups: the warm start's added modules (names starting with one of
+    ``added``) get ``lr_scale = scale``, everything else 1 (one group when nothing was added)."""
+    named = list(model.named_parameters())
+    new = [p for n, p in named if added and n.startswith(added)]
+    base = [p for n, p in named if not (added and n.startswith(added))]
+    groups: list[dict[str, Any]] = [{"params": base, "lr_scale": 1.0}]
+    if new:
+        groups.append({"params": new, "lr_scale": float(scale)})
+    return groups
+
+
 def train(
     data_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -464,6 +476,7 @@ def train(
 
     model = build_model(config)
     prior: dict[str, Any] = {}
+    added: tuple[str, ...] | None = ()
     if init_from is not None:
         init_model, init_config, prior = load_model(init_from)
         added = _warm_start_additions(init_config.model, config.model)
@@ -479,13 +492,15 @@ def train(
             "prior_steps": int(prior.get("steps", 0)) + int(prior.get("prior_steps", 0)),
             "prior_train_time_s": float(prior.get("train_time_s", 0.0)) + float(prior.get("prior_train_time_s", 0.0)),
         }
-    optim = torch.optim.AdamW(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
+    optim = torch.optim.AdamW(
+        _param_groups(model, added or (), tc.new_module_lr_scale), lr=tc.learning_rate, weight_decay=tc.weight_decay
+    )
     start, elapsed = 0, 0.0
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"{ckpt_path}: nothing to resume")
         blob = _load_weights_only(ckpt_path, ckpt_path)
-        if blob["config"] != config.to_dict():
+        if ExperimentConfig.from_dict(blob["config"]) != config:
             raise ValueError(f"{ckpt_path}: config differs from the one given; resume with the same arguments")
         model.load_state_dict(blob["model"])
         optim.load_state_dict(blob["optimizer"])
@@ -565,7 +580,7 @@ def train(
             parts.append(_batch(inter, rng.integers(0, inter.num_scenes, n_int), rng, config, interventional=True))
         batch = to_tensors(concat_batches(parts))
         for group in optim.param_groups:
-            group["lr"] = _lr(step, config)
+            group["lr"] = _lr(step, config) * group.get("lr_scale", 1.0)
         loss, m = compute_loss(net, batch, config)
         optim.zero_grad(set_to_none=True)
         loss.backward()
@@ -576,7 +591,8 @@ def train(
         done = step + 1
         if rank == 0:
             bar.update(1)
-            if done % tc.log_every == 0 or done == end:
+            checkpoint_step = done % tc.checkpoint_every == 0 or done == end
+            if done % tc.log_every == 0 or checkpoint_step:  # every checkpoint gets its validation row
                 row: dict[str, float] = {
                     "step": done,
                     "samples": done * tc.batch_size * world,
@@ -584,12 +600,12 @@ def train(
                     "time_s": round(elapsed, 2),
                 }
                 row.update({k: round(v, 4) for k, v in running.means().items()})
-                if done % tc.checkpoint_every == 0 or done == end:
+                if checkpoint_step:
                     row.update({k: round(v, 4) for k, v in val_loss().items()})
                 bar.set_postfix(loss=row["loss"], wade=row["wade"])
                 with metrics_path.open("a") as fh:
                     fh.write(json.dumps(row) + "\n")
-            if done % tc.checkpoint_every == 0 or done == end:
+            if checkpoint_step:
                 save(done)
         if done % tc.log_every == 0:
             running = _Means()

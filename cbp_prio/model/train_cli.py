@@ -63,6 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--interventional-fraction", type=float, default=d.train.interventional_fraction, help="share of each batch"
     )
+    parser.add_argument(
+        "--new-module-lr-scale",
+        type=float,
+        default=d.train.new_module_lr_scale,
+        help="learning-rate multiplier of the modules --init-from leaves at their initial values (e.g. --mode-compat)",
+    )
     parser.add_argument("--control-data", default=None, help="score the evaluation controls on this folder's scenes")
     parser.add_argument("--control-scenes", type=int, default=64, help="scenes of --control-data")
     parser.add_argument("--control-counterfactuals", default=None, help="counterfactual folder scored at checkpoints")
@@ -94,6 +100,7 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
             ego_query_fraction=args.ego_query_fraction,
             interacting_query_fraction=args.interacting_query_fraction,
             interventional_fraction=args.interventional_fraction,
+            new_module_lr_scale=args.new_module_lr_scale,
         )
     return ExperimentConfig(
         model=replace(

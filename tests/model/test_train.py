@@ -139,3 +139,32 @@ def test_warm_start_adds_mode_compat_and_refuses_other_changes(tiny_data: Path, 
     back = replace(short, model=replace(short.model, mode_compat=False))
     with pytest.raises(ValueError, match="model config differs"):
         train(tiny_data, tmp_path / "back", back, init_from=tmp_path / "compat" / "model.pt", progress=False)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1.0])
+def test_new_module_lr_scale_applies_to_the_added_module_only(tiny_data: Path, tmp_path: Path, scale: float) -> None:
+    """``new_module_lr_scale`` multiplies the learning rate of what the warm start added: at 0 the
+    zero-initialised compatibility head stays zero while the rest of the network still trains."""
+    cfg = tiny_config(steps=5, log_every=5, checkpoint_every=5)
+    first = train(tiny_data, tmp_path / "first", cfg, progress=False)
+    compat = replace(
+        cfg,
+        model=replace(cfg.model, mode_compat=True),
+        train=replace(cfg.train, new_module_lr_scale=scale, weight_decay=0.0),
+    )
+    train(tiny_data, tmp_path / "compat", compat, init_from=first, progress=False)
+    before = torch.load(first, weights_only=False)["model"]
+    after = torch.load(tmp_path / "compat" / "model.pt", weights_only=False)["model"]
+    head_moved = float(after["mode_compat.2.weight"].abs().max())
+    assert (head_moved == 0.0) == (scale == 0.0)
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+
+
+def test_every_checkpoint_gets_a_validation_row_when_log_steps_do_not_align(tiny_data: Path, tmp_path: Path) -> None:
+    """Checkpoints every 4 steps, log lines every 5: the validation (and control) metrics are still
+    written at steps 4 and 8 (they used to appear only at common multiples, here 20)."""
+    cfg = tiny_config(steps=10, log_every=5, checkpoint_every=4)
+    train(tiny_data, tmp_path, cfg, progress=False)
+    rows = [json.loads(x) for x in (tmp_path / METRICS_NAME).read_text().splitlines()]
+    assert [r["step"] for r in rows] == [4, 5, 8, 10]
+    assert [r["step"] for r in rows if "val_nll" in r] == [4, 8, 10]

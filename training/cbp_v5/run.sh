@@ -6,15 +6,18 @@
 # 50 warm-up steps, one cosine) and seed; they differ only in --mode-compat:
 #   training/cbp_v5/run.sh compat  [--resume] [--no-progress]   the new module (zero-initialised)
 #   training/cbp_v5/run.sh control [--resume] [--no-progress]   the same steps without it
+#   training/cbp_v5/run.sh compat_lr10 [--resume] [--no-progress]  the module with 10x the learning rate
+#     (--new-module-lr-scale 10: at 1x its zero-initialised output layer had moved to |w| < 0.08 by step 1,000)
 # The two run side by side, one core each. Needs the data folders of training/prepare_interventional_data.sh.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-arm="${1:?usage: training/cbp_v5/run.sh compat|control [--resume] [--no-progress]}"
+arm="${1:?usage: training/cbp_v5/run.sh compat|control|compat_lr10 [--resume] [--no-progress]}"
 shift
 case "$arm" in
   compat) extra=(--mode-compat) ;;
   control) extra=() ;;
-  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat or control)" >&2; exit 2 ;;
+  compat_lr10) extra=(--mode-compat --new-module-lr-scale 10) ;;
+  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control or compat_lr10)" >&2; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 exec nice -n 5 .venv/bin/cbp-prio train \
   --data data/train --out "training/cbp_v5/$arm" --init-from cbp_prio/shipped_model/model.pt \
