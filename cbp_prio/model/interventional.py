@@ -8,7 +8,7 @@ p(others | do(ego plan)). The scenes are written as an ordinary shard folder, on
 counterfactual shard under the same name, so the folder grows with its source (shards already
 written are kept: re-running resumes) and `cbp_prio.model.data.FeatureArrays` caches it as any other.
 
-Usage: ``python -m cbp_prio.model.interventional --cf data/cf-train --out data/cf-train-scenes``.
+Usage: ``python -m cbp_prio.model.interventional --cf data/cf-train [data/cf-train-b ...] --out data/cf-train-scenes``.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -48,62 +49,80 @@ def branch_scenes(scene: Scene, branches: list[Any]) -> list[Scene]:
     return out
 
 
-def materialise(cf_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], progress: bool = True) -> Path:
-    """Write the ego-plan branches of a counterfactual folder as an ordinary shard folder.
+def materialise(
+    cf_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    out_dir: str | os.PathLike[str],
+    progress: bool = True,
+) -> Path:
+    """Write the ego-plan branches of one or more counterfactual folders as an ordinary shard folder.
 
     Args:
-        cf_dir: a counterfactual folder (its complete shards are read).
+        cf_dir: a counterfactual folder (its complete shards are read), or several: their branches go
+            into one folder, each output shard named ``<source folder name>-<shard file>`` (one source:
+            the shard's own name, as before).
         out_dir: destination; shards already there are kept.
         progress: show a progress bar.
 
     Returns:
         The index path of ``out_dir`` (its records carry ``network_kind`` and the branch kinds).
+
+    Raises:
+        ValueError: no source, two sources with the same folder name, or a shard whose scene and
+            record counts differ.
     """
     from tqdm import tqdm
 
     from cbp_prio.sources.shards import load_index, read_shard, write_index, write_shard
     from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, read_records, record_branches
 
-    src = Path(cf_dir)
+    sources = [Path(cf_dir)] if isinstance(cf_dir, str | os.PathLike) else [Path(d) for d in cf_dir]
+    if not sources:
+        raise ValueError("materialise: no counterfactual folder given")
+    names = [src.name for src in sources]
+    if len(set(names)) != len(names):
+        raise ValueError(f"materialise: counterfactual folders must have distinct names, got {names}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    index = load_index(src)
+    indexes = [load_index(src) for src in sources]
     records = []
-    for rec in tqdm(index["shards"], desc="branches", disable=not progress):
-        target = out / rec["file"]
-        kinds: dict[str, int] = {}
-        if not target.exists():
-            scenes = read_shard(src / rec["file"])
-            cfs = read_records(src / rec["counterfactual_file"])
-            if len(cfs) != len(scenes):
-                raise ValueError(f"{src / rec['file']}: {len(scenes)} scenes but {len(cfs)} records")
-            made: list[Scene] = []
-            for scene, cf in zip(scenes, cfs, strict=True):
-                branches = [b for b in record_branches(cf) if b.kind in EGO_PLANS]
-                made.extend(branch_scenes(scene, branches))
-                for b in branches:
-                    kinds[b.kind.name] = kinds.get(b.kind.name, 0) + 1
-            write_shard(target, made)
-            n = len(made)
-        else:
-            n = len(read_shard(target))
-        records.append(
-            {
-                "file": rec["file"],
-                "num_scenes": n,
-                "network_kind": rec.get("network_kind", "all"),
-                "source": str(src / rec["file"]),
-                "branch_kinds": kinds or None,
-            }
-        )
+    for src, index in zip(sources, indexes, strict=True):
+        for rec in tqdm(index["shards"], desc=f"branches of {src.name}", disable=not progress):
+            name = rec["file"] if len(sources) == 1 else f"{src.name}-{rec['file']}"
+            target = out / name
+            kinds: dict[str, int] = {}
+            if not target.exists():
+                scenes = read_shard(src / rec["file"])
+                cfs = read_records(src / rec["counterfactual_file"])
+                if len(cfs) != len(scenes):
+                    raise ValueError(f"{src / rec['file']}: {len(scenes)} scenes but {len(cfs)} records")
+                made: list[Scene] = []
+                for scene, cf in zip(scenes, cfs, strict=True):
+                    branches = [b for b in record_branches(cf) if b.kind in EGO_PLANS]
+                    made.extend(branch_scenes(scene, branches))
+                    for b in branches:
+                        kinds[b.kind.name] = kinds.get(b.kind.name, 0) + 1
+                write_shard(target, made)
+                n = len(made)
+            else:
+                n = len(read_shard(target))
+            records.append(
+                {
+                    "file": name,
+                    "num_scenes": n,
+                    "network_kind": rec.get("network_kind", "all"),
+                    "source": str(src / rec["file"]),
+                    "branch_kinds": kinds or None,
+                }
+            )
+    one = len(sources) == 1
     return write_index(
         out,
         {
             "format": "cbp-prio-shards",
-            "generator": "cbp_prio.model.interventional (ego-plan branches of a counterfactual folder)",
-            "source": str(src),
-            "arguments": index.get("arguments"),
-            "seed_policy": index.get("seed_policy"),
+            "generator": "cbp_prio.model.interventional (ego-plan branches of counterfactual folders)",
+            "source": str(sources[0]) if one else [str(src) for src in sources],
+            "arguments": indexes[0].get("arguments") if one else [ix.get("arguments") for ix in indexes],
+            "seed_policy": indexes[0].get("seed_policy"),
             "complete": True,
             "shards": records,
         },
@@ -111,9 +130,9 @@ def materialise(cf_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
 
 
 def main() -> None:
-    """Command line: ``--cf DIR --out DIR``."""
+    """Command line: ``--cf DIR [DIR ...] --out DIR``."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--cf", required=True, help="counterfactual folder (`cbp-prio counterfactuals`)")
+    p.add_argument("--cf", required=True, nargs="+", help="counterfactual folder(s) (`cbp-prio counterfactuals`)")
     p.add_argument("--out", required=True, help="shard folder to write")
     args = p.parse_args()
     path = materialise(args.cf, args.out)

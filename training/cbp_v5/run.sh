@@ -8,20 +8,25 @@
 #   training/cbp_v5/run.sh control [--resume] [--no-progress]   the same steps without it
 #   training/cbp_v5/run.sh compat_lr10 [--resume] [--no-progress]  the module with 10x the learning rate
 #     (--new-module-lr-scale 10: at 1x its zero-initialised output layer had moved to |w| < 0.08 by step 1,000)
+#   training/cbp_v5/run.sh more_branches [--resume] [--no-progress]  the control's network and steps with twice
+#     the counterfactual branch scenes (data/cf-train + data/cf-train-b, seed 8), built by
+#     training/cbp_v5/prepare_more_branches.sh
 # The two run side by side, one core each. Needs the data folders of training/prepare_interventional_data.sh.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-arm="${1:?usage: training/cbp_v5/run.sh compat|control|compat_lr10 [--resume] [--no-progress]}"
+arm="${1:?usage: training/cbp_v5/run.sh compat|control|compat_lr10|more_branches [--resume] [--no-progress]}"
 shift
+branches=data/cf-train-scenes
 case "$arm" in
   compat) extra=(--mode-compat) ;;
   control) extra=() ;;
   compat_lr10) extra=(--mode-compat --new-module-lr-scale 10) ;;
-  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control or compat_lr10)" >&2; exit 2 ;;
+  more_branches) extra=(); branches=data/cf-train-2x-scenes ;;
+  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10 or more_branches)" >&2; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 exec nice -n 5 .venv/bin/cbp-prio train \
   --data data/train --out "training/cbp_v5/$arm" --init-from cbp_prio/shipped_model/model.pt \
   --steps 2000 --warmup-steps 50 --lr 3e-4 --seed 5 --batch-size 32 --threads 1 \
-  --interventional-data data/cf-train-scenes --interventional-fraction 0.5 \
+  --interventional-data "$branches" --interventional-fraction 0.5 \
   --checkpoint-every 250 --log-every 20 --control-data data/test --control-scenes 48 \
   --control-counterfactuals data/cf-head "${extra[@]}" "$@"
