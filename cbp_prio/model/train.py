@@ -390,9 +390,10 @@ def _warm_start_additions(old: ModelConfig, new: ModelConfig) -> tuple[str, ...]
 def _param_groups(model: torch.nn.Module, added: tuple[str, ...], scale: float) -> list[dict[str, Any]]:
     """The optimiser's parameter groups: the warm start's added modules (names starting with one of
     ``added``) get ``lr_scale = scale``, everything else 1 (one group when nothing was added)."""
-    named = list(model.named_parameters())
-    new = [p for n, p in named if added and n.startswith(added)]
-    base = [p for n, p in named if not (added and n.startswith(added))]
+    new: list[torch.nn.Parameter] = []
+    base: list[torch.nn.Parameter] = []
+    for name, param in model.named_parameters():
+        (new if name.startswith(added) else base).append(param)  # startswith(()) is False
     groups: list[dict[str, Any]] = [{"params": base, "lr_scale": 1.0}]
     if new:
         groups.append({"params": new, "lr_scale": float(scale)})
@@ -476,12 +477,13 @@ def train(
 
     model = build_model(config)
     prior: dict[str, Any] = {}
-    added: tuple[str, ...] | None = ()
+    added: tuple[str, ...] = ()
     if init_from is not None:
         init_model, init_config, prior = load_model(init_from)
-        added = _warm_start_additions(init_config.model, config.model)
-        if added is None:
+        prefixes = _warm_start_additions(init_config.model, config.model)
+        if prefixes is None:
             raise ValueError(f"{init_from}: model config differs from the one given; cannot warm start")
+        added = prefixes
         missing, unexpected = model.load_state_dict(init_model.state_dict(), strict=False)
         if unexpected or any(not k.startswith(added) for k in missing):
             raise ValueError(
@@ -493,7 +495,7 @@ def train(
             "prior_train_time_s": float(prior.get("train_time_s", 0.0)) + float(prior.get("prior_train_time_s", 0.0)),
         }
     optim = torch.optim.AdamW(
-        _param_groups(model, added or (), tc.new_module_lr_scale), lr=tc.learning_rate, weight_decay=tc.weight_decay
+        _param_groups(model, added, tc.new_module_lr_scale), lr=tc.learning_rate, weight_decay=tc.weight_decay
     )
     start, elapsed = 0, 0.0
     if resume:
