@@ -47,6 +47,12 @@ class ModelConfig:
             query's position relative to the mode's (stop-gradient) mean in the target's frame and a
             closeness kernel, and adds a logit per mode (a target mode that drives through where the
             query will be becomes unlikely). False: the decoder of every model before 2026-12-20.
+        query_conflict: the query encoder also reads explicit conflict-timing features per (query,
+            target) (`cbp_prio.model.network.conflict_features`): where and when the query passes
+            closest to the target's forward path, when the target would get there at constant speed,
+            and the closest time-aligned gap; through a zero-initialised linear layer added to the
+            encoder's first layer (a warm start begins at the model without it). Needs
+            ``query_relative``. False: every model before 2026-12-21.
     """
 
     hidden: int = 96
@@ -63,6 +69,7 @@ class ModelConfig:
     query_relative: bool = True
     query_offset_lags: int = 3
     mode_compat: bool = False
+    query_conflict: bool = False
 
 
 @dataclass(frozen=True)
@@ -109,7 +116,8 @@ class TrainConfig:
         interventional_fraction: share of every batch drawn from the interventional data
             (counterfactual ego-plan branches); 0 trains on ordinary scenes only.
         new_module_lr_scale: learning-rate multiplier of the modules a warm start adds at their
-            initial values (`cbp_prio.model.train` ``--init-from`` a model without ``mode_compat``):
+            initial values (`cbp_prio.model.train` ``--init-from`` a model without ``mode_compat`` or
+            ``query_conflict``):
             a zero-initialised head learns from scratch while the rest is only fine-tuned.
         checkpoint_every: steps between atomic checkpoints.
         log_every: steps between metrics-log lines.
@@ -165,7 +173,7 @@ class ExperimentConfig:
 
 
 LEGACY: dict[str, dict[str, Any]] = {
-    "model": {"query_relative": False, "query_offset_lags": 0, "mode_compat": False},
+    "model": {"query_relative": False, "query_offset_lags": 0, "mode_compat": False, "query_conflict": False},
     "loss": {"step_mean": False},
     "train": {
         "queries_per_scene": 1,

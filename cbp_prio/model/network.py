@@ -44,6 +44,10 @@ COMPAT_HIDDEN = 32
 """Width of the query-mode compatibility MLP (``ModelConfig.mode_compat``)."""
 COMPAT_RADIUS_M = 2.5
 """Length scale of the compatibility's closeness kernel exp(-d^2 / (2 r^2)) [m]."""
+CONFLICT_FEATURES = 9
+"""Per (query, target) features of `conflict_features` (``ModelConfig.query_conflict``)."""
+CONFLICT_SOFTMIN_M = 2.0
+"""Temperature of the soft minimum over query steps in `conflict_features` [m]."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,47 @@ def _to_local(xy: Tensor, origin: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
     x = d[..., 0] * cos + d[..., 1] * sin
     y = -d[..., 0] * sin + d[..., 1] * cos
     return torch.stack([x, y], dim=-1)
+
+
+def conflict_features(rel: Tensor, gap: Tensor, t_s: Tensor, tgt_speed: Tensor) -> Tensor:
+    """Conflict timing of each (query, target) pair: where, when and how close the query passes.
+
+    Soft minima over the query steps (temperature `CONFLICT_SOFTMIN_M`) of two distances, both in the
+    target's frame: to the target's forward path (the ray along its heading: |y| ahead of it, the
+    distance to its position behind it) and the time-aligned gap to its constant-velocity position.
+
+    Args:
+        rel: (B, Q, N, F', 2) query positions in each target's frame [m].
+        gap: (B, Q, N, F', 2) query minus the target's constant-velocity position at the same time [m].
+        t_s: (F',) times of the query steps [s].
+        tgt_speed: (B, N) target speeds [m/s].
+
+    Returns:
+        (B, Q, N, 9): path distance / 10 m, along-path position / 50 m, the query's time there / 8 s,
+        tanh((query time - the target's constant-speed time there) / 3 s), closeness
+        exp(-d^2 / (2 * 2.5^2)) of the path distance, gap distance / 10 m, its time / 8 s, and the
+        gap's x, y there / 10 m.
+    """
+    x, y = rel[..., 0], rel[..., 1]
+    d_path = torch.where(x > 0, y.abs(), torch.sqrt(x * x + y * y + 1e-6))
+    w = torch.softmax(-d_path / CONFLICT_SOFTMIN_M, dim=-1)  # (B, Q, N, F')
+    r = (w * d_path).sum(-1)
+    x_at = (w * x).sum(-1)
+    t_q = (w * t_s).sum(-1)
+    t_tgt = x_at.clamp(min=0.0) / tgt_speed[:, None, :].clamp(min=1.0)
+    d_gap = torch.sqrt((gap * gap).sum(-1) + 1e-6)
+    w2 = torch.softmax(-d_gap / CONFLICT_SOFTMIN_M, dim=-1)
+    g_at = (w2[..., None] * gap).sum(-2)  # (B, Q, N, 2)
+    parts = [
+        r / 10.0,
+        x_at / 50.0,
+        t_q / 8.0,
+        torch.tanh((t_q - t_tgt) / 3.0),
+        torch.exp(r * r * (-0.5 / COMPAT_RADIUS_M**2)),
+        (w2 * d_gap).sum(-1) / 10.0,
+        (w2 * t_s).sum(-1) / 8.0,
+    ]
+    return torch.cat([torch.stack(parts, dim=-1), g_at / 10.0], dim=-1)
 
 
 def _polynomial_basis(steps: int, degree: int, constant: bool) -> np.ndarray:
@@ -191,6 +236,7 @@ class CBPModel(nn.Module):
     time_s: Tensor
     summary_index: Tensor
     mode_compat: nn.Sequential  # only with ``config.mode_compat``
+    conflict_in: nn.Linear  # only with ``config.query_conflict``
 
     def __init__(self, config: ModelConfig, features: FeatureConfig) -> None:
         super().__init__()
@@ -215,6 +261,14 @@ class CBPModel(nn.Module):
         if config.fusion != Fusion.NONE:
             q_dim = (6 if config.query_relative else 2) * q_steps + 4 + D
             self.query_encoder = _mlp(q_dim, 2 * D, D)
+            if config.query_conflict:
+                if not config.query_relative:
+                    raise ValueError("ModelConfig.query_conflict needs query_relative")
+                # added to the encoder's first layer; zero: starts as the model without it
+                self.conflict_in = nn.Linear(CONFLICT_FEATURES, 2 * D)
+                with torch.no_grad():
+                    self.conflict_in.weight.zero_()
+                    self.conflict_in.bias.zero_()
         if config.fusion in (Fusion.EARLY, Fusion.EARLY_LATE):
             self.fuse = nn.Sequential(nn.LayerNorm(D), _mlp(D, 2 * D, D))
         # decoder
@@ -434,6 +488,8 @@ class CBPModel(nn.Module):
             g = geom.shape[-1]
             pre = nn.functional.linear(geom, enc_in.weight[:, :g], enc_in.bias)
             pre = pre + nn.functional.linear(q_emb, enc_in.weight[:, g:])[:, :, None, :]
+            if self.config.query_conflict:
+                pre = pre + self.conflict_in(conflict_features(rel, gap, t_q, tgt_speed))
             conditional = (query_agent >= 0).to(agent_emb.dtype)[:, :, None, None]
             q_feat = self.query_encoder[2](torch.relu(pre)) * conditional
             if self.n_lags:

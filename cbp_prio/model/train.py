@@ -375,16 +375,19 @@ def _warm_start_additions(old: ModelConfig, new: ModelConfig) -> tuple[str, ...]
     """Parameter-name prefixes a warm start from ``old`` to ``new`` may leave at their initial values.
 
     The configs must be equal except for switches that only add zero-initialised modules (so the warm
-    started model computes exactly what ``old`` did at step 0): today ``mode_compat`` False -> True.
+    started model computes exactly what ``old`` did at step 0): ``mode_compat`` and ``query_conflict``
+    False -> True.
 
     Returns:
         The prefixes (empty for equal configs), or None where the warm start is impossible.
     """
-    if old == new:
-        return ()
-    if not old.mode_compat and new.mode_compat and replace(old, mode_compat=True) == new:
-        return ("mode_compat.",)
-    return None
+    switches = {"mode_compat": "mode_compat.", "query_conflict": "conflict_in."}
+    added = tuple(p for name, p in switches.items() if not getattr(old, name) and getattr(new, name))
+    if replace(old, **{name: getattr(new, name) for name in switches}) != new:
+        return None
+    if any(getattr(old, name) and not getattr(new, name) for name in switches):
+        return None
+    return added
 
 
 def _param_groups(model: torch.nn.Module, added: tuple[str, ...], scale: float) -> list[dict[str, Any]]:

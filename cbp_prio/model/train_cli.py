@@ -38,6 +38,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="re-weight each refined mode by its geometric compatibility with the query (ModelConfig.mode_compat); "
         "a warm start (--init-from) from a model without it starts from that model's exact predictions",
     )
+    parser.add_argument(
+        "--query-conflict",
+        action="store_true",
+        help="feed the query encoder explicit conflict-timing features (ModelConfig.query_conflict); "
+        "a warm start (--init-from) from a model without it starts from that model's exact predictions",
+    )
     parser.add_argument("--overlap-weight", type=float, default=d.loss.overlap_weight)
     parser.add_argument("--overlap-alpha", type=float, default=d.loss.overlap_alpha_m2, help="overlap alpha [m^2]")
     parser.add_argument("--grad-clip", type=float, default=d.train.grad_clip)
@@ -109,6 +115,7 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
             hidden=args.hidden,
             num_modes=args.modes,
             mode_compat=args.mode_compat or model.mode_compat,
+            query_conflict=args.query_conflict or model.query_conflict,
         ),
         loss=replace(loss, overlap_alpha_m2=args.overlap_alpha),
         train=replace(

@@ -291,9 +291,11 @@ def test_padded_rows_stay_finite(tiny_models: Path) -> None:
     assert all(np.isfinite(o).all() for o in out)
 
 
-def test_mode_compat_model_exports_and_verifies(tmp_path: Path) -> None:
-    """A model with the query-mode compatibility (non-zero, so it changes the logits) exports to the two
-    graphs and the fused select graph, passes both parity checks, and `select` runs on it."""
+@pytest.mark.parametrize("switch", ["mode_compat", "query_conflict"])
+def test_added_module_model_exports_and_verifies(tmp_path: Path, switch: str) -> None:
+    """A model with the query-mode compatibility or the conflict features (non-zero, so they change the
+    output) exports to the two graphs and the fused select graph, passes both parity checks, and `select`
+    runs on it."""
     from dataclasses import replace
 
     import torch
@@ -306,14 +308,15 @@ def test_mode_compat_model_exports_and_verifies(tmp_path: Path) -> None:
     from export.tiny_model import tiny_config
 
     base = tiny_config("early")
-    config = replace(base, model=replace(base.model, mode_compat=True))  # type: ignore[type-var]
+    config = replace(base, model=replace(base.model, **{switch: True}))  # type: ignore[type-var]
     torch.manual_seed(3)
     model = build_model(config)
     with torch.no_grad():
-        model.mode_compat[2].weight.normal_(std=2.0)  # type: ignore[union-attr]
+        added = model.mode_compat[2] if switch == "mode_compat" else model.conflict_in
+        added.weight.normal_(std=2.0)  # type: ignore[union-attr]
     ckpt = tmp_path / "model.pt"
     torch.save({"config": config.to_dict(), "model": model.state_dict(), "meta": {"steps": 0}}, ckpt)
-    manifest = export_model(ckpt, tmp_path / "models", model_version="tiny-compat", select_graph=True)
+    manifest = export_model(ckpt, tmp_path / "models", model_version=f"tiny-{switch}", select_graph=True)
     cases = manifest.verification.cases
     assert cases and all(c.diffs["means"] <= 1e-4 and c.diffs["logits"] <= 1e-4 for c in cases)
     assert "select" in manifest.extra_graphs  # verified against the two graphs before it was listed

@@ -168,22 +168,32 @@ def _compat_model() -> CBPModel:
     return CBPModel(replace(cfg.model, mode_compat=True), cfg.features).eval()
 
 
-def test_mode_compat_starts_as_the_model_without_it() -> None:
-    """Zero-initialised output: same weights with and without the module give the same GMM."""
+def _starts_as_plain(switch: str, prefix: str):
+    """A model with ``switch`` on and the weights of the same-seed model without it: assert that the
+    added parameters (names starting with ``prefix``) are all that is missing and that it computes
+    exactly the model without it (queries: marginal, agent 0, agent 2; targets: agents 1..4).
+
+    Returns:
+        (the model, inputs, (q_xy, q_agent, predict), the plain model's refined GMM).
+    """
     cfg = tiny_config()
     torch.manual_seed(0)
     plain = CBPModel(cfg.model, cfg.features).eval()
-    compat = _compat_model()
-    missing, unexpected = compat.load_state_dict(plain.state_dict(), strict=False)
-    assert unexpected == [] and missing and all(k.startswith("mode_compat.") for k in missing)
-    f, t = _inputs()
-    q_xy = torch.randn(1, 3, 40, 2) * 5.0
-    q_agent = torch.tensor([[-1, 0, 2]])
-    predict = torch.arange(1, 5)[None]
-    _, a, _ = _run(plain, t, q_xy, q_agent, predict)
-    _, b, _ = _run(compat, t, q_xy, q_agent, predict)
+    added = CBPModel(replace(cfg.model, **{switch: True}), cfg.features).eval()
+    missing, unexpected = added.load_state_dict(plain.state_dict(), strict=False)
+    assert unexpected == [] and missing and all(k.startswith(prefix) for k in missing)
+    _, t = _inputs()
+    rows = (torch.randn(1, 3, 40, 2) * 5.0, torch.tensor([[-1, 0, 2]]), torch.arange(1, 5)[None])
+    _, a, _ = _run(plain, t, *rows)
+    _, b, _ = _run(added, t, *rows)
     torch.testing.assert_close(a.logits, b.logits, rtol=0, atol=0)
     torch.testing.assert_close(a.means, b.means, rtol=0, atol=0)
+    return added, t, rows, a
+
+
+def test_mode_compat_starts_as_the_model_without_it() -> None:
+    """Zero-initialised output: same weights with and without the module give the same GMM."""
+    _starts_as_plain("mode_compat", "mode_compat.")
 
 
 def test_mode_compat_reweights_only_conditional_rows_of_other_agents() -> None:
@@ -228,3 +238,39 @@ def test_mode_compat_penalises_the_mode_the_query_drives_through() -> None:
     p_plain = torch.softmax(plain.logits[0, 0, 0], -1)
     p_cond = torch.softmax(cond.logits[0, 0, 0], -1)
     assert float(p_cond[k_target]) < 0.5 * float(p_plain[k_target])
+
+
+def test_query_conflict_starts_as_the_model_without_it_and_then_reads_the_query() -> None:
+    """Zero-initialised conflict layer: the same weights give the same GMM with and without it; once
+    it is non-zero only conditional rows change."""
+    conflict, t, rows, a = _starts_as_plain("query_conflict", "conflict_in.")
+    with torch.no_grad():
+        conflict.conflict_in.weight.normal_()
+    _, c, _ = _run(conflict, t, *rows)
+    moved = (c.means - a.means).abs().amax(dim=(-1, -2, -3))[0]  # (Q, N)
+    assert float(moved[0].max()) == 0.0 and float(moved[1:].min()) > 1e-5
+    cfg = tiny_config()
+    with pytest.raises(ValueError, match="query_relative"):
+        CBPModel(replace(cfg.model, query_conflict=True, query_relative=False), cfg.features)
+
+
+def test_conflict_features_locate_where_and_when_the_query_crosses_the_target_path() -> None:
+    """A query that crosses the target's heading line 30 m ahead at t = 4 s (the target at 10 m/s
+    would get there at 3 s): path distance ~0, position 30 m, time 4 s, the timing difference
+    tanh(1/3) (a soft minimum over 4 m steps: the distance ~1 m); a query that stays 20 m to the side
+    has closeness ~0."""
+    from cbp_prio.model.network import conflict_features
+
+    t_s = torch.arange(1, 21, dtype=torch.float32) * 0.4  # (F',)
+    crossing = torch.stack([torch.full_like(t_s, 30.0), 10.0 * (t_s - 4.0)], dim=-1)  # y = 0 at t = 4 s
+    aside = torch.stack([10.0 * t_s, torch.full_like(t_s, 20.0)], dim=-1)
+    rel = torch.stack([crossing, aside])[None, :, None]  # (1, 2, 1, F', 2)
+    speed = torch.tensor([[10.0]])
+    gap = rel - torch.stack([speed[:, None, :, None] * t_s, torch.zeros(1, 1, 1, 20)], dim=-1)
+    feat = conflict_features(rel, gap, t_s, speed)[0, :, 0]  # (2, 9)
+    assert feat.shape == (2, 9)
+    assert float(feat[0, 0]) * 10 < 2.0 and abs(float(feat[0, 1]) * 50 - 30.0) < 0.5
+    assert abs(float(feat[0, 2]) * 8 - 4.0) < 0.15
+    assert abs(float(feat[0, 3]) - float(np.tanh(1.0 / 3.0))) < 0.05
+    assert float(feat[0, 4]) > 0.9 and float(feat[1, 4]) < 1e-6
+    assert abs(float(feat[1, 5]) * 10 - 20.0) < 0.5  # the side query keeps pace: 20 m of gap

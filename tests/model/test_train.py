@@ -139,6 +139,11 @@ def test_warm_start_adds_mode_compat_and_refuses_other_changes(tiny_data: Path, 
     back = replace(short, model=replace(short.model, mode_compat=False))
     with pytest.raises(ValueError, match="model config differs"):
         train(tiny_data, tmp_path / "back", back, init_from=tmp_path / "compat" / "model.pt", progress=False)
+    conflict = replace(short, model=replace(short.model, mode_compat=True, query_conflict=True))
+    train(tiny_data, tmp_path / "conflict", conflict, init_from=tmp_path / "compat" / "model.pt", progress=False)
+    saved = torch.load(tmp_path / "conflict" / "model.pt", weights_only=False)
+    assert saved["config"]["model"]["query_conflict"] is True
+    assert any(k.startswith("conflict_in.") for k in saved["model"])
 
 
 @pytest.mark.parametrize("scale", [0.0, 1.0])

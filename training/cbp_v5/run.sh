@@ -11,10 +11,12 @@
 #   training/cbp_v5/run.sh more_branches [--resume] [--no-progress]  the control's network and steps with twice
 #     the counterfactual branch scenes (data/cf-train + data/cf-train-b, seed 8), built by
 #     training/cbp_v5/prepare_more_branches.sh
+#   training/cbp_v5/run.sh conflict [--resume] [--no-progress]  explicit conflict-timing features of each
+#     (query, target) in the query encoder (--query-conflict, zero-initialised layer, its lr x10)
 # The two run side by side, one core each. Needs the data folders of training/prepare_interventional_data.sh.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-arm="${1:?usage: training/cbp_v5/run.sh compat|control|compat_lr10|more_branches [--resume] [--no-progress]}"
+arm="${1:?usage: training/cbp_v5/run.sh compat|control|compat_lr10|more_branches|conflict [--resume] [--no-progress]}"
 shift
 branches=data/cf-train-scenes
 case "$arm" in
@@ -22,7 +24,8 @@ case "$arm" in
   control) extra=() ;;
   compat_lr10) extra=(--mode-compat --new-module-lr-scale 10) ;;
   more_branches) extra=(); branches=data/cf-train-2x-scenes ;;
-  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10 or more_branches)" >&2; exit 2 ;;
+  conflict) extra=(--query-conflict --new-module-lr-scale 10) ;;
+  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10, more_branches or conflict)" >&2; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 exec nice -n 5 .venv/bin/cbp-prio train \
   --data data/train --out "training/cbp_v5/$arm" --init-from cbp_prio/shipped_model/model.pt \
