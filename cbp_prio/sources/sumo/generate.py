@@ -14,6 +14,7 @@ redoes the others, and deletes stale temp files. The same arguments give byte-id
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -329,7 +330,7 @@ def _finished_shards(out_dir: Path, base: dict[str, Any]) -> tuple[dict[int, dic
             raise
         return {}, []
     for key in ("generator_version", "arguments"):
-        if index.get(key) != base[key]:
+        if index.get(key) != json.loads(json.dumps(base[key])):  # as stored: tuples read back as lists
             raise ShardError(
                 f"{out_dir / 'index.json'}: was written with different {key} "
                 f"({index.get(key)!r}); use another --out folder"
