@@ -52,7 +52,7 @@ class ModelConfig:
             closest to the target's forward path, when the target would get there at constant speed,
             and the closest time-aligned gap; through a zero-initialised linear layer added to the
             encoder's first layer (a warm start begins at the model without it). Needs
-            ``query_relative``. False: every model before 2026-12-21.
+            ``query_relative``. False: every model trained before the option existed.
     """
 
     hidden: int = 96

@@ -13,10 +13,15 @@
 #     training/cbp_v5/prepare_more_branches.sh
 #   training/cbp_v5/run.sh conflict [--resume] [--no-progress]  explicit conflict-timing features of each
 #     (query, target) in the query encoder (--query-conflict, zero-initialised layer, its lr x10)
+#   training/cbp_v5/run.sh sampled_plans [--resume] [--no-progress]  more_branches with the sampled speed-profile
+#     ego plans added to the second folder's scenes (data/cf-train + data/cf-train-c, built by
+#     training/cbp_v5/prepare_sampled_branches.sh): against more_branches it differs only in those plans
+#   training/cbp_v5/run.sh control_seed6 [--resume] [--no-progress]  the control with another seed: the spread
+#     of the 600-scene numbers between two runs that differ in nothing but the seed
 # The two run side by side, one core each. Needs the data folders of training/prepare_interventional_data.sh.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-arm="${1:?usage: training/cbp_v5/run.sh compat|control|compat_lr10|more_branches|conflict [--resume] [--no-progress]}"
+arm="${1:?usage: training/cbp_v5/run.sh ARM [--resume] [--no-progress]}"
 shift
 branches=data/cf-train-scenes
 case "$arm" in
@@ -25,7 +30,9 @@ case "$arm" in
   compat_lr10) extra=(--mode-compat --new-module-lr-scale 10) ;;
   more_branches) extra=(); branches=data/cf-train-2x-scenes ;;
   conflict) extra=(--query-conflict --new-module-lr-scale 10) ;;
-  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10, more_branches or conflict)" >&2; exit 2 ;;
+  sampled_plans) extra=(); branches=data/cf-train-sampled-scenes ;;
+  control_seed6) extra=(--seed 6) ;;
+  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10, more_branches, conflict, sampled_plans or control_seed6)" >&2; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 exec nice -n 5 .venv/bin/cbp-prio train \
   --data data/train --out "training/cbp_v5/$arm" --init-from cbp_prio/shipped_model/model.pt \

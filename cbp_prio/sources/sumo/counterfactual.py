@@ -135,7 +135,8 @@ class InterventionConfig:
         lane_change_hold_s: the ego is held on the target lane this long, then SUMO's own lane
             choice resumes (it may change back when its route needs another lane) [s].
         placebo: add the ``PLACEBO_REMOVE`` control branch (removes the farthest probe).
-        sampled_plans: ``SPEED_PROFILE`` ego plans per scene (0: none, the folders before 2026-12-21).
+        sampled_plans: ``SPEED_PROFILE`` ego plans per scene (0: none, as in every folder written
+            before the option).
         profile_max_delay_s: the sampled plan's delay before it takes over, uniform in [0, this] [s].
         profile_speed_up_mps: its target speed is uniform in [0, speed + this] (capped at the
             vehicle's maximum speed) [m/s].

@@ -1,0 +1,34 @@
+"""`export.select_flops`: matrix-product FLOPs of the fused select graph per module group."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("onnx")
+
+
+def test_decoder_flops_match_the_rows_the_fused_graph_decodes(tmp_path: Path) -> None:
+    """The decoders' count equals the hand count: two decoders, each a (D -> 2D -> out) MLP, over the rows of
+    the three query-head calls (all-agent marginal A, conditionals top_modes x (A - 1), final S); groups sum to
+    the total and the floors are positive."""
+    from cbp_prio.model.train import load_model
+    from export.select_flops import select_flops
+    from export.select_graph import SelectGraph
+    from export.testing import tiny_models_dir
+
+    models = tiny_models_dir(tmp_path / "tiny")
+    model, config, _ = load_model(models)
+    a, s = 6, 2
+    res = select_flops(models, agents=[a], budget=s)
+    case = res["cases"][str(a)]
+    d = config.model.hidden
+    out = config.model.num_modes * (1 + model.n_mean + model.n_sigma + model.n_lags)
+    rows = a + SelectGraph(model).top_modes * (a - 1) + s
+    want = 2 * rows * 2 * (d * 2 * d + 2 * d * out) / 1e6
+    assert case["mflop"]["decoders (first + refined)"] == pytest.approx(want, rel=1e-9)
+    parts = sum(v for k, v in case["mflop"].items() if k != "total")
+    assert parts == pytest.approx(case["mflop"]["total"], rel=1e-9) and case["mflop"]["other"] >= 0.0
+    assert res["gflops_peak"] > 0.0 and 0.0 < case["floor_ms_peak"] and 0.0 < case["floor_ms_decoder_shape"]
