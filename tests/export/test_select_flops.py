@@ -31,4 +31,4 @@ def test_decoder_flops_match_the_rows_the_fused_graph_decodes(tmp_path: Path) ->
     assert case["mflop"]["decoders (first + refined)"] == pytest.approx(want, rel=1e-9)
     parts = sum(v for k, v in case["mflop"].items() if k != "total")
     assert parts == pytest.approx(case["mflop"]["total"], rel=1e-9) and case["mflop"]["other"] >= 0.0
-    assert res["gflops_peak"] > 0.0 and 0.0 < case["floor_ms_peak"] and 0.0 < case["floor_ms_decoder_shape"]
+    assert res["gflops_peak"] > 0.0 and case["floor_ms_peak"] > 0.0 and case["floor_ms_decoder_shape"] > 0.0
