@@ -2,10 +2,10 @@
 
 Counts the matrix-product FLOPs of one fused `select` call (`export.select_graph.SelectGraph`, the
 computation of ``cbp_select.onnx``, budget 8) per module with torch's ``FlopCounterMode`` on a synthetic
-scene of each size, and measures this machine's single-thread float32 matrix-product rate at two shapes:
-a large square product (the CPU's practical peak) and the query head's most common product (the
-decoders' hidden layer over the conditional rows, (6 (A - 1), 2D) @ (2D, out)). FLOPs / rate is a lower
-bound of the time of the graph's products alone, whatever the runtime; element-wise work comes on top.
+scene of each size, and measures this machine's single-thread float32 matrix-product rate at square
+products (256^3, 512^3) and at the query head's most common product (the decoders' output layer over the
+conditional rows, (6 (A - 1), 2D) @ (2D, out)). FLOPs / the best of those rates is a lower bound of the
+time of the graph's products alone, whatever the runtime; element-wise work comes on top.
 Run it alone (it times products; ``taskset -c 1`` pins it); the load average before and after is printed.
 
 Needs torch (the ``train`` extra).
@@ -66,9 +66,9 @@ def select_flops(models: str | Path, agents: Sequence[int] = (64, 128), budget: 
         budget: ``select`` budget S (the final marginal's rows).
 
     Returns:
-        ``{"model", "hidden", "threads", "gflops_peak", "gflops_decoder_shape", "loadavg_before",
-        "loadavg_after", "cases": {A: {"mflop": {group: MFLOP, ..., "total"}, "floor_ms_peak",
-        "floor_ms_decoder_shape"}}}``.
+        ``{"model", "hidden", "threads", "gflops": {"256^3", "512^3"}, "loadavg_before", "loadavg_after",
+        "cases": {A: {"mflop": {group: MFLOP, ..., "total"}, "decoder_shape", "gflops_decoder_shape",
+        "floor_ms"}}}``; ``floor_ms`` is the total at the best rate measured (square or decoder-shaped).
     """
     import torch
     from torch.utils.flop_counter import FlopCounterMode
@@ -87,7 +87,7 @@ def select_flops(models: str | Path, agents: Sequence[int] = (64, 128), budget: 
     d = config.model.hidden
     out_dim = config.model.num_modes * (1 + model.n_mean + model.n_sigma + model.n_lags)
     cases: dict[str, Any] = {}
-    rates = {"peak": matmul_gflops(512, 512, 512)}
+    rates = {"256^3": matmul_gflops(256, 256, 256), "512^3": matmul_gflops(512, 512, 512)}
     for a in agents:
         x = stack_features([build_features(synthetic_scene(int(a), seed=1000 + int(a)))])
         t = {k: torch.from_numpy(v) for k, v in x.items()}
@@ -107,14 +107,13 @@ def select_flops(models: str | Path, agents: Sequence[int] = (64, 128), budget: 
             "mflop": groups,
             "gflops_decoder_shape": rate_dec,
             "decoder_shape": [rows, 2 * d, out_dim],
-            "floor_ms_peak": total / (rates["peak"] * 1e9) * 1e3,
-            "floor_ms_decoder_shape": total / (rate_dec * 1e9) * 1e3,
+            "floor_ms": total / (max(rate_dec, *rates.values()) * 1e9) * 1e3,
         }
     return {
         "model": str(models),
         "hidden": d,
         "threads": 1,
-        "gflops_peak": rates["peak"],
+        "gflops": rates,
         "cases": cases,
         "loadavg_before": before,
         "loadavg_after": load_average(),
@@ -142,14 +141,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     res = select_flops(args.models, args.agents, args.budget)
-    print(f"fused select graph, hidden {res['hidden']}, one thread; 512^3 float32 matmul {res['gflops_peak']:.1f} "
-          f"GFLOP/s; load {res['loadavg_before']} -> {res['loadavg_after']}")
+    square = ", ".join(f"{k} {v:.1f}" for k, v in res["gflops"].items())
+    print(f"fused select graph, hidden {res['hidden']}, one thread; float32 matmul GFLOP/s {square}; "
+          f"load {res['loadavg_before']} -> {res['loadavg_after']}")
     for a, c in res["cases"].items():
         shape = "x".join(str(s) for s in c["decoder_shape"])
         print(f"A = {a}: " + ", ".join(f"{k} {v:.1f}" for k, v in c["mflop"].items()) + " MFLOP")
-        print(f"  decoder-shaped product {shape}: {c['gflops_decoder_shape']:.1f} GFLOP/s; floor of the products "
-              f"alone {c['floor_ms_peak']:.2f} ms at the peak rate, {c['floor_ms_decoder_shape']:.2f} ms at the "
-              f"decoder-shaped rate")
+        print(f"  decoder-shaped product {shape}: {c['gflops_decoder_shape']:.1f} GFLOP/s; the products alone "
+              f"need >= {c['floor_ms']:.2f} ms at the best rate")
     if args.json is not None:
         from cbp_prio.io_utils import write_json_atomic
 

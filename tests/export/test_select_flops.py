@@ -13,7 +13,7 @@ pytest.importorskip("onnx")
 def test_decoder_flops_match_the_rows_the_fused_graph_decodes(tmp_path: Path) -> None:
     """The decoders' count equals the hand count: two decoders, each a (D -> 2D -> out) MLP, over the rows of
     the three query-head calls (all-agent marginal A, conditionals top_modes x (A - 1), final S); groups sum to
-    the total and the floors are positive."""
+    the total and the floor is the total at the best rate measured."""
     from cbp_prio.model.train import load_model
     from export.select_flops import select_flops
     from export.select_graph import SelectGraph
@@ -31,4 +31,5 @@ def test_decoder_flops_match_the_rows_the_fused_graph_decodes(tmp_path: Path) ->
     assert case["mflop"]["decoders (first + refined)"] == pytest.approx(want, rel=1e-9)
     parts = sum(v for k, v in case["mflop"].items() if k != "total")
     assert parts == pytest.approx(case["mflop"]["total"], rel=1e-9) and case["mflop"]["other"] >= 0.0
-    assert res["gflops_peak"] > 0.0 and case["floor_ms_peak"] > 0.0 and case["floor_ms_decoder_shape"] > 0.0
+    best = max(case["gflops_decoder_shape"], *res["gflops"].values())
+    assert case["floor_ms"] == pytest.approx(case["mflop"]["total"] / best, rel=1e-9) and case["floor_ms"] > 0
