@@ -17,7 +17,7 @@
 #     ego plans added to the second folder's scenes (data/cf-train + data/cf-train-c, built by
 #     training/cbp_v5/prepare_sampled_branches.sh): against more_branches it differs only in those plans
 #   training/cbp_v5/run.sh control_seed6 [--resume] [--no-progress]  the control with another seed: the spread
-#     of the 600-scene numbers between two runs that differ in nothing but the seed
+#     of the 600-scene numbers between two runs that differ in nothing but the seed (session 12 started it and stopped it unfinished)
 # The two run side by side, one core each. Needs the data folders of training/prepare_interventional_data.sh.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
