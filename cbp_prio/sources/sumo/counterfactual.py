@@ -351,6 +351,12 @@ def _sampled_plans(traci: Any, ego: str, cfg: InterventionConfig) -> list[_Plan]
     ]
 
 
+def _allow_speed(traci: Any, ego: str, target_mps: float) -> None:
+    """SUMO caps a commanded speed at speed limit x speed factor: raise the factor to allow the target."""
+    limit = traci.lane.getMaxSpeed(traci.vehicle.getLaneID(ego))
+    traci.vehicle.setSpeedFactor(ego, max(traci.vehicle.getSpeedFactor(ego), target_mps / limit))
+
+
 def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloat, probes: list[str],
                   probe_lengths: NDArrayFloat, cfg: InterventionConfig, future_frames: int) -> dict[str, Any]:
     """In the forked child: apply the plan, simulate the future, return the tracks."""
@@ -369,9 +375,7 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
         traci.vehicle.setSpeed(ego, 0.0)
     elif plan.kind == Intervention.ACCELERATE:
         target = min(traci.vehicle.getMaxSpeed(ego), traci.vehicle.getSpeed(ego) + cfg.accelerate_delta_mps)
-        # SUMO caps a commanded speed at speed limit x speed factor: raise the factor to allow the target
-        limit = traci.lane.getMaxSpeed(traci.vehicle.getLaneID(ego))
-        traci.vehicle.setSpeedFactor(ego, max(traci.vehicle.getSpeedFactor(ego), target / limit))
+        _allow_speed(traci, ego, target)
         traci.vehicle.setSpeed(ego, target)
     elif plan.kind in (Intervention.LANE_CHANGE_LEFT, Intervention.LANE_CHANGE_RIGHT):
         step = 1 if plan.kind == Intervention.LANE_CHANGE_LEFT else -1
@@ -384,8 +388,7 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
         except traci.TraCIException:  # SUMO finds the stop too close to brake for: the plan is not feasible
             return {"applied": False}
     elif plan.kind == Intervention.SPEED_PROFILE:
-        limit = traci.lane.getMaxSpeed(traci.vehicle.getLaneID(ego))
-        traci.vehicle.setSpeedFactor(ego, max(traci.vehicle.getSpeedFactor(ego), plan.target_mps / limit))
+        _allow_speed(traci, ego, plan.target_mps)
     elif removed is not None:
         traci.vehicle.remove(removed)
     dt_s = float(traci.simulation.getDeltaT())
