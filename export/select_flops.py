@@ -23,7 +23,7 @@ GROUPS: tuple[tuple[str, str], ...] = (
     ("encoder", "model.lane_encoder model.lane_pos model.history_in model.lstm model.agent_in model.agent_lane "
      "model.agent_agent"),
     ("query encoder + fusion", "model.query_encoder model.fuse model.conflict_in"),
-    ("decoders (first + refined)", "model.decoder1 model.decoder2"),
+    ("decoders (first + refined)", "model.decoder1 model.decoder2 model.pair_gain"),
     ("GNN refinement", "model.traj_summary model.edge_bias model.edge_value model.gnn_attn model.gnn_ff"),
 )
 """Module-name prefixes (inside `SelectGraph`) of the reported groups; the rest is "other": products outside

@@ -53,6 +53,13 @@ class ModelConfig:
             and the closest time-aligned gap; through a zero-initialised linear layer added to the
             encoder's first layer (a warm start begins at the model without it). Needs
             ``query_relative``. False: every model trained before the option existed.
+        query_pair_gate: the copy gains of the query-progress term also get a learned function of
+            the pair's relation (`cbp_prio.model.network.pair_relation_features`: soft "the query
+            is the target's in-lane leader / follower now" and "the query's path enters the
+            target's lane ahead", from inputs known at inference), through a zero-initialised
+            linear layer added to the refined decoding's gains (a warm start begins at the model
+            without it). Needs ``query_offset_lags`` > 0. False: every model trained before the
+            option existed.
     """
 
     hidden: int = 96
@@ -70,6 +77,7 @@ class ModelConfig:
     query_offset_lags: int = 3
     mode_compat: bool = False
     query_conflict: bool = False
+    query_pair_gate: bool = False
 
 
 @dataclass(frozen=True)
@@ -116,8 +124,8 @@ class TrainConfig:
         interventional_fraction: share of every batch drawn from the interventional data
             (counterfactual ego-plan branches); 0 trains on ordinary scenes only.
         new_module_lr_scale: learning-rate multiplier of the modules a warm start adds at their
-            initial values (`cbp_prio.model.train` ``--init-from`` a model without ``mode_compat`` or
-            ``query_conflict``):
+            initial values (`cbp_prio.model.train` ``--init-from`` a model without ``mode_compat``,
+            ``query_conflict`` or ``query_pair_gate``):
             a zero-initialised head learns from scratch while the rest is only fine-tuned.
         checkpoint_every: steps between atomic checkpoints.
         log_every: steps between metrics-log lines.
@@ -173,7 +181,13 @@ class ExperimentConfig:
 
 
 LEGACY: dict[str, dict[str, Any]] = {
-    "model": {"query_relative": False, "query_offset_lags": 0, "mode_compat": False, "query_conflict": False},
+    "model": {
+        "query_relative": False,
+        "query_offset_lags": 0,
+        "mode_compat": False,
+        "query_conflict": False,
+        "query_pair_gate": False,
+    },
     "loss": {"step_mean": False},
     "train": {
         "queries_per_scene": 1,

@@ -48,6 +48,8 @@ CONFLICT_FEATURES = 9
 """Per (query, target) features of `conflict_features` (``ModelConfig.query_conflict``)."""
 CONFLICT_SOFTMIN_M = 2.0
 """Temperature of the soft minimum over query steps in `conflict_features` [m]."""
+PAIR_FEATURES = 6
+"""Per (query, target) features of `pair_relation_features` (``ModelConfig.query_pair_gate``)."""
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,43 @@ def conflict_features(rel: Tensor, gap: Tensor, t_s: Tensor, tgt_speed: Tensor) 
         (w2 * t_s).sum(-1) / 8.0,
     ]
     return torch.cat([torch.stack(parts, dim=-1), g_at / 10.0], dim=-1)
+
+
+def _soft_between(x: Tensor, lo: float, hi: float, width_lo: float, width_hi: float) -> Tensor:
+    """Soft indicator of ``lo < x <= hi``: sigmoid((x - lo) / width_lo) * sigmoid((hi - x) / width_hi)."""
+    return torch.sigmoid((x - lo) / width_lo) * torch.sigmoid((hi - x) / width_hi)
+
+
+def pair_relation_features(q_now: Tensor, d_heading: Tensor, rel: Tensor) -> Tensor:
+    """Soft in-lane relations of each (query, target) pair, from what is known at inference.
+
+    The definitions of `cbp_prio.model.pairs` (``PairConfig``'s defaults) with soft edges and without
+    the target's future (unknown at inference): "the query leads the target in lane" is the query
+    3-50 m ahead in the target's frame, within 1.75 m laterally, heading within 30 degrees; "the
+    query follows" the same with the target ahead of the query; "the query's path enters the target's
+    lane ahead" is its closest approach over the query steps to the lane ahead of the target.
+
+    Args:
+        q_now: (B, Q, N, 2) the query agent's current position in each target's frame [m].
+        d_heading: (B, Q, N) the query agent's heading minus the target's [rad].
+        rel: (B, Q, N, F', 2) the query's future positions in each target's frame [m].
+
+    Returns:
+        (B, Q, N, 6): leads, follows, path-ahead (each in [0, 1]), and each of them times its
+        along-track distance / 50 m (the gap now; for the path, where it enters).
+    """
+    dx, dy = q_now[..., 0], q_now[..., 1]
+    aligned = torch.sigmoid((torch.cos(d_heading) - math.cos(math.pi / 6)) / 0.05)
+    in_lane = torch.sigmoid((1.75 - dy.abs()) / 0.5) * aligned
+    leads = _soft_between(dx, 3.0, 50.0, 1.0, 5.0) * in_lane
+    follows = _soft_between(-dx, 3.0, 50.0, 1.0, 5.0) * in_lane
+    x, y = rel[..., 0], rel[..., 1]
+    ahead = _soft_between(x, 3.0, 50.0, 1.0, 5.0) * torch.sigmoid((1.75 - y.abs()) / 0.5)  # (B, Q, N, F')
+    path = ahead.amax(dim=-1)
+    x_at = (torch.softmax(10.0 * ahead, dim=-1) * x).sum(-1)
+    return torch.stack(
+        [leads, follows, path, leads * dx / 50.0, follows * (-dx) / 50.0, path * x_at / 50.0], dim=-1
+    )
 
 
 def _polynomial_basis(steps: int, degree: int, constant: bool) -> np.ndarray:
@@ -237,6 +276,7 @@ class CBPModel(nn.Module):
     summary_index: Tensor
     mode_compat: nn.Sequential  # only with ``config.mode_compat``
     conflict_in: nn.Linear  # only with ``config.query_conflict``
+    pair_gain: nn.Linear  # only with ``config.query_pair_gate``
 
     def __init__(self, config: ModelConfig, features: FeatureConfig) -> None:
         super().__init__()
@@ -292,6 +332,14 @@ class CBPModel(nn.Module):
                     assert isinstance(last, nn.Linear)
                     last.weight[gains] = 0.0
                     last.bias[gains] = 0.0
+        if config.query_pair_gate:
+            if not self.n_lags:
+                raise ValueError("ModelConfig.query_pair_gate needs query_offset_lags > 0 (and a fusion)")
+            # pair relation -> a copy gain per mode and lag; zero: starts as the model without it
+            # (no bias: a pair without a relation keeps the decoded gains)
+            self.pair_gain = nn.Linear(PAIR_FEATURES, K * self.n_lags, bias=False)
+            with torch.no_grad():
+                self.pair_gain.weight.zero_()
         # GNN refinement
         self.summary_steps = 10
         self.register_buffer(
@@ -448,6 +496,7 @@ class CBPModel(nn.Module):
         progress: Tensor | None = None
         q_sum_local: Tensor | None = None
         compat_gate: Tensor | None = None
+        pair_feat: Tensor | None = None
         if fusion != Fusion.NONE:
             stride = self.config.query_stride
             q_pts = query_xy[:, :, stride - 1 :: stride, :]  # (B, Q, F', 2)
@@ -495,6 +544,10 @@ class CBPModel(nn.Module):
             if self.n_lags:
                 progress = self._query_progress(query_xy, q_xy, torch.gather(agent_speed, 1, q_idx))
                 progress = progress * conditional  # (B, Q, F, lags)
+            if self.config.query_pair_gate:
+                d_heading = torch.gather(agent_heading, 1, q_idx)[:, :, None] - tgt_heading[:, None, :]
+                gate = conditional[..., 0] * (1.0 - is_self)  # (B, Q, N): no relation to itself
+                pair_feat = pair_relation_features(q_now, d_heading, rel) * gate[..., None]
             if self.config.mode_compat:
                 q_sum = query_xy[:, :, self.summary_index, :]  # (B, Q, S, 2)
                 q_sum_local = _to_local(
@@ -549,6 +602,10 @@ class CBPModel(nn.Module):
         node = node + msg.reshape(B, Q, N, D)
         node = node + self.gnn_ff(node)
         raw2 = self._raw(self.decoder2, node)
+        if pair_feat is not None:
+            s_end = 1 + self.n_mean + self.n_sigma
+            extra = self.pair_gain(pair_feat).reshape(B, Q, N, self.config.num_modes, self.n_lags)
+            raw2 = torch.cat([raw2[..., :s_end], raw2[..., s_end:] + extra], dim=-1)
         if q_sum_local is not None and compat_gate is not None:
             raw2 = self._compat_logits(raw2, tgt_speed, progress, q_sum_local, compat_gate)
         refined = self._gmm_from_raw(raw2, tgt_xy, cos, sin, tgt_speed, progress, decode_steps)

@@ -375,13 +375,13 @@ def _warm_start_additions(old: ModelConfig, new: ModelConfig) -> tuple[str, ...]
     """Parameter-name prefixes a warm start from ``old`` to ``new`` may leave at their initial values.
 
     The configs must be equal except for switches that only add zero-initialised modules (so the warm
-    started model computes exactly what ``old`` did at step 0): ``mode_compat`` and ``query_conflict``
-    False -> True.
+    started model computes exactly what ``old`` did at step 0): ``mode_compat``, ``query_conflict``
+    and ``query_pair_gate`` False -> True.
 
     Returns:
         The prefixes (empty for equal configs), or None where the warm start is impossible.
     """
-    switches = {"mode_compat": "mode_compat.", "query_conflict": "conflict_in."}
+    switches = {"mode_compat": "mode_compat.", "query_conflict": "conflict_in.", "query_pair_gate": "pair_gain."}
     added = tuple(p for name, p in switches.items() if not getattr(old, name) and getattr(new, name))
     if replace(old, **{name: getattr(new, name) for name in switches}) != new:
         return None

@@ -44,6 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="feed the query encoder explicit conflict-timing features (ModelConfig.query_conflict); "
         "a warm start (--init-from) from a model without it starts from that model's exact predictions",
     )
+    parser.add_argument(
+        "--query-pair-gate",
+        action="store_true",
+        help="give the copy gains a learned function of the pair relation (in-lane leader / follower, path "
+        "ahead; ModelConfig.query_pair_gate); a warm start (--init-from) from a model without it starts from "
+        "that model's exact predictions",
+    )
     parser.add_argument("--overlap-weight", type=float, default=d.loss.overlap_weight)
     parser.add_argument("--overlap-alpha", type=float, default=d.loss.overlap_alpha_m2, help="overlap alpha [m^2]")
     parser.add_argument("--grad-clip", type=float, default=d.train.grad_clip)
@@ -116,6 +123,7 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
             num_modes=args.modes,
             mode_compat=args.mode_compat or model.mode_compat,
             query_conflict=args.query_conflict or model.query_conflict,
+            query_pair_gate=args.query_pair_gate or model.query_pair_gate,
         ),
         loss=replace(loss, overlap_alpha_m2=args.overlap_alpha),
         train=replace(

@@ -291,9 +291,9 @@ def test_padded_rows_stay_finite(tiny_models: Path) -> None:
     assert all(np.isfinite(o).all() for o in out)
 
 
-@pytest.mark.parametrize("switch", ["mode_compat", "query_conflict"])
+@pytest.mark.parametrize("switch", ["mode_compat", "query_conflict", "query_pair_gate"])
 def test_added_module_model_exports_and_verifies(tmp_path: Path, switch: str) -> None:
-    """A model with the query-mode compatibility or the conflict features (non-zero, so they change the
+    """A model with the query-mode compatibility, the conflict features or the pair gains (non-zero, so they change the
     output) exports to the two graphs and the fused select graph, passes both parity checks, and `select`
     runs on it."""
     from dataclasses import replace
@@ -312,8 +312,10 @@ def test_added_module_model_exports_and_verifies(tmp_path: Path, switch: str) ->
     torch.manual_seed(3)
     model = build_model(config)
     with torch.no_grad():
-        added = model.mode_compat[2] if switch == "mode_compat" else model.conflict_in
-        added.weight.normal_(std=2.0)  # type: ignore[union-attr]
+        added = getattr(model, {"mode_compat": "mode_compat", "query_conflict": "conflict_in"}.get(switch, "pair_gain"))
+        added = added[2] if switch == "mode_compat" else added
+        # (copy gains of order 1, as trained ones: larger ones put the means km away, beyond float32's 1e-4 m)
+        added.weight.normal_(std=0.3 if switch == "query_pair_gate" else 2.0)  # type: ignore[union-attr]
     ckpt = tmp_path / "model.pt"
     torch.save({"config": config.to_dict(), "model": model.state_dict(), "meta": {"steps": 0}}, ckpt)
     manifest = export_model(ckpt, tmp_path / "models", model_version=f"tiny-{switch}", select_graph=True)

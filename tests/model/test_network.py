@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -274,3 +275,44 @@ def test_conflict_features_locate_where_and_when_the_query_crosses_the_target_pa
     assert abs(float(feat[0, 3]) - float(np.tanh(1.0 / 3.0))) < 0.05
     assert float(feat[0, 4]) > 0.9 and float(feat[1, 4]) < 1e-6
     assert abs(float(feat[1, 5]) * 10 - 20.0) < 0.5  # the side query keeps pace: 20 m of gap
+
+
+def test_query_pair_gate_starts_as_the_model_without_it_and_moves_related_conditional_rows_only() -> None:
+    """Zero-initialised pair gains: the same weights give the same GMM with and without them; with
+    gains on the leader / follower relations only, the target whose in-lane leader is the query (the
+    one 15 m behind agent 0 in its lane, index 4 in the distance-sorted ego frame) moves, the targets
+    in the other lanes hardly (soft edges), the marginal row and the query agent's own row not at all."""
+    gated, t, rows, a = _starts_as_plain("query_pair_gate", "pair_gain.")
+    with torch.no_grad():
+        gated.pair_gain.weight[:, :2] = 1.0
+    _, b, _ = _run(gated, t, *rows)
+    moved = (b.means - a.means).abs().amax(dim=(-1, -2, -3))[0]  # (Q, N)
+    assert float(moved[0].max()) == 0.0  # marginal row
+    assert float(t["agent_xy"][0, 4, 0]) == pytest.approx(-15.05, abs=0.01)  # target 4 of the rows' 1..4
+    assert float(moved[1, 3]) > 1e-2 and float(moved[1, 3]) > 10 * float(moved[1, :3].max())  # row 1: query agent 0
+    assert float(moved[2, 1]) == 0.0  # agent 2 is row 2's query agent: no relation to itself
+    cfg = tiny_config()
+    with pytest.raises(ValueError, match="query_offset_lags"):
+        CBPModel(replace(cfg.model, query_pair_gate=True, query_offset_lags=0), cfg.features)
+
+
+def test_pair_relation_features_tell_leader_follower_and_path_ahead_apart() -> None:
+    """Query 20 m ahead in the target's lane, same heading: leads ~1, follows ~0; 20 m behind: the
+    reverse; 20 m to the side, opposite heading: neither; a query path that swings into the lane 30 m
+    ahead: path-ahead ~1 at ~30 m, while a path that stays 10 m aside: ~0."""
+    from cbp_prio.model.network import pair_relation_features
+
+    q_now = torch.tensor([[20.0, 0.3], [-20.0, -0.3], [20.0, 20.0], [30.0, 8.0]])[None, :, None]  # (1, 4, 1, 2)
+    d_heading = torch.tensor([0.05, -0.05, math.pi, 0.0])[None, :, None]
+    steps = torch.arange(1, 21, dtype=torch.float32)
+    into_lane = torch.stack([torch.full_like(steps, 30.0), (8.0 - steps).clamp(min=0.0)], dim=-1)
+    aside = torch.stack([20.0 + steps, torch.full_like(steps, 10.0)], dim=-1)
+    rel = torch.stack([aside, aside, aside, into_lane])[None, :, None]  # (1, 4, 1, 20, 2)
+    feat = pair_relation_features(q_now, d_heading, rel)[0, :, 0]  # (4, 6)
+    assert feat.shape == (4, 6)
+    assert float(feat[0, 0]) > 0.8 and float(feat[0, 1]) < 1e-3
+    assert abs(float(feat[0, 3]) * 50 - 20.0 * float(feat[0, 0])) < 1e-4
+    assert float(feat[1, 1]) > 0.8 and float(feat[1, 0]) < 1e-3
+    assert float(feat[2, :2].max()) < 1e-3
+    assert float(feat[3, 2]) > 0.9 and abs(float(feat[3, 5]) * 50 - 30.0 * float(feat[3, 2])) < 1e-3
+    assert float(feat[:3, 2].max()) < 1e-3

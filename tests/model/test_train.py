@@ -144,6 +144,11 @@ def test_warm_start_adds_mode_compat_and_refuses_other_changes(tiny_data: Path, 
     saved = torch.load(tmp_path / "conflict" / "model.pt", weights_only=False)
     assert saved["config"]["model"]["query_conflict"] is True
     assert any(k.startswith("conflict_in.") for k in saved["model"])
+    gated = replace(conflict, model=replace(conflict.model, query_pair_gate=True))
+    train(tiny_data, tmp_path / "gated", gated, init_from=tmp_path / "conflict" / "model.pt", progress=False)
+    saved = torch.load(tmp_path / "gated" / "model.pt", weights_only=False)
+    assert saved["config"]["model"]["query_pair_gate"] is True
+    assert any(k.startswith("pair_gain.") for k in saved["model"])
 
 
 @pytest.mark.parametrize("scale", [0.0, 1.0])

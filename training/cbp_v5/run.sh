@@ -18,6 +18,9 @@
 #     training/cbp_v5/prepare_sampled_branches.sh): against more_branches it differs only in those plans
 #   training/cbp_v5/run.sh control_seed6 [--resume] [--no-progress]  the control with another seed: the spread
 #     of the 600-scene numbers between two runs that differ in nothing but the seed (session 12 started it and stopped it unfinished)
+#   training/cbp_v5/run.sh pair_gate [--resume] [--no-progress]  copy gains that also read the pair relation (soft
+#     in-lane leader / follower now, query path entering the target's lane ahead; --query-pair-gate,
+#     zero-initialised layer, its lr x10): the control's data and steps
 # The two run side by side, one core each. Needs the data folders of training/prepare_interventional_data.sh.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -32,7 +35,8 @@ case "$arm" in
   conflict) extra=(--query-conflict --new-module-lr-scale 10) ;;
   sampled_plans) extra=(); branches=data/cf-train-sampled-scenes ;;
   control_seed6) extra=(--seed 6) ;;
-  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10, more_branches, conflict, sampled_plans or control_seed6)" >&2; exit 2 ;;
+  pair_gate) extra=(--query-pair-gate --new-module-lr-scale 10) ;;
+  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10, more_branches, conflict, sampled_plans, control_seed6 or pair_gate)" >&2; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 exec nice -n 5 .venv/bin/cbp-prio train \
   --data data/train --out "training/cbp_v5/$arm" --init-from cbp_prio/shipped_model/model.pt \
