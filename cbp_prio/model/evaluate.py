@@ -134,6 +134,9 @@ class PairScores:
             agent's true motion; NaN where the scene has no donor), ``constant_velocity``.
         scene: (M,) scene number of each pair.
         pair_type: (M,) index into `PAIR_TYPES` of each pair.
+        query_surprise_m: (M,) the marginal wADE^6 of each pair's query agent on its own true future
+            [m]: how far the query departs from what the model expects of it without a query (a
+            query the scene already predicts has little to add).
         brake: per brake-test pair (leader query braking, follower target): ``predicted_shift_m``
             (B,) shift of the follower's predicted mean endpoint, ``required_shift_m`` (B,) the
             least shift that keeps the follower 5 m behind the leader's stop point.
@@ -142,6 +145,7 @@ class PairScores:
     values: dict[str, np.ndarray]
     scene: np.ndarray
     pair_type: np.ndarray
+    query_surprise_m: np.ndarray
     brake: dict[str, np.ndarray]
 
 
@@ -218,6 +222,7 @@ def score_pairs(
     out: dict[str, list[np.ndarray]] = {}
     scene_of: list[np.ndarray] = []
     type_of: list[np.ndarray] = []
+    surprise_of: list[np.ndarray] = []
     shifts: dict[str, list[float]] = {"predicted_shift_m": [], "required_shift_m": []}
     for s_idx, scene in enumerate(tqdm(scenes, desc="evaluate", disable=not progress)):
         if scene.future_xy is None:
@@ -275,6 +280,8 @@ def score_pairs(
             cfg.dt_s,
         )
         no_donor = np.isnan(shuffled[pair_q, 0, 0])
+        q_col = np.searchsorted(targets, queries)  # the queries are targets (full-future vehicles)
+        q_surprise = _score(gmm[0][q_col], truth[q_col], valid[q_col])["wade6"]  # (nq,)
         for name, g in (
             ("conditional", cond),
             ("conditional_shuffled", shuf),
@@ -296,6 +303,7 @@ def score_pairs(
                 out.setdefault(f"{name}/{metric}", []).append(v)
         scene_of.append(np.full(pair_t.shape[0], s_idx))
         type_of.append(types[queries[pair_q], targets[pair_t]])
+        surprise_of.append(q_surprise[pair_q])
         if brake_rows:
             ends = mean_endpoint(gmm)  # (Q, N, 2)
             col = {int(t): j for j, t in enumerate(targets)}
@@ -315,6 +323,7 @@ def score_pairs(
         {k: np.concatenate(v) for k, v in out.items()},
         np.concatenate(scene_of),
         np.concatenate(type_of),
+        np.concatenate(surprise_of),
         {k: np.asarray(v, np.float64) for k, v in shifts.items()},
     )
 
@@ -342,6 +351,30 @@ def _brake_summary(brake: dict[str, np.ndarray]) -> dict[str, float | int]:
     }
 
 
+QUERY_SURPRISE_BINS_M = (1.0, 3.0)
+"""Edges of the ``by_query_surprise`` bins of `summarise` (the query agent's own marginal wADE^6) [m]."""
+
+
+def _bin_name(lo: float, hi: float) -> str:
+    """``"<1m"``, ``"1-3m"``, ``">=3m"`` style names of a bin [lo, hi) in metres."""
+    if not np.isfinite(lo):
+        return f"<{hi:g}m"
+    if not np.isfinite(hi):
+        return f">={lo:g}m"
+    return f"{lo:g}-{hi:g}m"
+
+
+def _group_row(scores: PairScores, sel: np.ndarray) -> dict[str, float | int]:
+    """Pair count, wADE^6 of every predictor and the conditional reduction over the pairs ``sel`` (M,) bool."""
+    row: dict[str, float | int] = {"pairs": int(sel.sum())}
+    for pred in ("marginal", "conditional", "conditional_shuffled", "constant_velocity"):
+        row[f"{pred}_wade6"] = metrics.mean_and_se(scores.values[f"{pred}/wade6"][sel])[0]
+    row["conditional_wade6_reduction"] = (
+        1.0 - row["conditional_wade6"] / row["marginal_wade6"] if sel.any() else math.nan
+    )
+    return row
+
+
 def summarise(scores: PairScores) -> dict[str, Any]:
     """The JSON of ``cbp-prio evaluate``: per predictor wade6, minade6, minfde6, miss_rate, SEs, pairs; controls.
 
@@ -353,7 +386,10 @@ def summarise(scores: PairScores) -> dict[str, Any]:
         "constant_velocity": {...}, "conditional_wade6_reduction": r,
         "conditional_shuffled_wade6_reduction": r, "wrong_query_gain_ratio": r,
         "by_pair_type": {type: {"pairs", "marginal_wade6", "conditional_wade6",
-        "conditional_shuffled_wade6", "conditional_wade6_reduction"}}, "brake_test": {...}, ...}``.
+        "conditional_shuffled_wade6", "conditional_wade6_reduction"}},
+        "by_query_surprise": {"bins_m": [1, 3], "all": {"<1m": row, "1-3m": row, ">=3m": row},
+        "leader_follower+crossing": {...}} (rows as ``by_pair_type``'s, the pairs binned by the
+        query agent's own marginal wADE^6), "brake_test": {...}, ...}``.
     """
     out: dict[str, Any] = {}
     for name in ("marginal", "conditional", "conditional_shuffled", "constant_velocity"):
@@ -383,18 +419,21 @@ def summarise(scores: PairScores) -> dict[str, Any]:
     out["conditional_shuffled_wade6_reduction"] = wrong_gain / m_has if has.any() else math.nan
     out["wrong_query_gain_ratio"] = wrong_gain / true_gain if has.any() and true_gain != 0 else math.nan
     out["minade6_reduction_vs_cv"] = 1.0 - out["conditional"]["minade6"] / out["constant_velocity"]["minade6"]
-    by_type: dict[str, dict[str, float | int]] = {}
     groups = {name: scores.pair_type == i for i, name in enumerate(PAIR_TYPES)}
     groups["leader_follower+crossing"] = scores.pair_type <= 1
-    for name, sel in groups.items():
-        row = {"pairs": int(sel.sum())}
-        for pred in ("marginal", "conditional", "conditional_shuffled", "constant_velocity"):
-            row[f"{pred}_wade6"] = metrics.mean_and_se(scores.values[f"{pred}/wade6"][sel])[0]
-        row["conditional_wade6_reduction"] = (
-            1.0 - row["conditional_wade6"] / row["marginal_wade6"] if sel.any() else math.nan
-        )
-        by_type[name] = row
-    out["by_pair_type"] = by_type
+    out["by_pair_type"] = {name: _group_row(scores, sel) for name, sel in groups.items()}
+    edges = np.concatenate([[-np.inf], QUERY_SURPRISE_BINS_M, [np.inf]])
+    bins = {
+        _bin_name(lo, hi): (scores.query_surprise_m >= lo) & (scores.query_surprise_m < hi)
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True)
+    }
+    out["by_query_surprise"] = {
+        "bins_m": [float(b) for b in QUERY_SURPRISE_BINS_M],
+        "all": {name: _group_row(scores, sel) for name, sel in bins.items()},
+        "leader_follower+crossing": {
+            name: _group_row(scores, sel & groups["leader_follower+crossing"]) for name, sel in bins.items()
+        },
+    }
     out["brake_test"] = _brake_summary(scores.brake)
     out["scenes"] = int(np.unique(scores.scene).size)
     return out

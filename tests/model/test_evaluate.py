@@ -28,6 +28,13 @@ def test_controls(fusion: Fusion) -> None:
         sum(s["by_pair_type"][k]["pairs"] for k in ("leader_follower", "crossing", "other"))
         == s["conditional"]["pairs"]
     )
+    surprise = s["by_query_surprise"]
+    assert surprise["bins_m"] == [1.0, 3.0] and set(surprise["all"]) == {"<1m", "1-3m", ">=3m"}
+    assert sum(r["pairs"] for r in surprise["all"].values()) == s["conditional"]["pairs"]
+    assert (
+        sum(r["pairs"] for r in surprise["leader_follower+crossing"].values())
+        == s["by_pair_type"]["leader_follower+crossing"]["pairs"]
+    )
     assert s["brake_test"]["pairs"] > 0
     if fusion == Fusion.NONE:
         # a query-blind model gains nothing from any query; the rows differ only by float32 rounding, which
@@ -37,3 +44,18 @@ def test_controls(fusion: Fusion) -> None:
         assert s["brake_test"]["predicted_shift_m_median"] == pytest.approx(0.0, abs=1e-6)
     else:  # an untrained network still reads the query: the brake plan moves its output
         assert s["brake_test"]["predicted_shift_m_median"] > 1e-4
+
+
+def test_query_surprise_is_the_query_agents_own_marginal_error() -> None:
+    """Every pair carries the marginal wADE^6 of its query agent on that agent's true future: the same
+    value for all pairs of one query, and equal to the marginal error the same scene gives that agent
+    as a target (it is one of the targets)."""
+    cfg = tiny_config()
+    model = build_model(cfg).eval()
+    scenes = [following_scene(np.random.default_rng(5), 6)]
+    scores = score_pairs(model, scenes, max_queries=2, progress=False)
+    values = np.unique(scores.query_surprise_m)
+    assert values.size == 2 and np.isfinite(values).all() and (values > 0).all()
+    marginal = scores.values["marginal/wade6"]
+    # the marginal row of a target is the same whichever query the pair has: each query's own error is there
+    assert all(np.isclose(marginal, v, rtol=1e-6).any() for v in values)
