@@ -92,6 +92,11 @@ class LossConfig:
         step_mean: the closest mode's trajectory NLL is averaged over valid steps instead of
             summed, so the mode-probability term is not outweighed 40:1 (issue 15; False is the
             legacy loss of the Table I fusion runs).
+        surprise_weight: ``a`` of the conditional rows' weights ``1 + a (r - 1)``, ``r`` the row's
+            query surprise (the marginal row's wADE of the query agent against the query's
+            trajectory) over the batch mean, clipped to [0.25, 4]: rows whose query tells the model
+            something it did not expect count more (`cbp_prio.model.train.surprise_weights`; 0: every
+            row counts the same, the loss of every model trained before the option existed).
     """
 
     overlap_weight: float = 0.0
@@ -99,6 +104,7 @@ class LossConfig:
     overlap_stride: int = 4
     first_decoding_weight: float = 0.5
     step_mean: bool = True
+    surprise_weight: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -51,8 +51,54 @@ def to_tensors(batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
 
 
-def _gmm_nll(gmm: GMMTensors, target_xy: Tensor, target_valid: Tensor, step_mean: bool) -> Tensor:
-    """Mean closest-mode NLL over rows with a valid step; target tensors broadcast to (B, Q, N, ...)."""
+SURPRISE_CLIP = (0.25, 4.0)
+"""Range of a row's query surprise over the batch mean in `surprise_weights`."""
+
+
+def surprise_weights(refined: GMMTensors, batch: dict[str, Tensor], strength: float) -> Tensor:
+    """Per-row loss weights from how surprising each row's query is (``LossConfig.surprise_weight``).
+
+    A conditional row's surprise is the wADE of the marginal row's (row 0) prediction of the query
+    agent against the query trajectory: what the query tells the model beyond the scene. Its ratio
+    ``r`` to the batch mean, clipped to `SURPRISE_CLIP`, gives the weight ``1 + strength (r - 1)``.
+    The marginal row, rows whose query agent is not predicted in the marginal row, and batches
+    without a marginal row 0 get weight 1. No gradient flows through the weights.
+
+    Args:
+        refined: the refined GMM (B, Q, N, ...) of the batch.
+        batch: the batch tensors (``query_agent`` (B, Q), ``query_xy`` (B, Q, F, 2),
+            ``predict_index`` (B, N), ``predict_valid`` (B, N)).
+        strength: ``a`` above (0: all weights 1).
+
+    Returns:
+        (B, Q) weights.
+    """
+    qa = batch["query_agent"]
+    weights = torch.ones(qa.shape, dtype=refined.means.dtype)
+    if strength == 0.0 or qa.shape[1] < 2:
+        return weights
+    with torch.no_grad():
+        match = (batch["predict_index"][:, None, :] == qa[:, :, None]) & (qa[:, :, None] >= 0)
+        match = match & (batch["predict_valid"][:, None, :] > 0) & (qa[:, :1, None] < 0)  # (B, Q, N)
+        probs = torch.softmax(refined.logits[:, 0], dim=-1)  # (B, N, K)
+        err = torch.linalg.vector_norm(
+            refined.means[:, :1] - batch["query_xy"][:, :, None, None], dim=-1
+        ).mean(-1)  # (B, Q, N, K)
+        wade = (probs[:, None] * err).sum(-1)  # (B, Q, N)
+        found = match.any(-1)  # (B, Q)
+        if not bool(found.any()):
+            return weights
+        surprise = (wade * match).sum(-1)  # (B, Q)
+        ratio = (surprise / surprise[found].mean().clamp(min=1e-6)).clamp(*SURPRISE_CLIP)
+        return torch.where(found, 1.0 + strength * (ratio - 1.0), weights)
+
+
+def _gmm_nll(
+    gmm: GMMTensors, target_xy: Tensor, target_valid: Tensor, step_mean: bool, row_weights: Tensor | None = None
+) -> Tensor:
+    """Mean closest-mode NLL over rows with a valid step; target tensors broadcast to (B, Q, N, ...).
+
+    ``row_weights`` (B, Q) scales each query row's losses (the mean still divides by the row count)."""
     B, Q, N, K, F, _ = gmm.means.shape
     nll, _ = closest_mode_nll(
         gmm.logits.reshape(-1, K),
@@ -64,6 +110,8 @@ def _gmm_nll(gmm: GMMTensors, target_xy: Tensor, target_valid: Tensor, step_mean
         step_mean=step_mean,
     )
     rows = (target_valid.expand(B, Q, N, F).reshape(-1, F).sum(-1) > 0).to(nll.dtype)
+    if row_weights is not None:
+        nll = nll.reshape(B, Q, N) * row_weights[:, :, None]
     return nll.sum() / rows.sum().clamp(min=1.0)
 
 
@@ -89,7 +137,8 @@ def compute_loss(
     if tgt_valid.dim() == 3:
         tgt_valid = tgt_valid[:, None]
     lc = config.loss
-    nll2 = _gmm_nll(refined, tgt_xy, tgt_valid, lc.step_mean)
+    row_w = surprise_weights(refined, batch, lc.surprise_weight) if lc.surprise_weight else None
+    nll2 = _gmm_nll(refined, tgt_xy, tgt_valid, lc.step_mean, row_w)
     nll1 = _gmm_nll(first, tgt_xy, tgt_valid, lc.step_mean)
     B, Q, N, K, F, _ = refined.means.shape
     loss = nll2 + lc.first_decoding_weight * nll1

@@ -53,6 +53,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--overlap-weight", type=float, default=d.loss.overlap_weight)
     parser.add_argument("--overlap-alpha", type=float, default=d.loss.overlap_alpha_m2, help="overlap alpha [m^2]")
+    parser.add_argument(
+        "--surprise-weight",
+        type=float,
+        default=d.loss.surprise_weight,
+        help="weight conditional rows by their query's surprise (LossConfig.surprise_weight; 0: off)",
+    )
     parser.add_argument("--grad-clip", type=float, default=d.train.grad_clip)
     parser.add_argument("--warmup-steps", type=int, default=d.train.warmup_steps)
     parser.add_argument("--queries-per-scene", type=int, default=d.train.queries_per_scene)
@@ -125,7 +131,7 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
             query_conflict=args.query_conflict or model.query_conflict,
             query_pair_gate=args.query_pair_gate or model.query_pair_gate,
         ),
-        loss=replace(loss, overlap_alpha_m2=args.overlap_alpha),
+        loss=replace(loss, overlap_alpha_m2=args.overlap_alpha, surprise_weight=args.surprise_weight),
         train=replace(
             train,
             warmup_steps=args.warmup_steps,

@@ -178,3 +178,49 @@ def test_every_checkpoint_gets_a_validation_row_when_log_steps_do_not_align(tiny
     rows = [json.loads(x) for x in (tmp_path / METRICS_NAME).read_text().splitlines()]
     assert [r["step"] for r in rows] == [4, 5, 8, 10]
     assert [r["step"] for r in rows if "val_nll" in r] == [4, 8, 10]
+
+
+def test_surprise_weights_favour_rows_whose_query_the_marginal_did_not_expect() -> None:
+    """Row 0 marginal; row 1's query agent (agent 2) moves exactly as the marginal row predicts it, row
+    2's query agent (agent 3) 10 m away from it, row 3's query agent is not predicted: weights 1, below
+    1, above 1, 1; the mean over the two scored rows is 1 (the ratio to the batch mean) and strength 0
+    or a batch without a marginal row gives all ones."""
+    from cbp_prio.model.network import GMMTensors
+    from cbp_prio.model.train import surprise_weights
+
+    B, Q, N, K, F = 1, 4, 3, 2, 5
+    means = torch.zeros(B, Q, N, K, F, 2)
+    means[0, 0, 1, :, :, 0] = torch.arange(1, F + 1, dtype=torch.float32)  # agent 2's marginal: +1 m/step
+    means[0, 0, 2, :, :, 1] = 5.0  # agent 3's marginal stays at y = 5
+    refined = GMMTensors(
+        logits=torch.zeros(B, Q, N, K), means=means, log_sigmas=torch.zeros(B, Q, N, K, F, 2),
+        rho=torch.zeros(B, Q, N, K, F),
+    )
+    query_xy = torch.zeros(B, Q, F, 2)
+    query_xy[0, 1, :, 0] = torch.arange(1, F + 1, dtype=torch.float32)  # as predicted
+    query_xy[0, 2, :, 1] = 15.0  # 10 m off its marginal
+    batch = {
+        "query_agent": torch.tensor([[-1, 2, 3, 7]]),
+        "query_xy": query_xy,
+        "predict_index": torch.tensor([[1, 2, 3]]),
+        "predict_valid": torch.ones(B, N),
+    }
+    w = surprise_weights(refined, batch, 1.0)[0]
+    assert float(w[0]) == 1.0 and float(w[3]) == 1.0
+    assert float(w[1]) == pytest.approx(0.25) and float(w[2]) == pytest.approx(2.0)  # ratios 0 -> clip, 2
+    half = surprise_weights(refined, batch, 0.5)[0]
+    assert float(half[2]) == pytest.approx(1.5)
+    assert torch.equal(surprise_weights(refined, batch, 0.0), torch.ones(B, Q))
+    no_marginal = {**batch, "query_agent": torch.tensor([[1, 2, 3, 7]])}
+    assert torch.equal(surprise_weights(refined, no_marginal, 1.0), torch.ones(B, Q))
+
+
+def test_surprise_weight_trains_and_is_stored(tiny_data: Path, tmp_path: Path) -> None:
+    """A few steps with the weighting run, log finite losses and store the weight in the checkpoint."""
+    cfg = tiny_config(steps=5, log_every=5, checkpoint_every=5)
+    weighted = replace(cfg, loss=replace(cfg.loss, surprise_weight=1.0))
+    train(tiny_data, tmp_path, weighted, progress=False)
+    row = json.loads((tmp_path / METRICS_NAME).read_text().splitlines()[0])
+    assert np.isfinite(row["loss"])
+    saved = torch.load(tmp_path / "model.pt", weights_only=False)
+    assert saved["config"]["loss"]["surprise_weight"] == 1.0

@@ -21,6 +21,9 @@
 #   training/cbp_v5/run.sh pair_gate [--resume] [--no-progress]  copy gains that also read the pair relation (soft
 #     in-lane leader / follower now, query path entering the target's lane ahead; --query-pair-gate,
 #     zero-initialised layer, its lr x10): the control's data and steps
+#   training/cbp_v5/run.sh surprise [--resume] [--no-progress]  the control with each conditional row's loss weighted
+#     by its query's surprise (the marginal row's wADE of the query agent against the query, over the batch
+#     mean, clipped to [0.25, 4]; --surprise-weight 1): more weight where the query is news
 # The two run side by side, one core each. Needs the data folders of training/prepare_interventional_data.sh.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -36,7 +39,8 @@ case "$arm" in
   sampled_plans) extra=(); branches=data/cf-train-sampled-scenes ;;
   control_seed6) extra=(--seed 6) ;;
   pair_gate) extra=(--query-pair-gate --new-module-lr-scale 10) ;;
-  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10, more_branches, conflict, sampled_plans, control_seed6 or pair_gate)" >&2; exit 2 ;;
+  surprise) extra=(--surprise-weight 1) ;;
+  *) echo "training/cbp_v5/run.sh: unknown arm '$arm' (compat, control, compat_lr10, more_branches, conflict, sampled_plans, control_seed6, pair_gate or surprise)" >&2; exit 2 ;;
 esac
 OMP_NUM_THREADS=1 exec nice -n 5 .venv/bin/cbp-prio train \
   --data data/train --out "training/cbp_v5/$arm" --init-from cbp_prio/shipped_model/model.pt \
