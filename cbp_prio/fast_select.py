@@ -83,6 +83,27 @@ class FusedResult:
     final: TrajectoryGMM
 
 
+def session_options(threads: int = 1, inter_op_threads: int = 1) -> Any:
+    """The onnxruntime options every deployment session uses (the runtime's graphs and the fused graph).
+
+    Args:
+        threads: intra-op threads (at least 1).
+        inter_op_threads: inter-op threads (at least 1).
+
+    Returns:
+        An ``onnxruntime.SessionOptions``: sequential execution, all graph optimisations, warnings off.
+    """
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = max(1, int(threads))
+    options.inter_op_num_threads = max(1, int(inter_op_threads))
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3
+    return options
+
+
 def load_select_graph(root: Path, entry: Mapping[str, Any], threads: int = 1) -> FusedSelect:
     """Open a models folder's fused graph from its manifest entry, after checking the file's sha256.
 
@@ -115,12 +136,7 @@ def load_select_graph(root: Path, entry: Mapping[str, Any], threads: int = 1) ->
             f"{path}: sha256 {digest[:16]}... does not match {where}.sha256 {sha[:16]}... "
             "(corrupt or mismatched graph file; re-export)"
         )
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = max(1, int(threads))
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.log_severity_level = 3
+    options = session_options(threads)
     try:
         session = ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
     except Exception as e:  # onnxruntime raises its own exception types

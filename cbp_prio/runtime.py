@@ -47,7 +47,7 @@ import numpy as np
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
 from cbp_prio.config import TOP_MODES, FeatureConfig
 from cbp_prio.errors import ModelFileError
-from cbp_prio.fast_select import SELECT_KEY, FusedSelect, load_select_graph
+from cbp_prio.fast_select import SELECT_KEY, FusedSelect, load_select_graph, session_options
 from cbp_prio.features import ENCODER_INPUTS, EgoFrame, SceneFeatures, build_features, stack_features
 from cbp_prio.gmm import RHO_LIMIT, TrajectoryGMM
 from cbp_prio.io_utils import sha256_bytes
@@ -478,12 +478,7 @@ class Predictor:
         where = str(root / MANIFEST_FILE)
         manifest = read_manifest(root)
         check_consistency(manifest, where)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = max(1, int(threads))
-        options.inter_op_num_threads = max(1, int(inter_op_threads))
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3
+        options = session_options(threads, inter_op_threads)
         sessions: dict[str, Any] = {}
         for key, spec in manifest.graphs().items():
             path = graph_path(root, key, spec, where)

@@ -2,12 +2,13 @@
 
     python -m export.profile_select [--models DIR] [--agents 64 128] [--runs 50] [--json OUT]
 
-For each A, the models folder's fused select graph (`cbp_select.onnx`) runs ``runs`` times on one
-onnxruntime thread on the synthetic scene `cbp_prio.bench.select` times (budget 8), with
-``SessionOptions.enable_profiling``; the kernel times of the profile's node events are summed by
-operator type (MatMul, Add, ...). The printed table gives each type's share of the kernel time and
-its milliseconds per run, and how much of the run's wall time the kernels account for (the rest is
-the session's per-node scheduling). Shapes: A agents.
+For each A, the models folder's fused select graph (`cbp_select.onnx`) runs ``runs`` times
+(`FusedSelect.run`) on one onnxruntime thread, with the deployment's session options
+(`cbp_prio.fast_select.session_options`) plus ``enable_profiling``, on the synthetic scene that
+`bench-select` times (`cbp_prio.bench.select.bench_scene`, budget 8); the kernel times of the
+profile's node events are summed by operator type (MatMul, Add, ...). The printed table gives each
+type's share of the kernel time and its milliseconds per run, and how much of the run's wall time the
+kernels account for (the rest is the session's per-node scheduling). Shapes: A agents.
 """
 
 from __future__ import annotations
@@ -17,52 +18,39 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cbp_prio.fast_select import SELECT_OUTPUTS
-from cbp_prio.features import ENCODER_INPUTS, build_features, stack_features
+from cbp_prio.bench.select import bench_scene
+from cbp_prio.fast_select import FusedSelect, session_options
+from cbp_prio.features import build_features, stack_features
 from cbp_prio.manifest import read_manifest
-from cbp_prio.sources.synthetic import synthetic_scene
 
 BUDGET = 8
 """Candidates whose final marginal the profiled call predicts (the benchmark's budget)."""
 
 
 def _session(graph: Path, profile_prefix: str | None) -> Any:
-    """A one-thread onnxruntime session of the graph, with the profiler on when a prefix is given."""
+    """A one-thread session of the graph with the deployment's options, the profiler on when a prefix is given."""
     import onnxruntime as ort
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.log_severity_level = 3
+    options = session_options(1)
     if profile_prefix is not None:
         options.enable_profiling = True
         options.profile_file_prefix = profile_prefix
     return ort.InferenceSession(str(graph), sess_options=options, providers=["CPUExecutionProvider"])
 
 
-def _feeds(num_agents: int, features: Any) -> dict[str, np.ndarray]:
-    """The fused graph's inputs for the benchmark's synthetic scene of ``num_agents`` agents."""
-    scene = synthetic_scene(num_agents, seed=1000 + num_agents)
-    x = stack_features([build_features(scene, features)])
-    feeds = {k: x[k] for k in (*ENCODER_INPUTS, "agent_speed")}
-    feeds["select_slots"] = np.ones((1, min(BUDGET, int(x["agent_xy"].shape[1]) - 1)), dtype=np.float32)
-    return feeds
-
-
-def profile_graph(graph: Path, feeds: dict[str, np.ndarray], runs: int) -> dict[str, Any]:
-    """Profile ``runs`` calls of one graph (after 5 unprofiled warm-up calls on a second session).
+def profile_graph(graph: Path, inputs: Mapping[str, np.ndarray], slots: int, runs: int) -> dict[str, Any]:
+    """Profile ``runs`` fused select calls of one graph (after 5 unprofiled warm-up calls on a second session).
 
     Args:
-        graph: the ONNX file.
-        feeds: its inputs.
+        graph: the fused select graph's ONNX file.
+        inputs: the batched (B = 1) arrays of `cbp_prio.features.stack_features`.
+        slots: candidates whose final marginal each call predicts (`FusedSelect.run`).
         runs: profiled calls.
 
     Returns:
@@ -74,15 +62,16 @@ def profile_graph(graph: Path, feeds: dict[str, np.ndarray], runs: int) -> dict[
     """
     if runs < 1:
         raise ValueError(f"runs: expected >= 1, got {runs}")
-    warm = _session(graph, None)
+    warm = FusedSelect.from_session(_session(graph, None), where=str(graph))
     for _ in range(5):
-        warm.run(list(SELECT_OUTPUTS), feeds)
+        warm.run(inputs, slots)
     with tempfile.TemporaryDirectory() as tmp:
         session = _session(graph, os.path.join(tmp, "profile"))
-        session.run(list(SELECT_OUTPUTS), feeds)  # the profiled session's own first call, not counted
+        fused = FusedSelect.from_session(session, where=str(graph))
+        fused.run(inputs, slots)  # the profiled session's own first call, not counted
         t0 = time.perf_counter()
         for _ in range(runs):
-            session.run(list(SELECT_OUTPUTS), feeds)
+            fused.run(inputs, slots)
         wall_ms = (time.perf_counter() - t0) * 1e3 / runs
         events = json.loads(Path(session.end_profiling()).read_text())
     calls = [e for e in events if e.get("cat") == "Session" and e.get("name") == "model_run"]
@@ -140,7 +129,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     load_before = os.getloadavg()
     out: dict[str, Any] = {"model_version": manifest.model_version, "cases": []}
     for num_agents in args.agents:
-        prof = profile_graph(graph, _feeds(num_agents, manifest.feature_config), args.runs)
+        inputs = stack_features([build_features(bench_scene(num_agents), manifest.feature_config)])
+        slots = min(BUDGET, int(inputs["agent_xy"].shape[1]) - 1)
+        prof = profile_graph(graph, inputs, slots, args.runs)
         prof["agents"] = num_agents
         out["cases"].append(prof)
         print(

@@ -60,6 +60,11 @@ def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def bench_scene(num_agents: int) -> Scene:
+    """The synthetic scene `bench_select` times at ``num_agents`` agents (seed 1000 + A)."""
+    return synthetic_scene(num_agents, seed=1000 + num_agents)
+
+
 MODEL_STAGES = ("encode", "fused", "ego_marginal", "conditionals", "final")
 """Stages of `Selection.timings_ms` that run graphs (``encode`` also builds the numpy features)."""
 
@@ -90,7 +95,7 @@ def bench_select(
 
     rows = []
     for A in agents:
-        scene = synthetic_scene(A, seed=1000 + A)
+        scene = bench_scene(A)
         for budget in budgets:
             times: dict[str, list[float]] = {k: [] for k in predictors}
             stages: dict[str, list[Mapping[str, float]]] = {k: [] for k in predictors}

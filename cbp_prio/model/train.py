@@ -17,7 +17,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import torch
@@ -420,6 +420,10 @@ def load_model(
     return model, config, blob.get("meta", {})
 
 
+ADDED_MODULES: Final = {"mode_compat": "mode_compat", "query_conflict": "conflict_in", "query_pair_gate": "pair_gain"}
+"""`ModelConfig` switches that only add a zero-initialised module -> that module's attribute on `CBPModel`."""
+
+
 def _warm_start_additions(old: ModelConfig, new: ModelConfig) -> tuple[str, ...] | None:
     """Parameter-name prefixes a warm start from ``old`` to ``new`` may leave at their initial values.
 
@@ -430,7 +434,7 @@ def _warm_start_additions(old: ModelConfig, new: ModelConfig) -> tuple[str, ...]
     Returns:
         The prefixes (empty for equal configs), or None where the warm start is impossible.
     """
-    switches = {"mode_compat": "mode_compat.", "query_conflict": "conflict_in.", "query_pair_gate": "pair_gain."}
+    switches = {name: f"{module}." for name, module in ADDED_MODULES.items()}
     added = tuple(p for name, p in switches.items() if not getattr(old, name) and getattr(new, name))
     if replace(old, **{name: getattr(new, name) for name in switches}) != new:
         return None

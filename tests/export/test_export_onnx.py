@@ -301,7 +301,7 @@ def test_added_module_model_exports_and_verifies(tmp_path: Path, switch: str) ->
     import torch
 
     import cbp_prio
-    from cbp_prio.model.train import build_model
+    from cbp_prio.model.train import ADDED_MODULES, build_model
     from cbp_prio.runtime import Predictor
     from cbp_prio.sources.synthetic import synthetic_scene
     from export.onnx_export import export_model
@@ -312,8 +312,8 @@ def test_added_module_model_exports_and_verifies(tmp_path: Path, switch: str) ->
     torch.manual_seed(3)
     model = build_model(config)
     with torch.no_grad():
-        added = getattr(model, {"mode_compat": "mode_compat", "query_conflict": "conflict_in"}.get(switch, "pair_gain"))
-        added = added[2] if switch == "mode_compat" else added
+        added = getattr(model, ADDED_MODULES[switch])
+        added = added[2] if switch == "mode_compat" else added  # the MLP's zero-initialised output layer
         # (copy gains of order 1, as trained ones: larger ones put the means km away, beyond float32's 1e-4 m)
         added.weight.normal_(std=0.3 if switch == "query_pair_gate" else 2.0)  # type: ignore[union-attr]
     ckpt = tmp_path / "model.pt"

@@ -35,4 +35,4 @@ def test_profile_sums_the_kernels_of_the_counted_runs_by_op_type(tmp_path: Path)
         assert 0.0 < case["kernel_ms_per_run"] < case["wall_ms_per_run"]
     assert res["machine"]["loadavg_before"]
     with pytest.raises(ValueError, match="runs"):
-        profile_graph(models / "cbp_select.onnx", {}, 0)
+        profile_graph(models / "cbp_select.onnx", {}, 1, 0)
