@@ -11,7 +11,8 @@ An episode is simulated first and measured afterwards (`run_episode` = `simulate
   ego's lane), each planner cycle a `CycleRecord` (what each prediction tier covered, query-head
   rows, agents in range no tier covered). Together: an `EpisodeTrace`.
 - `measure` turns a trace into `EpisodeMetrics` with no SUMO: collision and its classification,
-  minimum gap and time-to-collision, progress, jerk, cycle times, accounting.
+  minimum gap, nuPlan's time-to-collision and near-misses (`planner_demo.ttc`), progress, jerk, cycle
+  times, accounting, and how stable the selected set was.
 
 Collisions are SUMO's collision list entries that involve the ego plus a geometric overlap test of
 the ego box against the others. The first one is classified (`classify_collision`) after nuPlan's
@@ -22,6 +23,19 @@ lateral collision, at fault when the ego is in more than one lane (its box cross
 or it is inside a junction, where SUMO's internal lanes overlap). The kind names what happened:
 ``ego_rear_ends`` (the other is ahead, same direction), ``rear_ended`` (the other is behind, same
 direction: the ego was braking or stopped in front of it), ``side_junction`` (everything else).
+
+Per step, `step_safety` gives nuPlan's TTC (`planner_demo.ttc.time_to_collision` of the agents in the
+ego's path; 0 at a step with an at-fault collision, as nuPlan sets it; vehicles the ego collided
+with leave the later steps) and whether the step is a near-miss (TTC below 0.5 s, or a gap below 1 m
+to an agent in the path that the ego would be at fault with: `classify_collision` with the front
+bumper reaching 1 m further). The episode's ``min_ttc_s`` is the smallest over its steps,
+``near_miss`` whether any step was one. ``min_closing_ttc_s`` keeps the gap-over-closing-speed TTC of
+every vehicle (any direction), the figure of the first study.
+
+Selection stability (`selection_stability`): between consecutive planner cycles, a *change* is an
+agent present in both cycles' scenes that entered or left the top tier; ``selection_changes_per_10s``
+counts them per 10 s of cycles, ``selection_dwell_s_mean`` is the mean time an agent stays in the
+top tier once it entered (a stay cut by the episode's end counts as it is).
 """
 
 from __future__ import annotations
@@ -45,10 +59,20 @@ from planner_demo.config import LoopConfig, PlannerConfig
 from planner_demo.geometry import box_corners, box_distance, boxes_overlap
 from planner_demo.lanes import LaneGraph, LanePath, project_on_polyline
 from planner_demo.planner import PlannerRunTimeWrapper, PredictivePlanner
-from planner_demo.predictions import PredictionProvider, make_provider
+from planner_demo.predictions import PredictionProvider, make_provider, observed_others
 from planner_demo.scenarios import EGO_ROUTE, EGO_TYPE, ScenarioFiles, build_scenario
 from planner_demo.scene_builder import AgentSnapshot, HistoryBuffer, sumo_angle, sumo_heading
 from planner_demo.state import EgoState, PlannedTrajectory, PlannerInput, PlannerOutput
+from planner_demo.ttc import (
+    DEFAULT_NEAR_MISS,
+    DEFAULT_TTC,
+    NearMissConfig,
+    TTCConfig,
+    bearing_deg,
+    in_path,
+    rear_axle_xy,
+    time_to_collision,
+)
 
 EGO_ID: Final = "ego"
 _STOP_CHARS: Final = frozenset("rRyYu")
@@ -62,6 +86,10 @@ FRONT_BUMPER_M: Final = 0.2
 SAME_DIRECTION_DEG: Final = 45.0
 """Headings closer than this count as driving the same way (collision kinds)."""
 COLLISION_KINDS: Final = ("ego_rear_ends", "rear_ended", "side_junction")
+METRICS_VERSION: Final = 2
+"""`EpisodeMetrics.metrics_version` of new episodes: 2 = ``min_ttc_s`` is nuPlan's TTC, with the
+near-miss and stability figures; 1 = a record of the first study (``min_ttc_s`` = gap over closing
+speed, no near-miss figures), as `EpisodeMetrics.from_json` reads it back."""
 
 
 @dataclass(frozen=True)
@@ -78,7 +106,8 @@ class EpisodeMetrics:
         overlap_steps: steps with a geometric overlap of the ego and another box.
         first_collision_s: time of the first collision after insertion (nan: none).
         min_distance_m: smallest box gap to any vehicle.
-        min_ttc_s: smallest time-to-collision (gap over closing speed; inf: never closing).
+        min_ttc_s: smallest nuPlan time-to-collision over the steps (the module docstring; inf: none
+            within the horizon). In a version-1 record: ``min_closing_ttc_s``.
         progress_m: distance along the route.
         route_completion: progress over the route length, in [0, 1].
         mean_abs_jerk_mps3: mean |jerk| of the ego.
@@ -104,6 +133,14 @@ class EpisodeMetrics:
         in_range_mean: agents within ``accounting_radius_m`` per cycle, mean.
         top_in_range_mean: of those, covered by the top (conditional) tier, mean.
         cheap_in_range_mean: of those, covered by the cheap tier, mean.
+        min_closing_ttc_s: smallest gap over closing speed to any vehicle (inf: never closing).
+        near_miss: some step was a near-miss (the module docstring); None in a version-1 record.
+        near_miss_s: time of the first near-miss step (None: none).
+        selection_changes_per_10s: top-tier entries and exits of agents present in consecutive cycles,
+            per 10 s (None: fewer than two cycles).
+        selection_dwell_s_mean: mean stay of an agent in the top tier [s] (None: nobody selected).
+        prediction_ms_mean: the provider's time per cycle, mean [ms] (None: not measured).
+        metrics_version: `METRICS_VERSION` of the code that measured the episode.
     """
 
     scenario: str
@@ -140,6 +177,13 @@ class EpisodeMetrics:
     top_in_range_mean: float = 0.0
     cheap_in_range_mean: float = 0.0
     select_rows_mean: float = 0.0
+    min_closing_ttc_s: float = float("inf")
+    near_miss: bool | None = None
+    near_miss_s: float | None = None
+    selection_changes_per_10s: float | None = None
+    selection_dwell_s_mean: float | None = None
+    prediction_ms_mean: float | None = None
+    metrics_version: int = METRICS_VERSION
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict (non-finite floats become None).
@@ -157,6 +201,10 @@ class EpisodeMetrics:
     def from_json(data: dict[str, Any]) -> EpisodeMetrics:
         """Inverse of `to_json` (None becomes inf for the minima, nan otherwise).
 
+        A record without ``metrics_version`` is version 1 (the first study): its ``min_ttc_s`` was the
+        gap over closing speed, so it is kept as is and also becomes ``min_closing_ttc_s``;
+        ``near_miss`` stays None (not measured).
+
         Args:
             data: a dict written by `to_json`.
 
@@ -164,9 +212,13 @@ class EpisodeMetrics:
             The metrics.
         """
         m = dict(data)
-        for key in ("first_collision_s", "min_distance_m", "min_ttc_s", "cycle_ms_p50", "cycle_ms_p99"):
-            if m.get(key) is None:
-                m[key] = float("inf") if key in ("min_distance_m", "min_ttc_s") else float("nan")
+        if "metrics_version" not in m:
+            m["metrics_version"] = 1
+            m["min_closing_ttc_s"] = m.get("min_ttc_s")
+        minima = ("min_distance_m", "min_ttc_s", "min_closing_ttc_s")
+        for key in ("first_collision_s", *minima, "cycle_ms_p50", "cycle_ms_p99"):
+            if key in m and m[key] is None:
+                m[key] = float("inf") if key in minima else float("nan")
         return EpisodeMetrics(**m)
 
 
@@ -254,6 +306,9 @@ class CycleRecord:
         unaccounted: SUMO ids of vehicles in range that no tier covered.
         fallback: fallback used ("" if none).
         rows_select: query-head rows ``select`` computed in all.
+        top_ids: scene ids of the top-tier agents, best first.
+        scene_ids: scene ids of the agents observed now (the ego excluded).
+        prediction_ms: the provider's time this cycle [ms] (nan: it did not run).
     """
 
     time_s: float
@@ -268,6 +323,9 @@ class CycleRecord:
     unaccounted: tuple[str, ...]
     fallback: str
     rows_select: int = 0
+    top_ids: tuple[int, ...] = ()
+    scene_ids: tuple[int, ...] = ()
+    prediction_ms: float = float("nan")
 
 
 @dataclass(frozen=True, eq=False)
@@ -313,11 +371,15 @@ class EpisodeResult:
         metrics: the figures.
         frames: one record per planner cycle when recording, else empty.
         cycle_times_ms: wall time of every planner cycle.
+        cycle_rows: conditional query-head rows of every planner cycle.
+        cycle_prediction_ms: the provider's time of every planner cycle [ms].
     """
 
     metrics: EpisodeMetrics
     frames: tuple[FrameRecord, ...] = ()
     cycle_times_ms: tuple[float, ...] = ()
+    cycle_rows: tuple[int, ...] = ()
+    cycle_prediction_ms: tuple[float, ...] = ()
 
 
 def lane_graph(net_file: Path) -> LaneGraph:
@@ -424,6 +486,7 @@ def classify_collision(
     other_speed_mps: float,
     other_size_lw: NDArrayFloat,
     ego_in_multiple_lanes: bool,
+    front_reach_m: float = 0.0,
 ) -> CollisionClass:
     """Kind and fault of a collision of the ego with one vehicle (the module docstring's rules).
 
@@ -435,28 +498,29 @@ def classify_collision(
         other_speed_mps: its speed [m/s].
         other_size_lw: (2,) its length and width [m].
         ego_in_multiple_lanes: the ego straddles lanes or is inside a junction.
+        front_reach_m: the front-bumper strip reaches this much further ahead of the ego [m] (0 for a
+            collision; the near-miss gap for "would be at fault" at a distance).
 
     Returns:
         The classification.
     """
     length, width = ego_size_lw
     fwd = np.array([math.cos(ego.heading_rad), math.sin(ego.heading_rad)])
-    rel = np.asarray(other_xy, dtype=np.float64) - ego.xy
-    bearing_deg = abs(math.degrees(wrap_angle(math.atan2(rel[1], rel[0]) - ego.heading_rad)))
+    other = np.asarray(other_xy, dtype=np.float64).reshape(1, 2)
+    centre_bearing = float(bearing_deg(ego.xy, ego.heading_rad, other)[0])
     same_way = abs(math.degrees(wrap_angle(other_heading_rad - ego.heading_rad))) < SAME_DIRECTION_DEG
-    if same_way and bearing_deg > 90.0:
+    if same_way and centre_bearing > 90.0:
         kind = "rear_ended"
-    elif same_way and bearing_deg < 60.0:
+    elif same_way and centre_bearing < 60.0:
         kind = "ego_rear_ends"
     else:
         kind = "side_junction"
-    rear_axle = ego.xy - 0.5 * length * fwd
-    rel_axle = np.asarray(other_xy, dtype=np.float64) - rear_axle
-    axle_bearing = abs(math.degrees(wrap_angle(math.atan2(rel_axle[1], rel_axle[0]) - ego.heading_rad)))
-    other_box = box_corners(np.asarray(other_xy, dtype=np.float64)[None], np.array([other_heading_rad]),
+    axle_bearing = float(bearing_deg(rear_axle_xy(ego.xy, ego.heading_rad, length), ego.heading_rad, other)[0])
+    other_box = box_corners(other, np.array([other_heading_rad]),
                             np.array([other_size_lw[0]]), np.array([other_size_lw[1]]))
-    bumper = box_corners((ego.xy + (0.5 * length - 0.5 * FRONT_BUMPER_M) * fwd)[None], np.array([ego.heading_rad]),
-                         np.array([FRONT_BUMPER_M]), np.array([width]))[0]
+    depth = FRONT_BUMPER_M + max(0.0, front_reach_m)
+    bumper = box_corners((ego.xy + (0.5 * length - FRONT_BUMPER_M + 0.5 * depth) * fwd)[None],
+                         np.array([ego.heading_rad]), np.array([depth]), np.array([width]))[0]
     if ego.speed_mps <= STOPPED_SPEED_MPS:
         return CollisionClass(kind, "STOPPED_EGO", False)
     if other_speed_mps <= STOPPED_SPEED_MPS:
@@ -507,6 +571,97 @@ def gap_and_ttc(ego: EgoState, ego_size_lw: tuple[float, float], others: AgentSn
     return float(gap.min()), float(ttc.min())
 
 
+@dataclass(frozen=True)
+class StepSafety:
+    """nuPlan's TTC and the near-miss test at one step (the module docstring).
+
+    Attributes:
+        ttc_s: smallest TTC of the agents in the ego's path (0 at an at-fault collision; inf: none).
+        near_miss: the step is a near-miss.
+        partner: SUMO id of the agent that made it one ("" when it is none).
+    """
+
+    ttc_s: float
+    near_miss: bool
+    partner: str = ""
+
+
+def step_safety(
+    step: StepRecord, ego_size_lw: tuple[float, float], excluded: frozenset[str] = frozenset(),
+    at_fault_collision: bool = False, ttc_cfg: TTCConfig = DEFAULT_TTC, near: NearMissConfig = DEFAULT_NEAR_MISS,
+) -> StepSafety:
+    """TTC and near-miss of one step.
+
+    Args:
+        step: the step.
+        ego_size_lw: ego length and width [m].
+        excluded: SUMO ids left out (vehicles the ego collided with at an earlier step).
+        at_fault_collision: the ego is in an at-fault collision at this step (TTC 0, a near-miss).
+        ttc_cfg: TTC settings.
+        near: near-miss thresholds.
+
+    Returns:
+        The step's figures.
+    """
+    if at_fault_collision:
+        partner = (step.overlap_ids or step.sumo_partners or ("",))[0]
+        return StepSafety(0.0, True, partner)
+    others = step.others
+    rows = [i for i, vid in enumerate(others.ids) if vid not in excluded]
+    if not rows:
+        return StepSafety(float("inf"), False)
+    ego = step.ego
+    length, width = ego_size_lw
+    xy, heading, size = others.xy[rows], others.heading[rows], others.size_lw[rows]
+    speed = np.linalg.norm(others.velocity[rows], axis=1)
+    between = in_multiple_lanes(step, width)
+    cand = in_path(ego.xy, ego.heading_rad, length, xy, between, ttc_cfg)
+    ttc = time_to_collision(ego.xy, ego.heading_rad, ego.speed_mps, ego_size_lw, xy, heading, speed, size, cand,
+                            ttc_cfg)
+    best = int(np.argmin(ttc))
+    if ttc[best] < near.ttc_s:
+        return StepSafety(float(ttc[best]), True, others.ids[rows[best]])
+    ego_box = box_corners(ego.xy[None], np.array([ego.heading_rad]), np.array([length]), np.array([width]))[0]
+    gap = box_distance(ego_box, box_corners(xy, heading, size[:, 0], size[:, 1]))
+    for j in np.flatnonzero(cand & (gap < near.gap_m))[np.argsort(gap[cand & (gap < near.gap_m)], kind="stable")]:
+        cls = classify_collision(ego, ego_size_lw, xy[j], float(heading[j]), float(speed[j]), size[j], between,
+                                 front_reach_m=near.gap_m)
+        if cls.at_fault:
+            return StepSafety(float(ttc[best]), True, others.ids[rows[j]])
+    return StepSafety(float(ttc[best]), False)
+
+
+def selection_stability(cycles: Sequence[CycleRecord]) -> tuple[float | None, float | None]:
+    """Top-tier changes per 10 s and the mean stay in the top tier (the module docstring).
+
+    Args:
+        cycles: the planner cycles, in time order.
+
+    Returns:
+        Changes per 10 s and the mean dwell [s]; None with fewer than two cycles (or no time between
+        them), the dwell None when nobody was selected.
+    """
+    if len(cycles) < 2:
+        return None, None
+    changes = 0
+    for prev, cur in zip(cycles[:-1], cycles[1:], strict=True):
+        both = set(prev.scene_ids) & set(cur.scene_ids)
+        changes += len((set(prev.top_ids) ^ set(cur.top_ids)) & both)
+    span_s = cycles[-1].time_s - cycles[0].time_s
+    if span_s <= 0:
+        return None, None
+    per_10s = 10.0 * changes / span_s
+    period_s = float(np.median(np.diff([c.time_s for c in cycles])))
+    stays: list[int] = []
+    run: dict[int, int] = {}
+    for cur in cycles:
+        now = set(cur.top_ids)
+        stays += [n for i, n in run.items() if i not in now]
+        run = {i: run.get(i, 0) + 1 for i in cur.top_ids}
+    stays += list(run.values())
+    return per_10s, (period_s * float(np.mean(stays)) if stays else None)
+
+
 def account_cycle(
     snapshot: AgentSnapshot, ego_xy: NDArrayFloat, radius_m: float, scene: Scene, out: PlannerOutput
 ) -> tuple[int, int, int, tuple[str, ...]]:
@@ -541,21 +696,44 @@ def _mean(x: Sequence[float]) -> float:
     return float(np.mean(x)) if len(x) else 0.0
 
 
-def _first_collision(trace: EpisodeTrace) -> tuple[float, CollisionClass | None]:
+def _classify_step(step: StepRecord, ego_size_lw: tuple[float, float]) -> CollisionClass:
+    """The classification of a collided step's collision (its first partner)."""
+    partner = (step.overlap_ids or step.sumo_partners)[0]
+    if partner not in step.others.ids:  # never seen in practice: SUMO partners are adjacent
+        return CollisionClass("side_junction", "UNKNOWN", True)
+    i = step.others.ids.index(partner)
+    return classify_collision(
+        step.ego, ego_size_lw, step.others.xy[i], float(step.others.heading[i]),
+        float(np.linalg.norm(step.others.velocity[i])), step.others.size_lw[i],
+        in_multiple_lanes(step, ego_size_lw[1]),
+    )
+
+
+def episode_safety(
+    trace: EpisodeTrace, ttc_cfg: TTCConfig = DEFAULT_TTC, near: NearMissConfig = DEFAULT_NEAR_MISS
+) -> tuple[list[StepSafety], CollisionClass | None, float]:
+    """`step_safety` of every step, the first collision's classification and its time.
+
+    Args:
+        trace: from `simulate`.
+        ttc_cfg: TTC settings.
+        near: near-miss thresholds.
+
+    Returns:
+        One `StepSafety` per step, the first collision's class (None without one) and its time (nan).
+    """
+    out: list[StepSafety] = []
+    excluded: set[str] = set()
+    first: CollisionClass | None = None
+    first_s = float("nan")
     for step in trace.steps:
-        if not step.collided:
-            continue
-        partner = (step.overlap_ids or step.sumo_partners)[0]
-        if partner not in step.others.ids:  # never seen in practice: SUMO partners are adjacent
-            return step.time_s, CollisionClass("side_junction", "UNKNOWN", True)
-        i = step.others.ids.index(partner)
-        cls = classify_collision(
-            step.ego, trace.ego_size_lw, step.others.xy[i], float(step.others.heading[i]),
-            float(np.linalg.norm(step.others.velocity[i])), step.others.size_lw[i],
-            in_multiple_lanes(step, trace.ego_size_lw[1]),
-        )
-        return step.time_s, cls
-    return float("nan"), None
+        cls = _classify_step(step, trace.ego_size_lw) if step.collided else None
+        if cls is not None and first is None:
+            first, first_s = cls, step.time_s
+        out.append(step_safety(step, trace.ego_size_lw, frozenset(excluded), cls is not None and cls.at_fault,
+                               ttc_cfg, near))
+        excluded.update(step.overlap_ids, step.sumo_partners)
+    return out, first, first_s
 
 
 def measure(trace: EpisodeTrace) -> EpisodeMetrics:
@@ -568,9 +746,12 @@ def measure(trace: EpisodeTrace) -> EpisodeMetrics:
         The metrics.
     """
     gaps = [gap_and_ttc(s.ego, trace.ego_size_lw, s.others) for s in trace.steps]
+    safety, cls, first_s = episode_safety(trace)
+    near_s = next((st.time_s for st, sf in zip(trace.steps, safety, strict=True) if sf.near_miss), None)
+    pred_ms = [c.prediction_ms for c in trace.cycles if math.isfinite(c.prediction_ms)]
+    changes_10s, dwell_s = selection_stability(trace.cycles)
     accels = np.array([s.ego.accel_mps2 for s in trace.steps])
     jerk = np.abs(np.diff(accels)) / trace.dt_s if accels.size > 1 else np.zeros(1)
-    first_s, cls = _first_collision(trace)
     progress = trace.steps[-1].progress_m if trace.steps else 0.0
     route_len = trace.route_length_m
     reasons = {k[len("fallback_reason_"):]: int(v) for k, v in trace.counters.items()
@@ -587,7 +768,7 @@ def measure(trace: EpisodeTrace) -> EpisodeMetrics:
         overlap_steps=sum(bool(s.overlap_ids) for s in trace.steps),
         first_collision_s=first_s,
         min_distance_m=min((g for g, _ in gaps), default=float("inf")),
-        min_ttc_s=min((t for _, t in gaps), default=float("inf")),
+        min_ttc_s=min((sf.ttc_s for sf in safety), default=float("inf")),
         progress_m=float(progress),
         route_completion=float(min(1.0, progress / route_len)) if math.isfinite(route_len) and route_len > 0 else 0.0,
         mean_abs_jerk_mps3=float(jerk.mean()),
@@ -612,6 +793,12 @@ def measure(trace: EpisodeTrace) -> EpisodeMetrics:
         top_in_range_mean=_mean([c.top_in_range for c in cyc]),
         cheap_in_range_mean=_mean([c.cheap_in_range for c in cyc]),
         select_rows_mean=_mean([c.rows_select for c in cyc]),
+        min_closing_ttc_s=min((t for _, t in gaps), default=float("inf")),
+        near_miss=any(sf.near_miss for sf in safety),
+        near_miss_s=near_s,
+        selection_changes_per_10s=changes_10s,
+        selection_dwell_s_mean=dwell_s,
+        prediction_ms_mean=_mean(pred_ms) if pred_ms else None,
     )
 
 
@@ -667,7 +854,9 @@ def run_episode(
         trace = simulate(traci, files, strategy, budget, lc, planner, record)
     finally:
         traci.close()
-    return EpisodeResult(metrics=measure(trace), frames=trace.frames, cycle_times_ms=trace.cycle_times_ms)
+    return EpisodeResult(metrics=measure(trace), frames=trace.frames, cycle_times_ms=trace.cycle_times_ms,
+                         cycle_rows=tuple(c.rows_conditional for c in trace.cycles),
+                         cycle_prediction_ms=tuple(c.prediction_ms for c in trace.cycles))
 
 
 def _insert_ego(traci: Any, files: ScenarioFiles, lc: LoopConfig) -> tuple[EgoState, tuple[float, float]]:
@@ -865,6 +1054,9 @@ def _cycle_record(
         cheap_agents=preds.cheap.num_agents, rows_conditional=preds.rows_conditional,
         rows_marginal=preds.rows_marginal, in_range=in_range, top_in_range=top_in, cheap_in_range=cheap_in,
         unaccounted=missing, fallback=out.fallback, rows_select=preds.rows_select,
+        top_ids=tuple(int(i) for i in preds.top.ids),
+        scene_ids=tuple(int(i) for i in scene.ids[observed_others(scene)]),
+        prediction_ms=float(out.timings_ms.get("predict", float("nan"))),
     )
 
 

@@ -42,7 +42,7 @@ import numpy as np
 
 from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic, write_text_atomic
 from planner_demo.cli import DEFAULT_WORKDIR, DEMO_SCENARIOS, parse_budget
-from planner_demo.closed_loop import EpisodeMetrics, EpisodeResult
+from planner_demo.closed_loop import METRICS_VERSION, EpisodeMetrics, EpisodeResult
 from planner_demo.config import LoopConfig
 from planner_demo.predictions import CHEAP_TIERS, DEFAULT_CHEAP_TIER, PredictionProvider
 
@@ -156,7 +156,8 @@ def run_job(job: StudyJob) -> dict[str, Any]:
 
     Returns:
         The record stored in the cell's JSONL: ``episode``, ``provider_version``, ``scenario``, ``seed``,
-        ``duration_s``, ``metrics``, ``cycle_times_ms``, or ``error`` when the episode failed.
+        ``duration_s``, ``metrics``, and per planner cycle ``cycle_times_ms``, ``cycle_rows`` (conditional
+        query-head rows) and ``cycle_prediction_ms``; or ``error`` when the episode failed.
     """
     from planner_demo.closed_loop import run_episode
 
@@ -167,12 +168,13 @@ def run_job(job: StudyJob) -> dict[str, Any]:
                           replace(LoopConfig(), duration_s=job.duration_s), provider=_provider(job.strategy, job.cheap))
     except Exception as exc:  # noqa: BLE001 - one broken episode must not end the study
         return {**base, "error": f"{job.scenario}/{job.seed}: {type(exc).__name__}: {exc}"}
-    return {**base, "metrics": res.metrics.to_json(), "cycle_times_ms": list(res.cycle_times_ms)}
+    return {**base, "metrics": res.metrics.to_json(), "cycle_times_ms": list(res.cycle_times_ms),
+            "cycle_rows": list(res.cycle_rows), "cycle_prediction_ms": list(res.cycle_prediction_ms)}
 
 
 def load_cell(
     path: Path, version: str | None, episodes: dict[int, tuple[str, int]] | None = None,
-    duration_s: float | None = None,
+    duration_s: float | None = None, metrics_version: int | None = None,
 ) -> dict[int, dict[str, Any]]:
     """Stored episodes of a cell; other versions, other episodes and unreadable (truncated) lines are
     ignored.
@@ -184,6 +186,8 @@ def load_cell(
             that a study rerun with other ``--scenarios`` or ``--seed`` does not reuse episodes that
             are not its own.
         duration_s: keep only records of this episode length (None: any).
+        metrics_version: keep only records measured by this `EpisodeMetrics` version (None: any; a
+            record without one is version 1), so that one cell never mixes two definitions of a figure.
 
     Returns:
         Record per episode index.
@@ -202,6 +206,8 @@ def load_cell(
                 continue
             if duration_s is not None and rec.get("duration_s") != duration_s:
                 continue
+            if metrics_version is not None and rec["metrics"].get("metrics_version", 1) != metrics_version:
+                continue
             done[i] = rec
     return done
 
@@ -216,7 +222,9 @@ def result_from(rec: dict[str, Any]) -> EpisodeResult:
         The result (no frames).
     """
     return EpisodeResult(metrics=EpisodeMetrics.from_json(rec["metrics"]),
-                         cycle_times_ms=tuple(rec.get("cycle_times_ms", ())))
+                         cycle_times_ms=tuple(rec.get("cycle_times_ms", ())),
+                         cycle_rows=tuple(rec.get("cycle_rows", ())),
+                         cycle_prediction_ms=tuple(rec.get("cycle_prediction_ms", ())))
 
 
 def _sign_test_p(wins: int, losses: int) -> float:
@@ -469,7 +477,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ProviderUnavailableError as exc:
             unavailable[strategy], version = str(exc), None
         done[label] = load_cell(runs_dir / f"{label}.jsonl", version, {i: (sc, seed) for i, sc, seed in episodes},
-                                args.duration_s)
+                                args.duration_s, METRICS_VERSION)
         if version is None:  # keep what earlier runs stored, run nothing new
             continue
         jobs += [StudyJob(label, i, sc, seed, strategy, budget, args.cheap_tier, version, str(args.workdir),

@@ -88,7 +88,8 @@ def test_measure_a_rear_end_collision() -> None:
     assert m.min_distance_m == 0.0
     assert m.min_ttc_s == 0.0  # touching and closing in
     early = measure(_trace(steps[:1], []))
-    assert early.min_ttc_s == pytest.approx((10.0 - 4.9) / 7.0)  # gap 5.1 m closing at 7 m/s
+    assert early.min_closing_ttc_s == pytest.approx((10.0 - 4.9) / 7.0)  # gap 5.1 m closing at 7 m/s
+    assert early.min_ttc_s == pytest.approx(0.8)  # nuPlan: the first 0.1 s step with the boxes overlapping
     assert m.unaccounted_agents == 1 and m.conditional_rows_mean == pytest.approx(12.0)
     assert m.route_completion == pytest.approx(0.02) and m.fallbacks == 1
     back = EpisodeMetrics.from_json(json.loads(json.dumps(m.to_json())))
