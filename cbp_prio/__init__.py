@@ -1,7 +1,7 @@
 """cbp-prio: Conditional Behavior Prediction for agent prioritisation.
 
 The runtime needs only numpy and onnxruntime; torch, casadi and SUMO are never imported here.
-Heavier names (``select``, ``predict_conditional``, ``influence``, ``Predictor``) are resolved lazily
+Heavier names (``select``, ``Selector``, ``predict_conditional``, ``influence``, ``Predictor``) are resolved lazily
 so that ``import cbp_prio`` stays cheap.
 """
 
@@ -20,6 +20,8 @@ _LAZY = {
     "predict_conditional": "cbp_prio.selection",
     "influence": "cbp_prio.selection",
     "Predictor": "cbp_prio.runtime",
+    "Selector": "cbp_prio.selector",
+    "SelectorConfig": "cbp_prio.selector",
     "TrajectoryGMM": "cbp_prio.gmm",
 }
 
@@ -30,6 +32,8 @@ __all__ = [
     "Scene",
     "SceneError",
     "Selection",
+    "Selector",
+    "SelectorConfig",
     "TrafficLightState",
     "TrajectoryGMM",
     "influence",
