@@ -231,7 +231,7 @@ class FrameRecord:
         ego: the ego state.
         ego_size_lw: (2,) ego length and width.
         others: the other vehicles (snapshot without the ego).
-        selected: SUMO ids of the top-tier (conditionally predicted) agents.
+        selected: SUMO ids of the top-tier (conditionally predicted) agents, best first.
         pred_probs: (N, K) predictions (for the chosen candidate).
         pred_means: (N, K, F, 2).
         candidates_xy: (P, F, 2).
@@ -240,6 +240,7 @@ class FrameRecord:
         lane_xy: (L, P, 2) lane pieces around the ego.
         scene_agents: agents in the scene besides the ego.
         label: label of the chosen candidate (or the fallback).
+        cheap: SUMO ids of the cheap-tier agents (one prediction shared by all plans).
     """
 
     time_s: float
@@ -255,6 +256,7 @@ class FrameRecord:
     lane_xy: NDArrayFloat
     scene_agents: int = 0
     label: str = ""
+    cheap: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -1077,4 +1079,5 @@ def _frame(
         pred_probs=probs, pred_means=means, candidates_xy=out.candidates_xy, plan_xy=out.trajectory.xy,
         fallback=out.fallback, lane_xy=np.asarray(scene.lane_xy), scene_agents=int(scene.num_agents - 1),
         label=out.candidate_labels[out.chosen] if out.chosen >= 0 else out.fallback,
+        cheap=tuple(names.get(int(i), str(i)) for i in out.predictions.cheap.ids),
     )
