@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from cbp_prio.io_utils import write_json_atomic
-from planner_demo.cli import DEFAULT_WORKDIR, parse_budget
+from planner_demo.cli import DEFAULT_WORKDIR, parse_budget, parse_count, parse_duration_s, parse_seed
 from planner_demo.config import LoopConfig
 from planner_demo.predictions import CHEAP_TIERS, DEFAULT_CHEAP_TIER
 
@@ -66,9 +66,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     p = argparse.ArgumentParser(prog="python -m planner_demo.bench", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="merge")
-    p.add_argument("--episodes", type=int, default=3, help="episodes per cell (alternating)")
-    p.add_argument("--seed", type=int, default=2000)
-    p.add_argument("--duration-s", type=float, default=20.0)
+    p.add_argument("--episodes", type=parse_count, default=3, help="episodes per cell (alternating)")
+    p.add_argument("--seed", type=parse_seed, default=2000)
+    p.add_argument("--duration-s", type=parse_duration_s, default=20.0)
     p.add_argument("--a", type=parse_cell, default=("mi", 8), help="first cell, STRATEGY:BUDGET")
     p.add_argument("--b", type=parse_cell, default=("all", None), help="second cell, STRATEGY:BUDGET")
     p.add_argument("--cheap-tier", choices=CHEAP_TIERS, default=DEFAULT_CHEAP_TIER)

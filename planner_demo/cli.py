@@ -10,6 +10,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 import time
@@ -32,6 +33,12 @@ DEMO_SCENARIOS: Final = ("merge", "left_turn", "roundabout", "car_following", "r
 DEMO_DURATION_S: Final = 20.0
 EPISODE_DURATION_S: Final = 30.0
 DEFAULT_WORKDIR: Final = Path(tempfile.gettempdir()) / "cbp_prio_planner_demo"
+MIN_DURATION_S: Final = LoopConfig().sim_step_s * LoopConfig().replan_every_steps
+"""Shortest episode: one planner cycle [s]."""
+MAX_DURATION_S: Final = 3600.0
+"""Longest episode [s] (an hour of simulated traffic; the demo's are 20-30 s)."""
+SEED_LIMIT: Final = 2**31
+"""Seeds are in ``[0, SEED_LIMIT)``: SUMO's ``--seed`` is a 32-bit signed int, numpy's must be >= 0."""
 
 
 def parse_budget(text: str) -> int | None:
@@ -57,6 +64,71 @@ def parse_budget(text: str) -> int | None:
     return value
 
 
+def _parse_int(text: str, low: int, high: int | None = None) -> int:
+    """``text`` as an integer in ``[low, high)`` (no upper end when ``high`` is None)."""
+    span = f">= {low}" if high is None else f"in [{low}, {high})"
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer {span}, got {text!r}") from None
+    if value < low or (high is not None and value >= high):
+        raise argparse.ArgumentTypeError(f"must be {span}, got {value}")
+    return value
+
+
+def parse_count(text: str) -> int:
+    """A count (episodes, workers): an integer >= 1.
+
+    Args:
+        text: the command-line value.
+
+    Returns:
+        The integer.
+
+    Raises:
+        argparse.ArgumentTypeError: anything else.
+    """
+    return _parse_int(text, 1)
+
+
+def parse_seed(text: str) -> int:
+    """A seed: an integer in ``[0, SEED_LIMIT)``.
+
+    Args:
+        text: the command-line value.
+
+    Returns:
+        The integer.
+
+    Raises:
+        argparse.ArgumentTypeError: anything else.
+    """
+    return _parse_int(text, 0, SEED_LIMIT)
+
+
+def parse_duration_s(text: str) -> float:
+    """An episode length [s]: finite, in ``[MIN_DURATION_S, MAX_DURATION_S]``.
+
+    Args:
+        text: the command-line value.
+
+    Returns:
+        The length [s].
+
+    Raises:
+        argparse.ArgumentTypeError: anything else.
+    """
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (math.isfinite(value) and MIN_DURATION_S <= value <= MAX_DURATION_S):
+        raise argparse.ArgumentTypeError(
+            f"must be finite, in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s (one planner cycle to an hour), "
+            f"got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser.
 
@@ -65,13 +137,13 @@ def build_parser() -> argparse.ArgumentParser:
     """
     p = argparse.ArgumentParser(prog="python -m planner_demo", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", choices=sorted(SCENARIOS), default="merge")
-    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--episodes", type=parse_count, default=1)
     p.add_argument("--budget", type=parse_budget, default=8, help="predicted agents at most, or 'all'")
     p.add_argument("--strategy", choices=sorted(PROVIDERS), default="cv")
     p.add_argument("--cheap-tier", choices=CHEAP_TIERS, default=DEFAULT_CHEAP_TIER,
                    help="prediction of the agents outside the budget: the model's marginal or constant velocity")
-    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 per episode)")
-    p.add_argument("--duration-s", type=float, default=None,
+    p.add_argument("--seed", type=parse_seed, default=0, help="seed of the first episode (then +1 per episode)")
+    p.add_argument("--duration-s", type=parse_duration_s, default=None,
                    help=f"simulated seconds per episode (default {EPISODE_DURATION_S:.0f}; "
                    f"{DEMO_DURATION_S:.0f} with --demo)")
     p.add_argument("--json", type=Path, default=None, help="write per-episode and summary figures here")

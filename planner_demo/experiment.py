@@ -41,7 +41,7 @@ from typing import Any, Final
 import numpy as np
 
 from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic, write_text_atomic
-from planner_demo.cli import DEFAULT_WORKDIR, DEMO_SCENARIOS, parse_budget
+from planner_demo.cli import DEFAULT_WORKDIR, DEMO_SCENARIOS, parse_budget, parse_count, parse_duration_s, parse_seed
 from planner_demo.closed_loop import METRICS_VERSION, EpisodeMetrics, EpisodeResult
 from planner_demo.config import LoopConfig
 from planner_demo.predictions import CHEAP_TIERS, DEFAULT_CHEAP_TIER, PredictionProvider
@@ -428,17 +428,17 @@ def build_parser() -> argparse.ArgumentParser:
         The parser.
     """
     p = argparse.ArgumentParser(prog="python -m planner_demo.experiment", description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=100, help="episodes per cell (the same seeds in every cell)")
+    p.add_argument("--episodes", type=parse_count, default=100, help="episodes per cell (the same seeds in every cell)")
     p.add_argument("--out", type=Path, default=Path("reports/planner"))
     p.add_argument("--strategies", default=",".join(DEFAULT_STRATEGIES))
     p.add_argument("--budgets", default=",".join(DEFAULT_BUDGETS))
     p.add_argument("--scenarios", default=",".join(DEMO_SCENARIOS))
-    p.add_argument("--seed", type=int, default=1000)
-    p.add_argument("--duration-s", type=float, default=20.0)
+    p.add_argument("--seed", type=parse_seed, default=1000)
+    p.add_argument("--duration-s", type=parse_duration_s, default=20.0)
     p.add_argument("--cheap-tier", choices=CHEAP_TIERS, default=DEFAULT_CHEAP_TIER)
     p.add_argument("--workdir", type=Path, default=DEFAULT_WORKDIR)
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="ray: one task per episode")
-    p.add_argument("--workers", type=int, default=1, help="parallel episodes (local processes or Ray CPUs)")
+    p.add_argument("--workers", type=parse_count, default=1, help="parallel episodes (local processes or Ray CPUs)")
     p.add_argument("--ray-address", default=None, help="a running Ray cluster (default: start a local one)")
     p.add_argument("--title", default="Planner experiment", help="heading of the Markdown report")
     return p

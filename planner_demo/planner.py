@@ -12,7 +12,8 @@ One cycle (`PredictivePlanner.compute_planner_trajectory`):
    refinements the cheapest wins;
 5. otherwise (IPOPT failed or hit its time limit, nothing safe, no lane, any exception, a non-finite
    plan) the fallback is used and counted: comfortable braking along the current lane, or hard braking
-   when comfortable braking itself fails the safety test.
+   when comfortable braking itself fails the safety test. The fallback is re-checked: a non-finite one
+   is replaced by braking along the heading and, if that is not finite either, by standing still.
 
 Predictions come in two tiers (`planner_demo.predictions`): the top tier conditional on each
 candidate, the cheap tier (every other agent observed now) shared by all; the risk, the safety test
@@ -143,6 +144,22 @@ def project_points(path: LanePath, pts: NDArrayFloat) -> tuple[NDArrayFloat, NDA
     return s, u[:, 0] * r[:, 1] - u[:, 1] * r[:, 0]
 
 
+def standstill_plan(ego: EgoState, dt_s: float, steps: int) -> PlannedTrajectory:
+    """The last-resort plan: stay where the ego is, at speed 0 (finite for any finite `EgoState`).
+
+    Args:
+        ego: the ego state.
+        dt_s: plan step [s].
+        steps: F, plan steps.
+
+    Returns:
+        (F + 1) states at ``ego.xy``, heading ``ego.heading_rad``, speed and acceleration 0.
+    """
+    n = steps + 1
+    return PlannedTrajectory(dt_s=dt_s, xy=np.tile(ego.xy, (n, 1)), heading_rad=np.full(n, ego.heading_rad),
+                             speed_mps=np.zeros(n), accel_mps2=np.zeros(n))
+
+
 class PredictivePlanner(AbstractPlanner):
     """Candidates + predictions + IPOPT refinement + fallback (the module docstring).
 
@@ -181,8 +198,9 @@ class PredictivePlanner(AbstractPlanner):
             current_input: the planner input.
 
         Returns:
-            The plan: never raises and never non-finite (from a validated `PlannerInput`, whose
-            `EgoState` is finite, braking along the heading is always finite).
+            The plan: never raises and never non-finite. Each fallback is re-checked: the lane
+            fallback, then braking along the heading, then standing still where the ego is (finite
+            for any finite `EgoState`).
 
         Raises:
             PlannerInputError: ``current_input`` is not a `PlannerInput`.
@@ -198,10 +216,14 @@ class PredictivePlanner(AbstractPlanner):
         if not out.trajectory.is_finite():
             self.counters["non_finite_plans"] += 1
             out = self._fallback(current_input, None, None, "non_finite_plan", out.timings_ms)
+        cc = self.cfg.candidates
         if not out.trajectory.is_finite():  # the lane path itself is broken: brake along the heading
             out = replace(out, trajectory=self._braking(
-                current_input.ego, None, self.cfg.limits.comfort_brake_mps2, self.cfg.candidates.dt_s,
-                self.cfg.candidates.steps))
+                current_input.ego, None, self.cfg.limits.comfort_brake_mps2, cc.dt_s, cc.steps))
+        if not out.trajectory.is_finite():  # the braking distance overflowed: stand still
+            self.counters["non_finite_fallbacks"] += 1
+            out = replace(out, trajectory=standstill_plan(current_input.ego, cc.dt_s, cc.steps),
+                          fallback_reason=f"{out.fallback_reason}; non_finite_fallback")
         return out
 
     # -- internals -----------------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """Frozen data passed between the loop, the planner and its parts (nuplan-style planner contract).
 
-Inputs validate themselves on construction: a non-finite or mistyped field raises `PlannerInputError`
-naming the field, so the planner never sees a NaN state (and so never plans from one).
+Inputs validate themselves on construction: a non-finite, out-of-range or mistyped field raises
+`PlannerInputError` naming the field, so the planner never sees a NaN state (and so never plans from
+one) nor a speed or position out of any road's range.
 
 Shapes: F plan steps, P candidate plans.
 """
@@ -10,12 +11,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from typing import Final
 
 import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat
 from cbp_prio.scene import Scene
 from planner_demo.predictions import TieredPredictions
+
+MAX_SPEED_MPS: Final = 100.0
+"""Fastest ego state accepted [m/s] (360 km/h, above any road vehicle)."""
+MAX_ABS_POSITION_M: Final = 1e7
+"""Largest ``|x|``, ``|y|`` accepted [m] (world frames of SUMO networks and map data sets are far smaller)."""
 
 
 class PlannerInputError(ValueError):
@@ -24,7 +31,8 @@ class PlannerInputError(ValueError):
 
 @dataclass(frozen=True)
 class EgoState:
-    """The ego's kinematic state.
+    """The ego's kinematic state (finite; ``0 <= speed_mps <= MAX_SPEED_MPS``; ``|x_m|, |y_m| <=
+    MAX_ABS_POSITION_M``).
 
     Attributes:
         x_m: position x [m] (vehicle centre, world frame).
@@ -53,6 +61,12 @@ class EgoState:
                 raise PlannerInputError(f"EgoState.{f.name}: must be finite, got {float(value)}")
         if self.speed_mps < 0.0:
             raise PlannerInputError(f"EgoState.speed_mps: must be >= 0, got {self.speed_mps}")
+        if self.speed_mps > MAX_SPEED_MPS:
+            raise PlannerInputError(f"EgoState.speed_mps: must be <= {MAX_SPEED_MPS:g} m/s, got {self.speed_mps:g}")
+        for name in ("x_m", "y_m"):
+            if abs(getattr(self, name)) > MAX_ABS_POSITION_M:
+                raise PlannerInputError(
+                    f"EgoState.{name}: must be within +-{MAX_ABS_POSITION_M:g} m, got {getattr(self, name):g}")
 
     @property
     def xy(self) -> NDArrayFloat:
