@@ -320,7 +320,7 @@ class CheckpointSpec:
 
     Attributes:
         file: file name inside the models folder.
-        sha256: hex sha256 of its bytes (checked by `cbp_prio.model.train.load_model`).
+        sha256: hex sha256 of its bytes (checked by `cbp_prio.model.checkpoint.load_model`).
     """
 
     file: str

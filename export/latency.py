@@ -53,7 +53,7 @@ def compare(
     """
     import onnxruntime as ort
 
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
     from export.onnx_export import export_model
 
     sessions = []

@@ -62,9 +62,9 @@ from cbp_prio.manifest import (
     check_consistency,
     read_manifest,
 )
+from cbp_prio.model.checkpoint import load_model
 from cbp_prio.model.config import ExperimentConfig
 from cbp_prio.model.network import CBPModel
-from cbp_prio.model.train import load_model
 from cbp_prio.runtime import MARGINAL
 from cbp_prio.scene import Scene
 from cbp_prio.sources.synthetic import synthetic_scene

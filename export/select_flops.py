@@ -22,8 +22,8 @@ from typing import Any
 GROUPS: tuple[tuple[str, str], ...] = (
     ("encoder", "model.lane_encoder model.lane_pos model.history_in model.lstm model.agent_in model.agent_lane "
      "model.agent_agent"),
-    ("query encoder + fusion", "model.query_encoder model.fuse model.conflict_in"),
-    ("decoders (first + refined)", "model.decoder1 model.decoder2 model.pair_gain"),
+    ("query encoder + fusion", "model.query_encoder model.fuse"),
+    ("decoders (first + refined)", "model.decoder1 model.decoder2"),
     ("GNN refinement", "model.traj_summary model.edge_bias model.edge_value model.gnn_attn model.gnn_ff"),
 )
 """Module-name prefixes (inside `SelectGraph`) of the reported groups; the rest is "other": products outside
@@ -75,7 +75,7 @@ def select_flops(models: str | Path, agents: Sequence[int] = (64, 128), budget: 
 
     from cbp_prio.bench.select import load_average
     from cbp_prio.features import ENCODER_INPUTS, build_features, stack_features
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
     from cbp_prio.sources.synthetic import synthetic_scene
     from export.select_graph import SelectGraph
 

@@ -642,7 +642,7 @@ def add_to_models_dir(
 
     from cbp_prio.fast_select import FusedSelect
     from cbp_prio.io_utils import write_json_atomic
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
     from cbp_prio.runtime import Predictor
 
     root = Path(models_dir)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from cbp_prio.features import ENCODER_INPUTS
-from cbp_prio.model.train import load_model
+from cbp_prio.model.checkpoint import load_model
 from cbp_prio.runtime import QUERY_HEAD_INPUTS, Predictor
 
 TORCH_VERSION_TAG = "+torch"

@@ -28,8 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--egos-per-cut", type=int, default=4, help="egos cut at one time step of a simulation")
     parser.add_argument("--removals", type=int, default=20, help="REMOVE branches: the agents nearest the ego")
     parser.add_argument("--no-ego-plans", action="store_true", help="skip the ego plans (brake, accelerate, ...)")
-    parser.add_argument("--sampled-plans", type=int, default=0,
-                        help="sampled speed-profile ego plans per scene (delay, target speed, ramp)")
     add_threshold_arguments(parser)
     add_executor_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -55,16 +53,13 @@ def run(args: argparse.Namespace) -> int:
     from cbp_prio.sources.sumo.generate import TEST_SEED_MIN, GenerateConfig, run_rate
     from cbp_prio.sources.sumo.scenes import CutConfig
 
-    if args.scenes <= 0 or args.shard_size <= 0 or args.seed < 0 or args.removals < 0 or args.egos_per_cut <= 0 \
-            or args.sampled_plans < 0:
-        raise SystemExit("--scenes, --shard-size, --egos-per-cut must be positive; --seed, --removals, "
-                         "--sampled-plans >= 0")
+    if args.scenes <= 0 or args.shard_size <= 0 or args.seed < 0 or args.removals < 0 or args.egos_per_cut <= 0:
+        raise SystemExit("--scenes, --shard-size, --egos-per-cut must be positive; --seed, --removals >= 0")
     role = "held-out" if args.seed >= TEST_SEED_MIN else "training"
     base = GenerateConfig(scenes=args.scenes, seed=args.seed, shard_size=args.shard_size,
                           cut=CutConfig(egos_per_cut=args.egos_per_cut))
     cfg = CounterfactualConfig(base=base, interventions=replace(
-        InterventionConfig(), max_removals=args.removals, ego_plans=not args.no_ego_plans,
-        sampled_plans=args.sampled_plans))
+        InterventionConfig(), max_removals=args.removals, ego_plans=not args.no_ego_plans))
     print(f"counterfactual {role} scenes: {args.scenes} into {args.out} (seed {args.seed}, "
           f"{args.workers} workers, executor {args.executor})")
     index = generate_counterfactuals(args.out, cfg, workers=args.workers, progress=not args.no_progress,

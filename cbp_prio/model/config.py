@@ -38,28 +38,10 @@ class ModelConfig:
         query_relative: the query encoder also sees, per query step, the query's position relative
             to the target's constant-velocity position at the same time (time-aligned gap) and the
             query's deviation from its own constant velocity, both in the target's frame
-            (issue 15; False is the legacy encoding of the Table I fusion runs).
+            (False: the legacy encoding of the Table I fusion runs).
         query_offset_lags: number of lags (0, 1 s, 2 s, ...) of the query's along-path progress
-            deviation that each mode's along-track mean may copy with decoded gains (issue 15; 0 is
-            the legacy decoder of the Table I fusion runs).
-        mode_compat: each refined mode's probability is re-weighted by its geometric compatibility
-            with the query: a small MLP (zero-initialised output) reads, at the GNN summary steps, the
-            query's position relative to the mode's (stop-gradient) mean in the target's frame and a
-            closeness kernel, and adds a logit per mode (a target mode that drives through where the
-            query will be becomes unlikely). False: the decoder of every model before 2026-12-20.
-        query_conflict: the query encoder also reads explicit conflict-timing features per (query,
-            target) (`cbp_prio.model.network.conflict_features`): where and when the query passes
-            closest to the target's forward path, when the target would get there at constant speed,
-            and the closest time-aligned gap; through a zero-initialised linear layer added to the
-            encoder's first layer (a warm start begins at the model without it). Needs
-            ``query_relative``. False: every model trained before the option existed.
-        query_pair_gate: the copy gains of the query-progress term also get a learned function of
-            the pair's relation (`cbp_prio.model.network.pair_relation_features`: soft "the query
-            is the target's in-lane leader / follower now" and "the query's path enters the
-            target's lane ahead", from inputs known at inference), through a zero-initialised
-            linear layer added to the refined decoding's gains (a warm start begins at the model
-            without it). Needs ``query_offset_lags`` > 0. False: every model trained before the
-            option existed.
+            deviation that each mode's along-track mean may copy with decoded gains (0: the legacy
+            decoder of the Table I fusion runs).
     """
 
     hidden: int = 96
@@ -75,9 +57,6 @@ class ModelConfig:
     log_sigma_max: float = 4.0
     query_relative: bool = True
     query_offset_lags: int = 3
-    mode_compat: bool = False
-    query_conflict: bool = False
-    query_pair_gate: bool = False
 
 
 @dataclass(frozen=True)
@@ -90,13 +69,8 @@ class LossConfig:
         overlap_stride: time subsampling of the overlap loss (steps).
         first_decoding_weight: weight of the NLL of the decoding before GNN refinement.
         step_mean: the closest mode's trajectory NLL is averaged over valid steps instead of
-            summed, so the mode-probability term is not outweighed 40:1 (issue 15; False is the
+            summed, so the mode-probability term is not outweighed 40:1 (False: the
             legacy loss of the Table I fusion runs).
-        surprise_weight: ``a`` of the conditional rows' weights ``1 + a (r - 1)``, ``r`` the row's
-            query surprise (the marginal row's wADE of the query agent against the query's
-            trajectory) over the batch mean, clipped to [0.25, 4]: rows whose query tells the model
-            something it did not expect count more (`cbp_prio.model.train.surprise_weights`; 0: every
-            row counts the same, the loss of every model trained before the option existed).
     """
 
     overlap_weight: float = 0.0
@@ -104,7 +78,6 @@ class LossConfig:
     overlap_stride: int = 4
     first_decoding_weight: float = 0.5
     step_mean: bool = True
-    surprise_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -117,8 +90,8 @@ class TrainConfig:
         learning_rate: peak Adam learning rate.
         weight_decay: AdamW weight decay.
         warmup_steps: linear warm-up steps; cosine decay afterwards.
-        grad_clip: gradient-norm clip (set at the measured scale: issue 15 measured norms of the
-            step-mean loss; see docs/model.md).
+        grad_clip: gradient-norm clip, at the scale of the step-mean loss's measured gradient norms
+            (docs/model.md).
         max_targets: predicted vehicles per sample (nearest the ego), per the paper 20.
         conditional_fraction: with one query per scene, the share of samples with a ground-truth
             query (95% per the paper).
@@ -129,10 +102,6 @@ class TrainConfig:
             vehicles that lead, follow or cross a target (`cbp_prio.model.pairs`); the rest uniform.
         interventional_fraction: share of every batch drawn from the interventional data
             (counterfactual ego-plan branches); 0 trains on ordinary scenes only.
-        new_module_lr_scale: learning-rate multiplier of the modules a warm start adds at their
-            initial values (`cbp_prio.model.train` ``--init-from`` a model without ``mode_compat``,
-            ``query_conflict`` or ``query_pair_gate``):
-            a zero-initialised head learns from scratch while the rest is only fine-tuned.
         checkpoint_every: steps between atomic checkpoints.
         log_every: steps between metrics-log lines.
         seed: seed of parameters and sampling.
@@ -151,7 +120,6 @@ class TrainConfig:
     ego_query_fraction: float = 0.5
     interacting_query_fraction: float = 0.5
     interventional_fraction: float = 0.0
-    new_module_lr_scale: float = 1.0
     checkpoint_every: int = 250
     log_every: int = 25
     seed: int = 0
@@ -190,9 +158,6 @@ LEGACY: dict[str, dict[str, Any]] = {
     "model": {
         "query_relative": False,
         "query_offset_lags": 0,
-        "mode_compat": False,
-        "query_conflict": False,
-        "query_pair_gate": False,
     },
     "loss": {"step_mean": False},
     "train": {
@@ -202,4 +167,5 @@ LEGACY: dict[str, dict[str, Any]] = {
         "interventional_fraction": 0.0,
     },
 }
-"""Values of the fields added by issue 15 that reproduce checkpoints written before them."""
+"""Values of the fields added with the current recipe that reproduce checkpoints written before them
+(the Table I fusion runs, ``--legacy-recipe``)."""

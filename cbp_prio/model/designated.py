@@ -205,7 +205,7 @@ def evaluate_designated(
     Returns:
         The summary of `summarise_designated` plus ``model``, ``data``, ``convention``, ``targets``.
     """
-    from cbp_prio.model.train import data_summary, load_model
+    from cbp_prio.model.checkpoint import data_summary, load_model
 
     if convention not in DESIGNATED_CONVENTIONS:
         raise ValueError(f"--targets designated needs --convention av2 or womd, got {convention!r}")

@@ -6,7 +6,7 @@ target's conditional prediction given q's ground-truth future and its marginal p
 scored with wADE^6, minADE^6, minFDE^6 and miss rate (`cbp_prio.metrics`), as is a
 constant-velocity baseline.
 
-Controls (issue 15): ``conditional_shuffled`` gives the same query agent another vehicle's true
+Controls: ``conditional_shuffled`` gives the same query agent another vehicle's true
 motion (a model that reads the query's content gets worse, one that only reads which agent is the
 query does not); ``by_pair_type`` splits the pairs into in-lane leader/follower, crossing paths and
 other (`cbp_prio.model.pairs`); ``brake_test`` replaces an in-lane leader's future with a 4 m/s²
@@ -596,7 +596,7 @@ def evaluate(
     """
     from itertools import islice
 
-    from cbp_prio.model.train import data_summary, load_model
+    from cbp_prio.model.checkpoint import data_summary, load_model
 
     model, _, _ = load_model(model_path)
     scenes: Iterator[Scene] = iter_stratified(data_dir)

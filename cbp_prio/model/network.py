@@ -40,16 +40,6 @@ from cbp_prio.model.config import Fusion, ModelConfig
 _MASK_NEG = -1e4
 QUERY_LAG_STEPS = 5
 """Steps between the lags of the query-progress term (1 s at 5 Hz)."""
-COMPAT_HIDDEN = 32
-"""Width of the query-mode compatibility MLP (``ModelConfig.mode_compat``)."""
-COMPAT_RADIUS_M = 2.5
-"""Length scale of the compatibility's closeness kernel exp(-d^2 / (2 r^2)) [m]."""
-CONFLICT_FEATURES = 9
-"""Per (query, target) features of `conflict_features` (``ModelConfig.query_conflict``)."""
-CONFLICT_SOFTMIN_M = 2.0
-"""Temperature of the soft minimum over query steps in `conflict_features` [m]."""
-PAIR_FEATURES = 6
-"""Per (query, target) features of `pair_relation_features` (``ModelConfig.query_pair_gate``)."""
 
 
 @dataclass(frozen=True)
@@ -83,84 +73,6 @@ def _to_local(xy: Tensor, origin: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
     x = d[..., 0] * cos + d[..., 1] * sin
     y = -d[..., 0] * sin + d[..., 1] * cos
     return torch.stack([x, y], dim=-1)
-
-
-def conflict_features(rel: Tensor, gap: Tensor, t_s: Tensor, tgt_speed: Tensor) -> Tensor:
-    """Conflict timing of each (query, target) pair: where, when and how close the query passes.
-
-    Soft minima over the query steps (temperature `CONFLICT_SOFTMIN_M`) of two distances, both in the
-    target's frame: to the target's forward path (the ray along its heading: |y| ahead of it, the
-    distance to its position behind it) and the time-aligned gap to its constant-velocity position.
-
-    Args:
-        rel: (B, Q, N, F', 2) query positions in each target's frame [m].
-        gap: (B, Q, N, F', 2) query minus the target's constant-velocity position at the same time [m].
-        t_s: (F',) times of the query steps [s].
-        tgt_speed: (B, N) target speeds [m/s].
-
-    Returns:
-        (B, Q, N, 9): path distance / 10 m, along-path position / 50 m, the query's time there / 8 s,
-        tanh((query time - the target's constant-speed time there) / 3 s), closeness
-        exp(-d^2 / (2 * 2.5^2)) of the path distance, gap distance / 10 m, its time / 8 s, and the
-        gap's x, y there / 10 m.
-    """
-    x, y = rel[..., 0], rel[..., 1]
-    d_path = torch.where(x > 0, y.abs(), torch.sqrt(x * x + y * y + 1e-6))
-    w = torch.softmax(-d_path / CONFLICT_SOFTMIN_M, dim=-1)  # (B, Q, N, F')
-    r = (w * d_path).sum(-1)
-    x_at = (w * x).sum(-1)
-    t_q = (w * t_s).sum(-1)
-    t_tgt = x_at.clamp(min=0.0) / tgt_speed[:, None, :].clamp(min=1.0)
-    d_gap = torch.sqrt((gap * gap).sum(-1) + 1e-6)
-    w2 = torch.softmax(-d_gap / CONFLICT_SOFTMIN_M, dim=-1)
-    g_at = (w2[..., None] * gap).sum(-2)  # (B, Q, N, 2)
-    parts = [
-        r / 10.0,
-        x_at / 50.0,
-        t_q / 8.0,
-        torch.tanh((t_q - t_tgt) / 3.0),
-        torch.exp(r * r * (-0.5 / COMPAT_RADIUS_M**2)),
-        (w2 * d_gap).sum(-1) / 10.0,
-        (w2 * t_s).sum(-1) / 8.0,
-    ]
-    return torch.cat([torch.stack(parts, dim=-1), g_at / 10.0], dim=-1)
-
-
-def _soft_between(x: Tensor, lo: float, hi: float, width_lo: float, width_hi: float) -> Tensor:
-    """Soft indicator of ``lo < x <= hi``: sigmoid((x - lo) / width_lo) * sigmoid((hi - x) / width_hi)."""
-    return torch.sigmoid((x - lo) / width_lo) * torch.sigmoid((hi - x) / width_hi)
-
-
-def pair_relation_features(q_now: Tensor, d_heading: Tensor, rel: Tensor) -> Tensor:
-    """Soft in-lane relations of each (query, target) pair, from what is known at inference.
-
-    The definitions of `cbp_prio.model.pairs` (``PairConfig``'s defaults) with soft edges and without
-    the target's future (unknown at inference): "the query leads the target in lane" is the query
-    3-50 m ahead in the target's frame, within 1.75 m laterally, heading within 30 degrees; "the
-    query follows" the same with the target ahead of the query; "the query's path enters the target's
-    lane ahead" is its closest approach over the query steps to the lane ahead of the target.
-
-    Args:
-        q_now: (B, Q, N, 2) the query agent's current position in each target's frame [m].
-        d_heading: (B, Q, N) the query agent's heading minus the target's [rad].
-        rel: (B, Q, N, F', 2) the query's future positions in each target's frame [m].
-
-    Returns:
-        (B, Q, N, 6): leads, follows, path-ahead (each in [0, 1]), and each of them times its
-        along-track distance / 50 m (the gap now; for the path, where it enters).
-    """
-    dx, dy = q_now[..., 0], q_now[..., 1]
-    aligned = torch.sigmoid((torch.cos(d_heading) - math.cos(math.pi / 6)) / 0.05)
-    in_lane = torch.sigmoid((1.75 - dy.abs()) / 0.5) * aligned
-    leads = _soft_between(dx, 3.0, 50.0, 1.0, 5.0) * in_lane
-    follows = _soft_between(-dx, 3.0, 50.0, 1.0, 5.0) * in_lane
-    x, y = rel[..., 0], rel[..., 1]
-    ahead = _soft_between(x, 3.0, 50.0, 1.0, 5.0) * torch.sigmoid((1.75 - y.abs()) / 0.5)  # (B, Q, N, F')
-    path = ahead.amax(dim=-1)
-    x_at = (torch.softmax(10.0 * ahead, dim=-1) * x).sum(-1)
-    return torch.stack(
-        [leads, follows, path, leads * dx / 50.0, follows * (-dx) / 50.0, path * x_at / 50.0], dim=-1
-    )
 
 
 def _polynomial_basis(steps: int, degree: int, constant: bool) -> np.ndarray:
@@ -274,9 +186,6 @@ class CBPModel(nn.Module):
     sigma_basis: Tensor
     time_s: Tensor
     summary_index: Tensor
-    mode_compat: nn.Sequential  # only with ``config.mode_compat``
-    conflict_in: nn.Linear  # only with ``config.query_conflict``
-    pair_gain: nn.Linear  # only with ``config.query_pair_gate``
 
     def __init__(self, config: ModelConfig, features: FeatureConfig) -> None:
         super().__init__()
@@ -301,14 +210,6 @@ class CBPModel(nn.Module):
         if config.fusion != Fusion.NONE:
             q_dim = (6 if config.query_relative else 2) * q_steps + 4 + D
             self.query_encoder = _mlp(q_dim, 2 * D, D)
-            if config.query_conflict:
-                if not config.query_relative:
-                    raise ValueError("ModelConfig.query_conflict needs query_relative")
-                # added to the encoder's first layer; zero: starts as the model without it
-                self.conflict_in = nn.Linear(CONFLICT_FEATURES, 2 * D)
-                with torch.no_grad():
-                    self.conflict_in.weight.zero_()
-                    self.conflict_in.bias.zero_()
         if config.fusion in (Fusion.EARLY, Fusion.EARLY_LATE):
             self.fuse = nn.Sequential(nn.LayerNorm(D), _mlp(D, 2 * D, D))
         # decoder
@@ -332,14 +233,6 @@ class CBPModel(nn.Module):
                     assert isinstance(last, nn.Linear)
                     last.weight[gains] = 0.0
                     last.bias[gains] = 0.0
-        if config.query_pair_gate:
-            if not self.n_lags:
-                raise ValueError("ModelConfig.query_pair_gate needs query_offset_lags > 0 (and a fusion)")
-            # pair relation -> a copy gain per mode and lag; zero: starts as the model without it
-            # (no bias: a pair without a relation keeps the decoded gains)
-            self.pair_gain = nn.Linear(PAIR_FEATURES, K * self.n_lags, bias=False)
-            with torch.no_grad():
-                self.pair_gain.weight.zero_()
         # GNN refinement
         self.summary_steps = 10
         self.register_buffer(
@@ -351,14 +244,6 @@ class CBPModel(nn.Module):
         self.gnn_norm = nn.LayerNorm(D)
         self.gnn_attn = MaskedAttention(D, config.heads)
         self.gnn_ff = nn.Sequential(nn.LayerNorm(D), _mlp(D, 2 * D, D))
-        if config.mode_compat and config.fusion != Fusion.NONE:
-            # query-mode compatibility -> a logit per refined mode; zero output: starts as the model without it
-            self.mode_compat = _mlp(3 * self.summary_steps, COMPAT_HIDDEN, 1)
-            out_layer = self.mode_compat[2]
-            assert isinstance(out_layer, nn.Linear)
-            with torch.no_grad():
-                out_layer.weight.zero_()
-                out_layer.bias.zero_()
 
     def forward(
         self,
@@ -494,9 +379,6 @@ class CBPModel(nn.Module):
         fusion = self.config.fusion
         q_feat = None
         progress: Tensor | None = None
-        q_sum_local: Tensor | None = None
-        compat_gate: Tensor | None = None
-        pair_feat: Tensor | None = None
         if fusion != Fusion.NONE:
             stride = self.config.query_stride
             q_pts = query_xy[:, :, stride - 1 :: stride, :]  # (B, Q, F', 2)
@@ -537,23 +419,11 @@ class CBPModel(nn.Module):
             g = geom.shape[-1]
             pre = nn.functional.linear(geom, enc_in.weight[:, :g], enc_in.bias)
             pre = pre + nn.functional.linear(q_emb, enc_in.weight[:, g:])[:, :, None, :]
-            if self.config.query_conflict:
-                pre = pre + self.conflict_in(conflict_features(rel, gap, t_q, tgt_speed))
             conditional = (query_agent >= 0).to(agent_emb.dtype)[:, :, None, None]
             q_feat = self.query_encoder[2](torch.relu(pre)) * conditional
             if self.n_lags:
                 progress = self._query_progress(query_xy, q_xy, torch.gather(agent_speed, 1, q_idx))
                 progress = progress * conditional  # (B, Q, F, lags)
-            if self.config.query_pair_gate:
-                d_heading = torch.gather(agent_heading, 1, q_idx)[:, :, None] - tgt_heading[:, None, :]
-                gate = conditional[..., 0] * (1.0 - is_self)  # (B, Q, N): no relation to itself
-                pair_feat = pair_relation_features(q_now, d_heading, rel) * gate[..., None]
-            if self.config.mode_compat:
-                q_sum = query_xy[:, :, self.summary_index, :]  # (B, Q, S, 2)
-                q_sum_local = _to_local(
-                    q_sum[:, :, None], tgt_xy[:, None, :, None, :], cos[:, None, :, None], sin[:, None, :, None]
-                )  # (B, Q, N, S, 2), target frame
-                compat_gate = conditional[..., 0] * (1.0 - is_self)  # (B, Q, N)
 
         if q_feat is not None and fusion in (Fusion.EARLY, Fusion.EARLY_LATE):
             h = tgt_emb[:, None].expand(B, Q, N, D)
@@ -602,38 +472,8 @@ class CBPModel(nn.Module):
         node = node + msg.reshape(B, Q, N, D)
         node = node + self.gnn_ff(node)
         raw2 = self._raw(self.decoder2, node)
-        if pair_feat is not None:
-            s_end = 1 + self.n_mean + self.n_sigma
-            extra = self.pair_gain(pair_feat).reshape(B, Q, N, self.config.num_modes, self.n_lags)
-            raw2 = torch.cat([raw2[..., :s_end], raw2[..., s_end:] + extra], dim=-1)
-        if q_sum_local is not None and compat_gate is not None:
-            raw2 = self._compat_logits(raw2, tgt_speed, progress, q_sum_local, compat_gate)
         refined = self._gmm_from_raw(raw2, tgt_xy, cos, sin, tgt_speed, progress, decode_steps)
         return refined, first
-
-    def _compat_logits(
-        self, raw: Tensor, speed: Tensor, progress: Tensor | None, q_local: Tensor, gate: Tensor
-    ) -> Tensor:
-        """Add to each mode's logit a learned function of its compatibility with the query.
-
-        Args:
-            raw: (B, Q, N, K, C) raw decoder outputs (logit first).
-            speed: (B, N) target speeds [m/s].
-            progress: (B, Q, F, lags) query-progress term or None.
-            q_local: (B, Q, N, S, 2) the query at the summary steps in each target's frame [m].
-            gate: (B, Q, N) 1 where the row is conditional and the target is not the query agent.
-
-        Returns:
-            ``raw`` with the logits shifted, (B, Q, N, K, C). The mode means enter without gradient:
-            the compatibility re-weights modes, it does not move them.
-        """
-        means = self._local_means(raw, speed, self.summary_index, progress).detach()  # (B, Q, N, K, S, 2)
-        d = q_local[:, :, :, None] - means
-        close = torch.exp((d * d).sum(-1) * (-0.5 / COMPAT_RADIUS_M**2))  # (B, Q, N, K, S)
-        B, Q, N, K = raw.shape[0], raw.shape[1], raw.shape[2], raw.shape[3]
-        feat = torch.cat([d.reshape(B, Q, N, K, -1) / 10.0, close], dim=-1)
-        delta = self.mode_compat(feat)[..., 0] * gate[..., None]  # (B, Q, N, K)
-        return torch.cat([raw[..., :1] + delta[..., None], raw[..., 1:]], dim=-1)
 
     def _raw(self, decoder: nn.Module, h: Tensor) -> Tensor:
         """h (B, Q, N, D) → raw decoder outputs (B, Q, N, K, 1 + mean + sigma coefficients)."""

@@ -9,7 +9,6 @@ checkpoints and the metrics log.
 from __future__ import annotations
 
 import datetime
-import io
 import json
 import math
 import os
@@ -17,24 +16,28 @@ import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Final
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from cbp_prio.errors import ModelFileError
 from cbp_prio.features import ENCODER_INPUTS
-from cbp_prio.io_utils import atomic_path, sha256_bytes
-from cbp_prio.manifest import MANIFEST_FILE, read_manifest
-from cbp_prio.model.config import ExperimentConfig, ModelConfig
+from cbp_prio.model.checkpoint import (
+    CHECKPOINT_NAME,
+    MODEL_NAME,
+    config_from_checkpoint,
+    data_summary,
+    load_model,
+    load_weights_only,
+    save_atomic,
+)
+from cbp_prio.model.config import ExperimentConfig
 from cbp_prio.model.data import FeatureArrays, concat_batches, sample_batch
 from cbp_prio.model.losses import closest_mode_nll, overlap_loss
 from cbp_prio.model.network import CBPModel, GMMTensors
 from cbp_prio.scene import Scene
 
-CHECKPOINT_NAME = "checkpoint.pt"
-MODEL_NAME = "model.pt"
 METRICS_NAME = "metrics.jsonl"
 MODEL_INPUT_NAMES = (
     *ENCODER_INPUTS,
@@ -51,54 +54,8 @@ def to_tensors(batch: dict[str, np.ndarray]) -> dict[str, Tensor]:
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
 
 
-SURPRISE_CLIP = (0.25, 4.0)
-"""Range of a row's query surprise over the batch mean in `surprise_weights`."""
-
-
-def surprise_weights(refined: GMMTensors, batch: dict[str, Tensor], strength: float) -> Tensor:
-    """Per-row loss weights from how surprising each row's query is (``LossConfig.surprise_weight``).
-
-    A conditional row's surprise is the wADE of the marginal row's (row 0) prediction of the query
-    agent against the query trajectory: what the query tells the model beyond the scene. Its ratio
-    ``r`` to the batch mean, clipped to `SURPRISE_CLIP`, gives the weight ``1 + strength (r - 1)``.
-    The marginal row, rows whose query agent is not predicted in the marginal row, and batches
-    without a marginal row 0 get weight 1. No gradient flows through the weights.
-
-    Args:
-        refined: the refined GMM (B, Q, N, ...) of the batch.
-        batch: the batch tensors (``query_agent`` (B, Q), ``query_xy`` (B, Q, F, 2),
-            ``predict_index`` (B, N), ``predict_valid`` (B, N)).
-        strength: ``a`` above (0: all weights 1).
-
-    Returns:
-        (B, Q) weights.
-    """
-    qa = batch["query_agent"]
-    weights = torch.ones(qa.shape, dtype=refined.means.dtype)
-    if strength == 0.0 or qa.shape[1] < 2:
-        return weights
-    with torch.no_grad():
-        match = (batch["predict_index"][:, None, :] == qa[:, :, None]) & (qa[:, :, None] >= 0)
-        match = match & (batch["predict_valid"][:, None, :] > 0) & (qa[:, :1, None] < 0)  # (B, Q, N)
-        probs = torch.softmax(refined.logits[:, 0], dim=-1)  # (B, N, K)
-        err = torch.linalg.vector_norm(
-            refined.means[:, :1] - batch["query_xy"][:, :, None, None], dim=-1
-        ).mean(-1)  # (B, Q, N, K)
-        wade = (probs[:, None] * err).sum(-1)  # (B, Q, N)
-        found = match.any(-1)  # (B, Q)
-        if not bool(found.any()):
-            return weights
-        surprise = (wade * match).sum(-1)  # (B, Q)
-        ratio = (surprise / surprise[found].mean().clamp(min=1e-6)).clamp(*SURPRISE_CLIP)
-        return torch.where(found, 1.0 + strength * (ratio - 1.0), weights)
-
-
-def _gmm_nll(
-    gmm: GMMTensors, target_xy: Tensor, target_valid: Tensor, step_mean: bool, row_weights: Tensor | None = None
-) -> Tensor:
-    """Mean closest-mode NLL over rows with a valid step; target tensors broadcast to (B, Q, N, ...).
-
-    ``row_weights`` (B, Q) scales each query row's losses (the mean still divides by the row count)."""
+def _gmm_nll(gmm: GMMTensors, target_xy: Tensor, target_valid: Tensor, step_mean: bool) -> Tensor:
+    """Mean closest-mode NLL over rows with a valid step; target tensors broadcast to (B, Q, N, ...)."""
     B, Q, N, K, F, _ = gmm.means.shape
     nll, _ = closest_mode_nll(
         gmm.logits.reshape(-1, K),
@@ -110,8 +67,6 @@ def _gmm_nll(
         step_mean=step_mean,
     )
     rows = (target_valid.expand(B, Q, N, F).reshape(-1, F).sum(-1) > 0).to(nll.dtype)
-    if row_weights is not None:
-        nll = nll.reshape(B, Q, N) * row_weights[:, :, None]
     return nll.sum() / rows.sum().clamp(min=1.0)
 
 
@@ -137,8 +92,7 @@ def compute_loss(
     if tgt_valid.dim() == 3:
         tgt_valid = tgt_valid[:, None]
     lc = config.loss
-    row_w = surprise_weights(refined, batch, lc.surprise_weight) if lc.surprise_weight else None
-    nll2 = _gmm_nll(refined, tgt_xy, tgt_valid, lc.step_mean, row_w)
+    nll2 = _gmm_nll(refined, tgt_xy, tgt_valid, lc.step_mean)
     nll1 = _gmm_nll(first, tgt_xy, tgt_valid, lc.step_mean)
     B, Q, N, K, F, _ = refined.means.shape
     loss = nll2 + lc.first_decoding_weight * nll1
@@ -177,11 +131,6 @@ def compute_loss(
         "wade_marginal": masked_mean(wade_rows, rows * (1 - cond)),
         "wade_conditional": masked_mean(wade_rows, rows * cond),
     }
-
-
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
 
 
 def _batch(
@@ -312,148 +261,10 @@ def _lr(step: int, config: ExperimentConfig) -> float:
     return tc.learning_rate * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
 
 
-def data_summary(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """What a model was trained or evaluated on: the generator's arguments, seeds and counts.
-
-    Args:
-        data_dir: a folder written by ``cbp-prio generate``.
-
-    Returns:
-        ``{"dir", "arguments", "seed_policy", "summary"}`` from its ``index.json``.
-    """
-    from cbp_prio.sources.shards import load_index
-
-    index = load_index(data_dir)
-    return {
-        "dir": str(data_dir),
-        "arguments": index.get("arguments"),
-        "seed_policy": index.get("seed_policy"),
-        "summary": index.get("summary"),
-    }
-
-
 def build_model(config: ExperimentConfig) -> CBPModel:
     """A freshly initialised model, seeded by the training seed."""
     torch.manual_seed(config.train.seed)
     return CBPModel(config.model, config.features)
-
-
-def _load_weights_only(source: Path | io.BytesIO, path: Path) -> Any:
-    """``torch.load(weights_only=True)`` on CPU: a crafted pickle cannot run code (defect 6).
-
-    Args:
-        source: the file or its bytes.
-        path: the file's path, for the error message.
-
-    Returns:
-        The unpickled tensors and plain data.
-
-    Raises:
-        ModelFileError: disallowed or corrupt content (torch raises UnpicklingError / RuntimeError).
-    """
-    try:
-        return torch.load(source, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ModelFileError(f"{path}: not a weights-only checkpoint ({type(e).__name__}: {e})") from e
-
-
-def checkpoint_file(path: str | os.PathLike[str]) -> Path:
-    """The checkpoint a ``--model``-style argument names: the file itself, or ``model.pt`` in a folder.
-
-    Args:
-        path: a ``model.pt``/``checkpoint.pt`` file, or a run/models folder holding ``model.pt``.
-
-    Returns:
-        The file's path.
-
-    Raises:
-        FileNotFoundError: no such checkpoint.
-    """
-    p = Path(path)
-    if p.is_dir():
-        p = p / MODEL_NAME
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: no model checkpoint")
-    return p
-
-
-def load_model(
-    path: str | os.PathLike[str], expected_sha256: str | None = None
-) -> tuple[CBPModel, ExperimentConfig, dict[str, Any]]:
-    """Load a `model.pt` or `checkpoint.pt` safely: tensors and plain data only, hash checked where known.
-
-    The file is read with ``torch.load(weights_only=True)`` (a crafted pickle cannot run code). Its
-    sha256 must equal ``expected_sha256`` when given, else the ``checkpoint.sha256`` of a
-    ``manifest.json`` beside it that names this file (a models folder, e.g. the shipped model).
-
-    Args:
-        path: the file, or a run/models folder holding ``model.pt``.
-        expected_sha256: hex sha256 the file must have (None: from a manifest beside it, if any).
-
-    Returns:
-        The model in eval mode, its config, and the file's metadata dict.
-
-    Raises:
-        FileNotFoundError: no such checkpoint.
-        ModelFileError: the hash does not match, or the file is not a loadable weights-only checkpoint.
-    """
-    p = checkpoint_file(path)
-    data = p.read_bytes()
-    expected, source = expected_sha256, "the expected sha256"
-    beside = p.parent / MANIFEST_FILE
-    if expected is None and beside.is_file():
-        manifest = read_manifest(p.parent)
-        if manifest.checkpoint is not None and manifest.checkpoint.file == p.name:
-            expected, source = manifest.checkpoint.sha256, f"checkpoint.sha256 of {beside}"
-    digest = sha256_bytes(data)
-    if expected is not None and digest != expected:
-        raise ModelFileError(
-            f"{p}: sha256 {digest[:16]}... does not match {source} {expected[:16]}... (corrupt or replaced checkpoint)"
-        )
-    blob = _load_weights_only(io.BytesIO(data), p)
-    if not isinstance(blob, dict) or "config" not in blob or "model" not in blob:
-        raise ModelFileError(f"{p}: not a cbp-prio checkpoint (needs 'config' and 'model' entries)")
-    config = ExperimentConfig.from_dict(blob["config"])
-    model = CBPModel(config.model, config.features)
-    model.load_state_dict(blob["model"])
-    model.eval()
-    return model, config, blob.get("meta", {})
-
-
-ADDED_MODULES: Final = {"mode_compat": "mode_compat", "query_conflict": "conflict_in", "query_pair_gate": "pair_gain"}
-"""`ModelConfig` switches that only add a zero-initialised module -> that module's attribute on `CBPModel`."""
-
-
-def _warm_start_additions(old: ModelConfig, new: ModelConfig) -> tuple[str, ...] | None:
-    """Parameter-name prefixes a warm start from ``old`` to ``new`` may leave at their initial values.
-
-    The configs must be equal except for switches that only add zero-initialised modules (so the warm
-    started model computes exactly what ``old`` did at step 0): ``mode_compat``, ``query_conflict``
-    and ``query_pair_gate`` False -> True.
-
-    Returns:
-        The prefixes (empty for equal configs), or None where the warm start is impossible.
-    """
-    switches = {name: f"{module}." for name, module in ADDED_MODULES.items()}
-    added = tuple(p for name, p in switches.items() if not getattr(old, name) and getattr(new, name))
-    if replace(old, **{name: getattr(new, name) for name in switches}) != new:
-        return None
-    if any(getattr(old, name) and not getattr(new, name) for name in switches):
-        return None
-    return added
-
-
-def _param_groups(model: torch.nn.Module, added: tuple[str, ...], scale: float) -> list[dict[str, Any]]:
-    """The optimiser's parameter groups: the warm start's added modules (names starting with one of
-    ``added``) get ``lr_scale = scale``, everything else 1 (one group when nothing was added)."""
-    new: list[torch.nn.Parameter] = []
-    base: list[torch.nn.Parameter] = []
-    for name, param in model.named_parameters():
-        (new if name.startswith(added) else base).append(param)  # startswith(()) is False
-    groups: list[dict[str, Any]] = [{"params": base, "lr_scale": 1.0}]
-    if new:
-        groups.append({"params": new, "lr_scale": float(scale)})
-    return groups
 
 
 def train(
@@ -533,32 +344,23 @@ def train(
 
     model = build_model(config)
     prior: dict[str, Any] = {}
-    added: tuple[str, ...] = ()
     if init_from is not None:
         init_model, init_config, prior = load_model(init_from)
-        prefixes = _warm_start_additions(init_config.model, config.model)
-        if prefixes is None:
+        if init_config.model != config.model:
             raise ValueError(f"{init_from}: model config differs from the one given; cannot warm start")
-        added = prefixes
-        missing, unexpected = model.load_state_dict(init_model.state_dict(), strict=False)
-        if unexpected or any(not k.startswith(added) for k in missing):
-            raise ValueError(
-                f"{init_from}: weights do not match the model (missing {missing}, unexpected {unexpected})"
-            )
+        model.load_state_dict(init_model.state_dict())
         prior = {
             "init_from": str(init_from),
             "prior_steps": int(prior.get("steps", 0)) + int(prior.get("prior_steps", 0)),
             "prior_train_time_s": float(prior.get("train_time_s", 0.0)) + float(prior.get("prior_train_time_s", 0.0)),
         }
-    optim = torch.optim.AdamW(
-        _param_groups(model, added, tc.new_module_lr_scale), lr=tc.learning_rate, weight_decay=tc.weight_decay
-    )
+    optim = torch.optim.AdamW(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
     start, elapsed = 0, 0.0
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"{ckpt_path}: nothing to resume")
-        blob = _load_weights_only(ckpt_path, ckpt_path)
-        if ExperimentConfig.from_dict(blob["config"]) != config:
+        blob = load_weights_only(ckpt_path, ckpt_path)
+        if config_from_checkpoint(blob["config"], ckpt_path) != config:
             raise ValueError(f"{ckpt_path}: config differs from the one given; resume with the same arguments")
         model.load_state_dict(blob["model"])
         optim.load_state_dict(blob["optimizer"])
@@ -613,7 +415,7 @@ def train(
             "interventional_scenes": None if inter is None else inter.num_scenes,
             **prior,
         }
-        _atomic_torch_save(
+        save_atomic(
             {
                 "config": config.to_dict(),
                 "model": model.state_dict(),
@@ -623,7 +425,7 @@ def train(
             },
             ckpt_path,
         )
-        _atomic_torch_save({"config": config.to_dict(), "model": model.state_dict(), "meta": meta}, out / MODEL_NAME)
+        save_atomic({"config": config.to_dict(), "model": model.state_dict(), "meta": meta}, out / MODEL_NAME)
 
     model.train()
     bar = tqdm(total=tc.steps, initial=start, desc="train", disable=not progress or rank != 0, smoothing=0.05)
@@ -638,7 +440,7 @@ def train(
             parts.append(_batch(inter, rng.integers(0, inter.num_scenes, n_int), rng, config, interventional=True))
         batch = to_tensors(concat_batches(parts))
         for group in optim.param_groups:
-            group["lr"] = _lr(step, config) * group.get("lr_scale", 1.0)
+            group["lr"] = _lr(step, config)
         loss, m = compute_loss(net, batch, config)
         optim.zero_grad(set_to_none=True)
         loss.backward()

@@ -32,33 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fusion", choices=[f.value for f in Fusion], default=d.model.fusion.value)
     parser.add_argument("--hidden", type=int, default=d.model.hidden)
     parser.add_argument("--modes", type=int, default=d.model.num_modes)
-    parser.add_argument(
-        "--mode-compat",
-        action="store_true",
-        help="re-weight each refined mode by its geometric compatibility with the query (ModelConfig.mode_compat); "
-        "a warm start (--init-from) from a model without it starts from that model's exact predictions",
-    )
-    parser.add_argument(
-        "--query-conflict",
-        action="store_true",
-        help="feed the query encoder explicit conflict-timing features (ModelConfig.query_conflict); "
-        "a warm start (--init-from) from a model without it starts from that model's exact predictions",
-    )
-    parser.add_argument(
-        "--query-pair-gate",
-        action="store_true",
-        help="give the copy gains a learned function of the pair relation (in-lane leader / follower, path "
-        "ahead; ModelConfig.query_pair_gate); a warm start (--init-from) from a model without it starts from "
-        "that model's exact predictions",
-    )
     parser.add_argument("--overlap-weight", type=float, default=d.loss.overlap_weight)
     parser.add_argument("--overlap-alpha", type=float, default=d.loss.overlap_alpha_m2, help="overlap alpha [m^2]")
-    parser.add_argument(
-        "--surprise-weight",
-        type=float,
-        default=d.loss.surprise_weight,
-        help="weight conditional rows by their query's surprise (LossConfig.surprise_weight; 0: off)",
-    )
     parser.add_argument("--grad-clip", type=float, default=d.train.grad_clip)
     parser.add_argument("--warmup-steps", type=int, default=d.train.warmup_steps)
     parser.add_argument("--queries-per-scene", type=int, default=d.train.queries_per_scene)
@@ -67,8 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--legacy-recipe",
         action="store_true",
-        help="the pre-issue-15 recipe of the Table I fusion runs (sum-over-steps NLL, absolute query encoding, "
-        "one uniform query per scene, overlap 0.1, clip 5): the control for the issue-15 recipe",
+        help="the earlier recipe of the Table I fusion runs (sum-over-steps NLL, absolute query encoding, "
+        "one uniform query per scene, overlap 0.1, clip 5): the control for the current recipe",
     )
     parser.add_argument(
         "--stop-at-step",
@@ -81,12 +56,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--interventional-fraction", type=float, default=d.train.interventional_fraction, help="share of each batch"
-    )
-    parser.add_argument(
-        "--new-module-lr-scale",
-        type=float,
-        default=d.train.new_module_lr_scale,
-        help="learning-rate multiplier of the modules --init-from leaves at their initial values (e.g. --mode-compat)",
     )
     parser.add_argument("--control-data", default=None, help="score the evaluation controls on this folder's scenes")
     parser.add_argument("--control-scenes", type=int, default=64, help="scenes of --control-data")
@@ -119,19 +88,10 @@ def config_from_args(args: argparse.Namespace) -> ExperimentConfig:
             ego_query_fraction=args.ego_query_fraction,
             interacting_query_fraction=args.interacting_query_fraction,
             interventional_fraction=args.interventional_fraction,
-            new_module_lr_scale=args.new_module_lr_scale,
         )
     return ExperimentConfig(
-        model=replace(
-            model,
-            fusion=Fusion(args.fusion),
-            hidden=args.hidden,
-            num_modes=args.modes,
-            mode_compat=args.mode_compat or model.mode_compat,
-            query_conflict=args.query_conflict or model.query_conflict,
-            query_pair_gate=args.query_pair_gate or model.query_pair_gate,
-        ),
-        loss=replace(loss, overlap_alpha_m2=args.overlap_alpha, surprise_weight=args.surprise_weight),
+        model=replace(model, fusion=Fusion(args.fusion), hidden=args.hidden, num_modes=args.modes),
+        loss=replace(loss, overlap_alpha_m2=args.overlap_alpha),
         train=replace(
             train,
             warmup_steps=args.warmup_steps,

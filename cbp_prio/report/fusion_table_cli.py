@@ -41,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _extra_runs(specs: list[str], taken: set[str]) -> dict[str, Path]:
     """``LABEL=RUN`` options → label → checkpoint path, with a clear error on a malformed one, a label
     used twice or one that would overwrite a variant's row (``taken``)."""
-    from cbp_prio.model.train import checkpoint_file
+    from cbp_prio.model.checkpoint import checkpoint_file
 
     out: dict[str, Path] = {}
     for spec in specs:

@@ -66,19 +66,6 @@ def scenario(tmp_path_factory: pytest.TempPathFactory) -> dict[int, tuple[Scene,
 
 
 @pytest.fixture(scope="session")
-def sampled_scenario(tmp_path_factory: pytest.TempPathFactory) -> dict[int, tuple[Scene, CounterfactualRecord]]:
-    """The same scenario with 4 sampled speed-profile plans per scene added."""
-    pytest.importorskip("libsumo")
-    pytest.importorskip("sumolib")
-    cmd, pairs = _scenario(tmp_path_factory.mktemp("sampled"))
-    cfg = replace(InterventionConfig(), max_removals=5, sampled_plans=4)
-    records = branch_unit_scenes(cmd, pairs, cfg, "hand-built")
-    return {int(s.ids[0]): (s, r) for (s, _), r in zip(pairs, records, strict=True)}
-
-
-
-
-@pytest.fixture(scope="session")
 def cf_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small counterfactual folder (seed 2008: a roundabout; 4 scenes, 3 removals each)."""
     pytest.importorskip("libsumo")

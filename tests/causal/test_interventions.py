@@ -65,32 +65,3 @@ def test_removal_of_the_follower(scenario: dict[int, tuple[Scene, Counterfactual
     b = int(np.flatnonzero((rec.kind == Intervention.REMOVE) & (rec.agent == j))[0])
     assert not rec.future_valid[b, j].any()
     np.testing.assert_array_equal(rec.future_xy[b, 0], rec.future_xy[0, 0])  # the leader ignores its follower
-
-
-def test_sampled_speed_profiles_add_branches_and_leave_the_others_as_they_were(
-    scenario: dict[int, tuple[Scene, CounterfactualRecord]],
-    sampled_scenario: dict[int, tuple[Scene, CounterfactualRecord]],
-) -> None:
-    """Four SPEED_PROFILE branches per scene: the standard branches are bit-identical to a run
-    without them; each profile ends holding a speed (its target) reached with at most the sampled
-    4 m/s^2, the four differ from each other and from the factual future, and the in-lane follower
-    of an ego that ends slower than factually ends slower too."""
-    slowed = 0
-    for ego, (scene, rec) in sampled_scenario.items():
-        plain = scenario[ego][1]
-        prof = np.flatnonzero(rec.kind == Intervention.SPEED_PROFILE)
-        assert prof.size == 4 and (rec.agent[prof] == 0).all()
-        keep = np.flatnonzero(rec.kind != Intervention.SPEED_PROFILE)
-        np.testing.assert_array_equal(rec.kind[keep], plain.kind)
-        np.testing.assert_array_equal(rec.future_xy[keep], plain.future_xy)
-        v = rec.query_speed_mps[prof]  # (4, F) at 5 Hz
-        assert np.nanmax(np.abs(np.diff(v, axis=1))) / 0.2 <= 4.0 + 0.3
-        ends = v[:, -1]
-        assert np.unique(np.round(ends, 1)).size == 4
-        assert (np.abs(ends - rec.query_speed_mps[0, -1]) > 0.05).all()
-        if ego == 1:  # ego 1 has its follower (agent 2) in lane behind it
-            j = int(np.flatnonzero(scene.ids == 2)[0])
-            for b in prof[ends < rec.query_speed_mps[0, -1] - 3.0]:
-                assert rec.future_xy[b, j, -1, 0] < rec.future_xy[0, j, -1, 0] - 1.0
-                slowed += 1
-    assert slowed >= 1

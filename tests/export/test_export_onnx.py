@@ -35,7 +35,7 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def torch_model(tiny_models: Path):  # type: ignore[no-untyped-def]
     """The torch model the tiny graphs were exported from."""
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
 
     model, _, _ = load_model(tiny_models / CHECKPOINT_FILE)
     return model
@@ -102,7 +102,7 @@ def test_query_blind_model_scores_zero(tmp_path_factory: pytest.TempPathFactory)
     assert np.abs(kl).max() < 1e-2
 
 
-# ---------------------------------------------------------------------- defect 6: safe checkpoint loading
+# ---------------------------------------------------------------------- safe checkpoint loading
 class _Exploit:
     """Unpickling this runs ``os.system`` (what a crafted ``model.pt`` does under weights_only=False)."""
 
@@ -119,7 +119,7 @@ def test_load_model_refuses_code_in_a_checkpoint(tmp_path: Path) -> None:
     import torch
 
     from cbp_prio.errors import ModelFileError
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
 
     marker = tmp_path / "pwned"
     crafted = tmp_path / CHECKPOINT_FILE
@@ -133,7 +133,7 @@ def test_load_model_checks_the_manifest_sha256(tiny_models: Path, tmp_path: Path
     import shutil
 
     from cbp_prio.errors import ModelFileError
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
 
     models = tmp_path / "models"
     shutil.copytree(tiny_models, models)
@@ -149,7 +149,7 @@ def test_load_model_checks_the_manifest_sha256(tiny_models: Path, tmp_path: Path
 
 
 def test_shipped_checkpoint_matches_its_manifest() -> None:
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
     from cbp_prio.runtime import default_models_dir
 
     shipped = default_models_dir()
@@ -289,38 +289,3 @@ def test_padded_rows_stay_finite(tiny_models: Path) -> None:
         },
     )
     assert all(np.isfinite(o).all() for o in out)
-
-
-@pytest.mark.parametrize("switch", ["mode_compat", "query_conflict", "query_pair_gate"])
-def test_added_module_model_exports_and_verifies(tmp_path: Path, switch: str) -> None:
-    """A model with the query-mode compatibility, the conflict features or the pair gains (non-zero, so they change the
-    output) exports to the two graphs and the fused select graph, passes both parity checks, and `select`
-    runs on it."""
-    from dataclasses import replace
-
-    import torch
-
-    import cbp_prio
-    from cbp_prio.model.train import ADDED_MODULES, build_model
-    from cbp_prio.runtime import Predictor
-    from cbp_prio.sources.synthetic import synthetic_scene
-    from export.onnx_export import export_model
-    from export.tiny_model import tiny_config
-
-    base = tiny_config("early")
-    config = replace(base, model=replace(base.model, **{switch: True}))  # type: ignore[type-var]
-    torch.manual_seed(3)
-    model = build_model(config)
-    with torch.no_grad():
-        added = getattr(model, ADDED_MODULES[switch])
-        added = added[2] if switch == "mode_compat" else added  # the MLP's zero-initialised output layer
-        # (copy gains of order 1, as trained ones: larger ones put the means km away, beyond float32's 1e-4 m)
-        added.weight.normal_(std=0.3 if switch == "query_pair_gate" else 2.0)  # type: ignore[union-attr]
-    ckpt = tmp_path / "model.pt"
-    torch.save({"config": config.to_dict(), "model": model.state_dict(), "meta": {"steps": 0}}, ckpt)
-    manifest = export_model(ckpt, tmp_path / "models", model_version=f"tiny-{switch}", select_graph=True)
-    cases = manifest.verification.cases
-    assert cases and all(c.diffs["means"] <= 1e-4 and c.diffs["logits"] <= 1e-4 for c in cases)
-    assert "select" in manifest.extra_graphs  # verified against the two graphs before it was listed
-    sel = cbp_prio.select(synthetic_scene(12, seed=2), 4, predictor=Predictor.load(tmp_path / "models"))
-    assert len(sel.selected_ids) == 4 and sel.timings_ms["fused"] > 0.0

@@ -14,7 +14,7 @@ def test_decoder_flops_match_the_rows_the_fused_graph_decodes(tmp_path: Path) ->
     """The decoders' count equals the hand count: two decoders, each a (D -> 2D -> out) MLP, over the rows of
     the three query-head calls (all-agent marginal A, conditionals top_modes x (A - 1), final S); groups sum to
     the total and the floor is the total at the best rate measured."""
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
     from export.select_flops import select_flops
     from export.select_graph import SelectGraph
     from export.testing import tiny_models_dir

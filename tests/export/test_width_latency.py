@@ -19,7 +19,7 @@ def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_widths_are_built_exported_and_timed(tiny_models: Path) -> None:
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
     from export.width_latency import width_latency
 
     _, config, _ = load_model(tiny_models)
@@ -35,7 +35,7 @@ def test_widths_are_built_exported_and_timed(tiny_models: Path) -> None:
 
 
 def test_bad_widths_are_refused(tiny_models: Path) -> None:
-    from cbp_prio.model.train import load_model
+    from cbp_prio.model.checkpoint import load_model
     from export.width_latency import width_latency
 
     _, config, _ = load_model(tiny_models)

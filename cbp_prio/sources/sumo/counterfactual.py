@@ -23,11 +23,7 @@ Interventions (`Intervention`), executed by TraCI while every other driver react
   lane that the ego may use, left preferred, held for the horizon) or, without a neighbour lane,
   ``STOP_BEFORE_JUNCTION`` (``setStop`` at the end of the ego's current lane when it can stop there
   at ``stop_max_decel_mps2`` and SUMO accepts the stop); a scene where neither is possible (ego on a
-  junction, or the stop too close to brake for) has two plans. Optionally ``sampled_plans`` more:
-  ``SPEED_PROFILE`` (SUMO drives the ego for a sampled delay of 0-3 s, then it ramps to a sampled
-  target speed, 0 to its speed + 6 m/s, at a sampled 1-4 m/s^2 and holds it; car following still keeps
-  it from hitting a leader), sampled per scene from a generator seeded by the simulation time and the
-  ego's id (the standard branches do not change when sampled ones are added).
+  junction, or the stop too close to brake for) has two plans.
 - ``REMOVE``: agent j is removed from the simulation (the CausalAgents perturbation), for the
   ``max_removals`` agents nearest the ego (scene agents 1..; they are sorted by distance).
 - ``PLACEBO_REMOVE`` (a control, agent -1): the farthest probe (below) is removed. It cannot act on
@@ -104,12 +100,12 @@ class Intervention(IntEnum):
     STOP_BEFORE_JUNCTION = 5
     REMOVE = 6
     PLACEBO_REMOVE = 7
-    SPEED_PROFILE = 8
+    # 8 is not reused: folders written with the retired sampled speed-profile plans stored it
 
 
 EGO_PLANS: Final = frozenset({
     Intervention.BRAKE, Intervention.ACCELERATE, Intervention.LANE_CHANGE_LEFT,
-    Intervention.LANE_CHANGE_RIGHT, Intervention.STOP_BEFORE_JUNCTION, Intervention.SPEED_PROFILE,
+    Intervention.LANE_CHANGE_RIGHT, Intervention.STOP_BEFORE_JUNCTION,
 })
 """Interventions on the ego (the query is agent 0)."""
 
@@ -135,12 +131,6 @@ class InterventionConfig:
         lane_change_hold_s: the ego is held on the target lane this long, then SUMO's own lane
             choice resumes (it may change back when its route needs another lane) [s].
         placebo: add the ``PLACEBO_REMOVE`` control branch (removes the farthest probe).
-        sampled_plans: ``SPEED_PROFILE`` ego plans per scene (0: none, as in every folder written
-            before the option).
-        profile_max_delay_s: the sampled plan's delay before it takes over, uniform in [0, this] [s].
-        profile_speed_up_mps: its target speed is uniform in [0, speed + this] (capped at the
-            vehicle's maximum speed) [m/s].
-        profile_accel_mps2: its ramp's acceleration magnitude is uniform in this range [m/s^2].
     """
 
     max_removals: int = 20
@@ -153,10 +143,6 @@ class InterventionConfig:
     max_probes: int = 8
     lane_change_hold_s: float = 3.0
     placebo: bool = True
-    sampled_plans: int = 0
-    profile_max_delay_s: float = 3.0
-    profile_speed_up_mps: float = 6.0
-    profile_accel_mps2: tuple[float, float] = (1.0, 4.0)
 
 
 def _default_base() -> GenerateConfig:
@@ -332,29 +318,6 @@ def cf_name(index: int) -> str:
 class _Plan:
     kind: Intervention
     agent: int  # scene agent index (-1 for NONE)
-    delay_s: float = 0.0  # SPEED_PROFILE only: when it takes over [s]
-    target_mps: float = 0.0  # SPEED_PROFILE: the speed it ramps to and holds [m/s]
-    accel_mps2: float = 0.0  # SPEED_PROFILE: the ramp's acceleration magnitude [m/s^2]
-
-
-def _sampled_plans(traci: Any, ego: str, cfg: InterventionConfig) -> list[_Plan]:
-    """``cfg.sampled_plans`` speed-profile plans of the ego, from a generator seeded by the time and ego."""
-    if cfg.sampled_plans <= 0:
-        return []
-    rng = np.random.default_rng([int(round(traci.simulation.getTime() * 1000)), int(ego)])
-    top = min(traci.vehicle.getMaxSpeed(ego), traci.vehicle.getSpeed(ego) + cfg.profile_speed_up_mps)
-    lo, hi = cfg.profile_accel_mps2
-    return [
-        _Plan(Intervention.SPEED_PROFILE, 0, delay_s=float(rng.uniform(0.0, cfg.profile_max_delay_s)),
-              target_mps=float(rng.uniform(0.0, top)), accel_mps2=float(rng.uniform(lo, hi)))
-        for _ in range(cfg.sampled_plans)
-    ]
-
-
-def _allow_speed(traci: Any, ego: str, target_mps: float) -> None:
-    """SUMO caps a commanded speed at speed limit x speed factor: raise the factor to allow the target."""
-    limit = traci.lane.getMaxSpeed(traci.vehicle.getLaneID(ego))
-    traci.vehicle.setSpeedFactor(ego, max(traci.vehicle.getSpeedFactor(ego), target_mps / limit))
 
 
 def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloat, probes: list[str],
@@ -375,7 +338,9 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
         traci.vehicle.setSpeed(ego, 0.0)
     elif plan.kind == Intervention.ACCELERATE:
         target = min(traci.vehicle.getMaxSpeed(ego), traci.vehicle.getSpeed(ego) + cfg.accelerate_delta_mps)
-        _allow_speed(traci, ego, target)
+        # SUMO caps a commanded speed at speed limit x speed factor: raise the factor to allow the target
+        limit = traci.lane.getMaxSpeed(traci.vehicle.getLaneID(ego))
+        traci.vehicle.setSpeedFactor(ego, max(traci.vehicle.getSpeedFactor(ego), target / limit))
         traci.vehicle.setSpeed(ego, target)
     elif plan.kind in (Intervention.LANE_CHANGE_LEFT, Intervention.LANE_CHANGE_RIGHT):
         step = 1 if plan.kind == Intervention.LANE_CHANGE_LEFT else -1
@@ -387,12 +352,8 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
                                   laneIndex=traci.vehicle.getLaneIndex(ego), duration=1e5)
         except traci.TraCIException:  # SUMO finds the stop too close to brake for: the plan is not feasible
             return {"applied": False}
-    elif plan.kind == Intervention.SPEED_PROFILE:
-        _allow_speed(traci, ego, plan.target_mps)
     elif removed is not None:
         traci.vehicle.remove(removed)
-    dt_s = float(traci.simulation.getDeltaT())
-    ego_gone = False
     n, f = len(tracked), future_frames
     raw = np.full((f, n, 5), np.nan)
     present = np.zeros((f, n), dtype=bool)
@@ -400,13 +361,6 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
     ids = set(tracked)
     collided = False
     for k in range(f * STEPS_PER_FRAME):
-        if plan.kind == Intervention.SPEED_PROFILE and k * dt_s >= plan.delay_s and not ego_gone:
-            try:  # ramp from the speed SUMO has now towards the target, one step of acceleration at a time
-                v = traci.vehicle.getSpeed(ego)
-                dv = plan.accel_mps2 * dt_s
-                traci.vehicle.setSpeed(ego, v + min(max(plan.target_mps - v, -dv), dv))
-            except traci.TraCIException:  # the ego has left the network
-                ego_gone = True
         traci.simulationStep()
         if not collided and ids.intersection(traci.simulation.getCollidingVehiclesIDList()):
             collided = True
@@ -554,7 +508,6 @@ def branch_scene(traci: Any, scene: Scene, cfg: InterventionConfig, network_kind
         third = _third_plan(traci, ego, cfg)
         if third is not None:
             plans.append(_Plan(third, 0))
-        plans += _sampled_plans(traci, ego, cfg)
     plans += [_Plan(Intervention.REMOVE, j) for j in range(1, min(len(vids), cfg.max_removals + 1))]
     if probes and cfg.placebo:
         plans.append(_Plan(Intervention.PLACEBO_REMOVE, -1))
