@@ -5,6 +5,10 @@ command does), ``add_arguments(parser)`` and ``run(args) -> int``; `COMMANDS` ma
 Only the module of the command being run is imported, so that a subcommand's heavy imports (torch,
 SUMO, matplotlib) happen only when it runs; the one-line help of the others is read from their
 source (the ``HELP = "..."`` assignment) without importing them.
+
+An error that describes the user's input (a folder in use, a data or model file that is missing or
+differs from its index or manifest, a malformed scene: `USER_ERRORS`) ends the command with one
+line on stderr, ``cbp-prio COMMAND: error: ...``, and exit code 2 instead of a traceback.
 """
 
 from __future__ import annotations
@@ -34,8 +38,19 @@ COMMANDS: Final[dict[str, str]] = {
     "report": "cbp_prio.report.cli",
     "mine": "cbp_prio.report.mine_cli",
     "convert": "cbp_prio.commands.convert",
+    "fsck": "cbp_prio.commands.fsck",
 }
 """Command name -> module (``HELP``, ``add_arguments``, ``run``)."""
+
+USER_ERRORS: Final = (
+    ("cbp_prio.io_utils", "FolderLockedError"),
+    ("cbp_prio.sources.shards", "ShardError"),
+    ("cbp_prio.scene", "SceneError"),
+    ("cbp_prio.errors", "ModelFileError"),
+    ("cbp_prio.model.data", "FeatureCacheError"),
+    ("builtins", "FileNotFoundError"),
+)
+"""(module, class) of the errors a command reports in one line (subclasses included)."""
 
 DESCRIPTION: Final = (
     "Conditional Behavior Prediction agent prioritisation: pick the agents an AV planner should "
@@ -131,7 +146,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser(args_list)
     args = parser.parse_args(args_list)
     module = importlib.import_module(args._module)
-    return int(module.run(args) or 0)
+    try:
+        return int(module.run(args) or 0)
+    except Exception as e:
+        if not is_user_error(e):
+            raise
+        print(f"cbp-prio {args.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+
+
+def is_user_error(error: BaseException) -> bool:
+    """Whether an error is one of `USER_ERRORS` (their modules are looked up, never imported, here).
+
+    Args:
+        error: the exception.
+
+    Returns:
+        True for a user error.
+    """
+    for module_name, name in USER_ERRORS:
+        cls = getattr(sys.modules.get(module_name), name, None)
+        if isinstance(cls, type) and isinstance(error, cls):
+            return True
+    return False
 
 
 if __name__ == "__main__":

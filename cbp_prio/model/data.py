@@ -1,8 +1,27 @@
 """Training data: scene shards → cached feature arrays → sampled (query, targets) batches.
 
 Features come from `cbp_prio.features.build_features` / `stack_features` (the runtime's own code
-path). They are cached once per shard under ``DATA_DIR/features-<hash>/`` (atomic writes, so an
-interrupted build resumes), then held in memory in compact dtypes.
+path). They are cached under ``DATA_DIR/features-<hash of the feature config>/``, then held in
+memory in compact dtypes:
+
+- ``<shard stem>-<sha256[:16] of the shard>.npz``: the features of one source shard (atomic writes,
+  so an interrupted build resumes shard by shard);
+- ``all-<n>-<key>/``: the first n shards of the index concatenated, one ``.npy`` per array
+  (memory-mapped by every reader), and ``cache.json``: the cache format, the feature config, per
+  source shard its file, sha256, size and mtime, per array its file, sha256, size, mtime, shape
+  and dtype. ``<key>`` hashes the format, the config and the sources' sha256, so a cache is found
+  only for the shards it was built from.
+
+`FeatureArrays.load` checks what it reuses. Sources: a shard whose index sha256 changed (the
+folder was regenerated or a shard replaced and re-indexed) has another key, so its cache is built
+again, with a message, and the stale one removed; a shard whose bytes no longer match the index
+is refused (`cbp_prio.sources.shards.DataFolderError`). Arrays: a missing, truncated or changed
+array is refused with `FeatureCacheError` naming its file (delete the ``all-*`` folder to rebuild),
+and a build whose arrays are not finite is refused naming the source shard. Checks are fast by
+default: a file whose size and mtime (ns) equal those recorded at write time is taken as written,
+any other is hashed in full; ``verify="full"`` hashes every file (a shard of 500 scenes, 9 MB,
+hashes in ~11 ms; the arrays of 100,000 scenes, ~10 GB, in ~12 s). An index without sha256 (a
+folder written by hand) keys the cache by the shards' own sha256, computed on every load.
 
 Shapes: S scenes, A agents (padded), H history, L lanes, P points, F future steps, B batch,
 N targets per sample.
@@ -12,16 +31,22 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+import re
+import shutil
+import sys
+import zipfile
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
+from glob import escape as glob_escape
 from pathlib import Path
+from typing import Any, Final, Literal
 
 import numpy as np
 
 from cbp_prio.config import AgentType, FeatureConfig
 from cbp_prio.features import build_features, stack_features
-from cbp_prio.io_utils import atomic_directory, open_atomic, sha256_bytes
+from cbp_prio.io_utils import atomic_directory, folder_lock, open_atomic, remove_leftovers, sha256_bytes, sha256_file
 
 _COMPACT = {
     "agent_history": np.float16,
@@ -34,6 +59,15 @@ _COMPACT = {
 }
 TRAIN_MAX_AGENTS = 64
 TRAIN_MAX_LANES = 64
+CACHE_FORMAT: Final = 2
+"""Version of the cache layout (bumped when the same shards would give other arrays or files)."""
+CACHE_MANIFEST: Final = "cache.json"
+Verify = Literal["fast", "full"]
+"""``fast``: trust a file whose size and mtime are those recorded at write time; ``full``: hash every file."""
+
+
+class FeatureCacheError(ValueError):
+    """A feature cache file is missing, damaged or changed after it was built; the message names the file."""
 
 
 def _cache_dir(data_dir: Path, features: FeatureConfig) -> Path:
@@ -41,36 +75,208 @@ def _cache_dir(data_dir: Path, features: FeatureConfig) -> Path:
     return data_dir / f"features-{key}"
 
 
-def _build_one(args: tuple[str, str, FeatureConfig]) -> str:
+def _settings(features: FeatureConfig) -> dict[str, Any]:
+    """Everything besides the sources that decides the cached arrays."""
+    return {
+        "format": CACHE_FORMAT,
+        "features": asdict(features),
+        "max_agents": TRAIN_MAX_AGENTS,
+        "max_lanes": TRAIN_MAX_LANES,
+        "compact": {k: np.dtype(v).str for k, v in sorted(_COMPACT.items())},
+    }
+
+
+def _file_entry(path: Path) -> dict[str, Any]:
+    st = path.stat()
+    return {"file": path.name, "sha256": sha256_file(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def _unchanged(path: Path, entry: Mapping[str, Any], verify: Verify) -> bool | None:
+    """Whether a file is the one recorded: None when it is missing, else size + mtime (fast) or sha256."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    if st.st_size != entry.get("size"):
+        return False
+    if verify == "fast" and st.st_mtime_ns == entry.get("mtime_ns"):
+        return True
+    return sha256_file(path) == entry.get("sha256")
+
+
+def _build_one(args: tuple[str, str, FeatureConfig, dict[str, Any]]) -> str:
     from cbp_prio.sources.shards import read_shard
 
-    shard, out, features = args
-    scenes = read_shard(Path(shard))
+    shard, out, features, record = args
+    scenes = read_shard(Path(shard), record)  # checked against its index record
     feats = [build_features(s, features) for s in scenes]
     arrays = stack_features(feats, num_agents=TRAIN_MAX_AGENTS, num_lanes=TRAIN_MAX_LANES)
     compact = {k: v.astype(_COMPACT.get(k, v.dtype)) for k, v in arrays.items()}
+    for key, value in compact.items():
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise FeatureCacheError(
+                f"{shard}: feature {key} is not finite in {int((~np.isfinite(value)).sum())} entries "
+                f"(after conversion to {value.dtype}); not cached"
+            )
     with open_atomic(out) as fh:
         np.savez(fh, **compact)  # type: ignore[arg-type]
     return out
 
 
-def _merge(parts: Sequence[Path], merged: Path) -> None:
+def _merge(parts: Sequence[Path], merged: Path, manifest: dict[str, Any]) -> None:
     """Concatenate per-shard caches into one ``.npy`` per array (memory-mapped by every reader).
 
     Written key by key into a temp folder that is renamed at the end, so a reader never sees a
-    partial merge; several training processes then share one copy in the page cache.
+    partial merge; several training processes then share one copy in the page cache. Each array's
+    sha256, size and mtime go into ``cache.json`` (written last).
     """
     with atomic_directory(merged) as tmp:
-        with np.load(parts[0]) as first:
-            keys = list(first.files)
+        keys = list(_read_part(parts[0]))
+        arrays: dict[str, Any] = {}
         for key in keys:
-            chunks = []
-            for part in parts:
-                with np.load(part) as data:
-                    chunks.append(data[key])
-            np.save(tmp / f"{key}.npy", np.concatenate(chunks))
+            chunks = [_read_part(part, key)[key] for part in parts]
+            value = np.concatenate(chunks)
             del chunks
-        (tmp / "complete").write_text("ok\n")
+            path = tmp / f"{key}.npy"
+            np.save(path, value)
+            arrays[key] = _file_entry(path) | {"shape": list(value.shape), "dtype": value.dtype.str}
+        (tmp / CACHE_MANIFEST).write_text(json.dumps(manifest | {"arrays": arrays}, indent=1, sort_keys=True) + "\n")
+
+
+def _read_part(part: Path, key: str | None = None) -> dict[str, np.ndarray]:
+    """One array (or, with no key, just the names) of a per-shard part; a damaged part is named."""
+    try:
+        with np.load(part) as data:
+            return {k: np.empty(0) for k in data.files} if key is None else {key: data[key]}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:  # a bad CRC is BadZipFile
+        raise FeatureCacheError(f"{part}: unreadable feature cache part ({type(e).__name__}: {e}); delete it") from e
+
+
+def read_cache_manifest(merged: Path) -> dict[str, Any]:
+    """The ``cache.json`` of a merged feature cache (module docstring).
+
+    Args:
+        merged: an ``all-<n>-<key>`` folder.
+
+    Returns:
+        Its fields (``format``, ``features``, ``sources``, ``arrays``, ...).
+
+    Raises:
+        FeatureCacheError: missing (an older cache format, or not a cache) or malformed.
+    """
+    path = merged / CACHE_MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise FeatureCacheError(f"{path}: missing (an older cache format, or an interrupted build)") from e
+    except (OSError, ValueError) as e:
+        raise FeatureCacheError(f"{path}: unreadable ({type(e).__name__}: {e})") from e
+    sources = manifest.get("sources") if isinstance(manifest, dict) else None
+    arrays = manifest.get("arrays") if isinstance(manifest, dict) else None
+    keys = {"file", "sha256", "size", "mtime_ns"}
+    if not (isinstance(sources, list) and isinstance(arrays, dict)
+            and all(isinstance(e, dict) and keys <= set(e) for e in [*sources, *arrays.values()])):
+        raise FeatureCacheError(f"{path}: malformed (needs 'sources' and 'arrays' entries with {sorted(keys)})")
+    return dict(manifest)
+
+
+def open_cache(merged: Path, manifest: Mapping[str, Any], verify: Verify) -> dict[str, np.ndarray]:
+    """The arrays of a merged feature cache, each checked against its ``cache.json`` and memory-mapped.
+
+    Args:
+        merged: the ``all-<n>-<key>`` folder.
+        manifest: its `read_cache_manifest`.
+        verify: ``fast`` or ``full`` (module docstring).
+
+    Returns:
+        Array name -> read-only memory map.
+
+    Raises:
+        FeatureCacheError: an array is missing, truncated, changed or unreadable (the message names it).
+    """
+    out: dict[str, np.ndarray] = {}
+    for key, entry in sorted(manifest["arrays"].items()):
+        path = merged / str(entry["file"])
+        ok = _unchanged(path, entry, verify)
+        if ok is None:
+            raise FeatureCacheError(f"{path}: missing from the feature cache; delete {merged} to rebuild it")
+        if not ok:
+            size = path.stat().st_size
+            if size != entry["size"]:
+                what = f"truncated or extended: {size} bytes, {entry['size']} when written"
+            else:
+                what = f"sha256 differs from {CACHE_MANIFEST}" + _nonfinite_note(path)
+            raise FeatureCacheError(f"{path}: {what} (changed after the cache was built); delete {merged} to rebuild")
+        try:
+            value = np.load(path, mmap_mode="r")
+        except (OSError, ValueError) as e:
+            raise FeatureCacheError(f"{path}: unreadable ({e}); delete {merged} to rebuild it") from e
+        if list(value.shape) != list(entry["shape"]) or value.dtype.str != entry["dtype"]:
+            raise FeatureCacheError(
+                f"{path}: {value.dtype.str} {list(value.shape)}, {CACHE_MANIFEST} says {entry['dtype']} "
+                f"{entry['shape']}; delete {merged} to rebuild it"
+            )
+        out[key] = value
+    return out
+
+
+def _nonfinite_note(path: Path) -> str:
+    try:
+        value = np.load(path, mmap_mode="r")
+        bad = int((~np.isfinite(value)).sum()) if value.dtype.kind == "f" else 0
+    except (OSError, ValueError):
+        return ""
+    return f", and {bad} of its values are not finite" if bad else ""
+
+
+def _sources(root: Path, records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """(file, sha256, scenes) of each source shard: the index's sha256, or the file's own when the index has none."""
+    from cbp_prio.sources.shards import file_sha256
+
+    return [
+        {
+            "file": str(rec["file"]),
+            "sha256": str(rec["sha256"]) if rec.get("sha256") is not None else file_sha256(root / str(rec["file"])),
+            "num_scenes": int(rec["num_scenes"]),
+        }
+        for rec in records
+    ]
+
+
+def _check_sources(root: Path, manifest: Mapping[str, Any], verify: Verify) -> None:
+    """Each source shard of a reused cache still has the bytes its index (and the cache) records."""
+    from cbp_prio.sources.shards import INDEX_NAME, DataFolderError, ShardError
+
+    for entry in manifest["sources"]:
+        path = root / str(entry["file"])
+        ok = _unchanged(path, entry, verify)
+        if ok is None:
+            raise ShardError(f"{path}: shard file is missing")
+        if not ok:
+            raise DataFolderError(
+                f"{root}: {path.name}: sha256 differs from sha256 {str(entry['sha256'])[:16]}... in {INDEX_NAME} "
+                "(the file was replaced or damaged after it was written)"
+            )
+
+
+def _remove_stale(cache: Path, keep: Path, sources: Sequence[Mapping[str, Any]], settings: Mapping[str, Any]) -> None:
+    """Remove merged caches built from other versions of these sources or settings (and say so)."""
+    current = [(s["file"], s["sha256"]) for s in sources]
+    for old in sorted(cache.glob("all-*")):
+        if old == keep or not old.is_dir():
+            continue
+        try:
+            manifest = read_cache_manifest(old)
+            theirs = [(s["file"], s["sha256"]) for s in manifest["sources"]]
+            same_settings = all(manifest.get(k) == v for k, v in settings.items())
+        except FeatureCacheError:
+            theirs, same_settings = [], False  # an older cache format (no cache.json) or a damaged one
+        n = min(len(theirs), len(current))
+        if same_settings and n and theirs[:n] == current[:n]:
+            continue  # a cache of more or fewer of the same shards (another max_scenes)
+        print(f"features: {old} was built from other source shards or by an older cache format; removed, "
+              f"rebuilt as {keep.name}", file=sys.stderr)
+        shutil.rmtree(old, ignore_errors=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,8 +306,9 @@ class FeatureArrays:
         workers: int = 2,
         max_scenes: int | None = None,
         progress: bool = True,
+        verify: Verify = "fast",
     ) -> FeatureArrays:
-        """Build (or reuse) the per-shard feature cache of a data folder and load it.
+        """Build (or reuse, after checking it) the feature cache of a data folder and load it.
 
         Args:
             data_dir: folder written by ``cbp-prio generate``.
@@ -109,35 +316,87 @@ class FeatureArrays:
             workers: processes building missing cache files.
             max_scenes: keep only the first scenes (shards in order; only the shards needed are built).
             progress: show a progress bar.
+            verify: how reused files are checked (module docstring).
 
         Returns:
             The stacked arrays.
-        """
-        from tqdm import tqdm
 
-        from cbp_prio.sources.shards import list_shards, load_index
+        Raises:
+            FileNotFoundError: no shards in the folder.
+            DataFolderError: a source shard differs from its index record.
+            FeatureCacheError: a cache array is missing, damaged or not finite (names the file).
+            FolderLockedError: another process is building this cache.
+        """
+        from cbp_prio.sources.shards import load_index
 
         root = Path(data_dir)
-        shards = list_shards(root)
-        if not shards:
+        records = load_index(root)["shards"]
+        if not records:
             raise FileNotFoundError(f"{root}: no scene shards (run `cbp-prio generate --out {root}` first)")
         if max_scenes is not None:  # only the leading shards that hold the first max_scenes are built
-            counts = np.cumsum([int(r["num_scenes"]) for r in load_index(root)["shards"]])
-            shards = shards[: int(np.searchsorted(counts, max_scenes)) + 1]
+            counts = np.cumsum([int(r["num_scenes"]) for r in records])
+            records = records[: int(np.searchsorted(counts, max_scenes)) + 1]
+        sources = _sources(root, records)
+        settings = _settings(features)
+        key = sha256_bytes(json.dumps({"settings": settings, "sources": sources}, sort_keys=True).encode())[:12]
         cache = _cache_dir(root, features)
-        cache.mkdir(exist_ok=True)
-        targets = [cache / s.name for s in shards]
-        todo = [(str(s), str(t), features) for s, t in zip(shards, targets, strict=True) if not t.exists()]
-        if todo:
-            with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
-                list(tqdm(pool.map(_build_one, todo), total=len(todo), desc="features", disable=not progress))
-        merged = cache / f"all-{len(shards)}"  # the first len(shards) shards of the index
-        if not (merged / "complete").exists():
-            _merge(targets, merged)
-        arrays = {p.stem: np.load(p, mmap_mode="r") for p in sorted(merged.glob("*.npy"))}
+        merged = cache / f"all-{len(records)}-{key}"  # the first len(records) shards of the index
+        if not (merged / CACHE_MANIFEST).exists():
+            _build(root, cache, merged, records, sources, settings, features, workers, progress)
+        manifest = read_cache_manifest(merged)
+        _check_sources(root, manifest, verify)
+        arrays = open_cache(merged, manifest, verify)
         if max_scenes is not None:
             arrays = {k: v[:max_scenes] for k, v in arrays.items()}
         return FeatureArrays(arrays)
+
+
+def _build(
+    root: Path,
+    cache: Path,
+    merged: Path,
+    records: Sequence[Mapping[str, Any]],
+    sources: Sequence[dict[str, Any]],
+    settings: dict[str, Any],
+    features: FeatureConfig,
+    workers: int,
+    progress: bool,
+) -> None:
+    """Build the missing per-shard parts and the merged cache, holding the cache folder's lock."""
+    from tqdm import tqdm
+
+    with folder_lock(cache, "cbp-prio train (feature cache)"):
+        if (merged / CACHE_MANIFEST).exists():  # built by another process meanwhile
+            return
+        remove_leftovers(cache)
+        parts = [cache / f"{Path(s['file']).stem}-{s['sha256'][:16]}.npz" for s in sources]
+        for s, part in zip(sources, parts, strict=True):  # other versions of the shard, or the older layout's part
+            stem = Path(s["file"]).stem
+            for other in cache.glob(f"{glob_escape(stem)}*.npz"):
+                if other != part and re.fullmatch(rf"{re.escape(stem)}(-[0-9a-f]{{16}})?\.npz", other.name):
+                    other.unlink(missing_ok=True)
+        todo = [
+            (str(root / s["file"]), str(part), features, dict(rec))
+            for s, part, rec in zip(sources, parts, records, strict=True)
+            if not part.exists() and s["num_scenes"]
+        ]
+        if todo:
+            with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+                list(tqdm(pool.map(_build_one, todo), total=len(todo), desc="features", disable=not progress))
+        source_entries = []
+        for s in sources:  # the size and mtime the fast check compares with, of the bytes the parts came from
+            entry = _file_entry(root / s["file"])
+            if entry["sha256"] != s["sha256"]:
+                from cbp_prio.sources.shards import INDEX_NAME, DataFolderError
+
+                raise DataFolderError(f"{root}: {s['file']}: changed while its features were cached (sha256 "
+                                      f"{entry['sha256'][:16]}..., {INDEX_NAME} {s['sha256'][:16]}...)")
+            source_entries.append(s | entry)
+        filled = [part for s, part in zip(sources, parts, strict=True) if s["num_scenes"]]  # no part for 0 scenes
+        if not filled:
+            raise FileNotFoundError(f"{root}: its shards hold no scenes")
+        _merge(filled, merged, settings | {"sources": source_entries})
+        _remove_stale(cache, merged, sources, settings)
 
 
 def _interacting(

@@ -9,20 +9,23 @@ checkpoints and the metrics log.
 from __future__ import annotations
 
 import datetime
+import functools
+import inspect
 import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ParamSpec
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from cbp_prio.features import ENCODER_INPUTS
+from cbp_prio.io_utils import folder_lock, read_jsonl, remove_leftovers, write_text_atomic
 from cbp_prio.model.checkpoint import (
     CHECKPOINT_NAME,
     MODEL_NAME,
@@ -261,12 +264,31 @@ def _lr(step: int, config: ExperimentConfig) -> float:
     return tc.learning_rate * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
 
 
+_P = ParamSpec("_P")
+
+
 def build_model(config: ExperimentConfig) -> CBPModel:
     """A freshly initialised model, seeded by the training seed."""
     torch.manual_seed(config.train.seed)
     return CBPModel(config.model, config.features)
 
 
+def _holding_out_dir(fn: Callable[_P, Path]) -> Callable[_P, Path]:
+    """`train` holding its run folder's lock (rank 0 alone writes there), after removing a killed run's temp files."""
+
+    @functools.wraps(fn)
+    def locked(*args: _P.args, **kwargs: _P.kwargs) -> Path:
+        if int(os.environ.get("RANK", "0")) != 0:
+            return fn(*args, **kwargs)
+        out_dir = inspect.signature(fn).bind(*args, **kwargs).arguments["out_dir"]
+        with folder_lock(out_dir, "cbp-prio train"):
+            remove_leftovers(out_dir)
+            return fn(*args, **kwargs)
+
+    return locked
+
+
+@_holding_out_dir
 def train(
     data_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -313,6 +335,8 @@ def train(
 
     Raises:
         ValueError: ``stop_at_step`` below 1.
+        FileNotFoundError: ``resume`` without a checkpoint in ``out_dir``.
+        FolderLockedError: another run holds ``out_dir``.
     """
     if stop_at_step is not None and stop_at_step < 1:
         raise ValueError(f"stop_at_step: expected a step >= 1, got {stop_at_step}")
@@ -329,6 +353,9 @@ def train(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / CHECKPOINT_NAME
+    if resume and not ckpt_path.exists():  # said before the feature cache is built
+        raise FileNotFoundError(f"{ckpt_path}: no checkpoint to resume from (the run stopped before its first "
+                                "checkpoint); start it again without --resume")
 
     data = _load_features_once(data_dir, config, rank, world, progress, max_scenes=max_scenes)
     n_val = max(1, min(256, data.num_scenes // 100))
@@ -357,8 +384,6 @@ def train(
     optim = torch.optim.AdamW(model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay)
     start, elapsed = 0, 0.0
     if resume:
-        if not ckpt_path.exists():
-            raise FileNotFoundError(f"{ckpt_path}: nothing to resume")
         blob = load_weights_only(ckpt_path, ckpt_path)
         if config_from_checkpoint(blob["config"], ckpt_path) != config:
             raise ValueError(f"{ckpt_path}: config differs from the one given; resume with the same arguments")
@@ -371,11 +396,9 @@ def train(
 
     metrics_path = out / METRICS_NAME
     if rank == 0:
-        (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
-        kept = []
-        if resume and metrics_path.exists():
-            kept = [ln for ln in metrics_path.read_text().splitlines() if ln and json.loads(ln)["step"] <= start]
-        metrics_path.write_text("".join(ln + "\n" for ln in kept))
+        write_text_atomic(out / "config.json", json.dumps(config.to_dict(), indent=2))
+        kept = [row for row in read_jsonl(metrics_path) if int(row.get("step", 0)) <= start] if resume else []
+        write_text_atomic(metrics_path, "".join(json.dumps(row) + "\n" for row in kept))  # a torn last line dropped
 
     def val_loss() -> dict[str, float]:
         model.eval()

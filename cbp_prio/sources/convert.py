@@ -10,6 +10,8 @@ Units are numbered in sorted source order, so shard ``i`` always holds the same 
 is rewritten (atomically) after every finished unit with ``"complete": false`` until the last, so
 an interrupted run resumes: a unit whose shard is listed in the index with a matching sha256 is not
 redone. A run on an existing folder must use the same source kind, source folder and settings.
+A run holds the folder's lock (`cbp_prio.io_utils.folder_lock`: a second run on it stops, naming
+the first) and first removes the ``.tmp-*`` files a killed run left.
 
 Index fields beyond the shard format: ``generator`` (``"cbp_prio.sources.convert"``),
 ``source_kind`` (``av2`` / ``womd``), ``arguments``, ``summary`` (scenes, mean agents per scene,
@@ -288,13 +290,24 @@ def convert(
         FileNotFoundError: ``src`` does not exist.
         ConvertError: nothing to convert, or ``out`` holds another run.
         SceneError: (``errors="raise"``) a bad scenario; the message names the file (and record).
+        FolderLockedError: another run holds ``out``.
     """
+    from cbp_prio.io_utils import folder_lock, remove_leftovers
+
+    root, out_dir = Path(src), Path(out)
+    units = find_units(config.kind, root, config.scenes_per_shard)
+    with folder_lock(out_dir, f"cbp-prio convert --from {config.kind}"):
+        remove_leftovers(out_dir)
+        return _convert_locked(root, out_dir, units, config, workers, progress)
+
+
+def _convert_locked(
+    root: Path, out_dir: Path, units: list[list[Path]], config: ConvertConfig, workers: int, progress: bool
+) -> dict[str, Any]:
     from tqdm import tqdm
 
     from cbp_prio.sources.shards import write_index
 
-    root, out_dir = Path(src), Path(out)
-    units = find_units(config.kind, root, config.scenes_per_shard)
     arguments = _arguments(root, config)
     done = _resume_state(out_dir, arguments)
     for i, rec in done.items():

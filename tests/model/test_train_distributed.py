@@ -34,7 +34,7 @@ def _rank_main(rank: int, world: int, port: int, data: str, log: str) -> None:
 
     def recording_load(data_dir, features, **kw):  # type: ignore[no-untyped-def]
         cache = data_mod._cache_dir(Path(data_dir), features)
-        complete = any(cache.glob("all-*/complete")) if cache.exists() else False
+        complete = any(cache.glob("all-*/cache.json")) if cache.exists() else False
         with open(log, "a") as fh:
             fh.write(json.dumps({"rank": rank, "cache_complete_on_entry": complete}) + "\n")
         return original(data_dir, features, **kw)

@@ -66,8 +66,11 @@ from cbp_prio.scene import Scene, read_npz_arrays
 from cbp_prio.sources.shards import (
     ShardError,
     arrays_zip_bytes,
+    listed_record,
     load_index,
     read_shard,
+    verify_counts,
+    verify_file,
 )
 from cbp_prio.sources.sumo.generate import (
     NETWORK_DIR,
@@ -591,27 +594,38 @@ def record_bytes(records: Sequence[CounterfactualRecord]) -> bytes:
     return arrays_zip_bytes(members)
 
 
-def read_records(path: str | os.PathLike[str]) -> list[CounterfactualRecord]:
-    """Read the records of a ``cf-XXXXX.npz`` file.
+def read_records(path: str | os.PathLike[str], record: Mapping[str, Any] | None = None) -> list[CounterfactualRecord]:
+    """Read the records of a ``cf-XXXXX.npz`` file, checked against its shard's index record.
 
     Args:
         path: the file.
+        record: the index record of its shard; None looks it up in the folder's index (a file the
+            index does not list is read unchecked).
 
     Returns:
         Records in scene order.
 
     Raises:
         ShardError: missing or corrupt file (message names it).
+        DataFolderError: its sha256, record count or branches per scene differ from the index record.
     """
     p = Path(path)
+    if record is None:
+        found = listed_record(p)
+        record = found[0] if found is not None and found[1] == "counterfactual_" else None
+    if record is not None:
+        verify_file(p, record, "counterfactual_")
     try:
         data = read_npz_arrays(p)
         prefixes = sorted({k.split("/", 1)[0] for k in data})
-        return [CounterfactualRecord.from_npz_dict(data, prefix=f"{pre}/") for pre in prefixes]
+        records = [CounterfactualRecord.from_npz_dict(data, prefix=f"{pre}/") for pre in prefixes]
     except FileNotFoundError as e:
         raise ShardError(f"{p}: counterfactual file is missing") from e
     except ValueError as e:  # SceneError is a ValueError
         raise ShardError(f"{p}: corrupt counterfactual file ({type(e).__name__}: {e})") from e
+    if record is not None:
+        verify_counts(p, record, "records", [r.num_branches for r in records], "num_scenes", "branches_per_scene")
+    return records
 
 
 def run_counterfactual_unit(unit: Unit, cfg: CounterfactualConfig, out_dir: Path,
@@ -727,14 +741,15 @@ def iter_counterfactuals(
 
     Raises:
         ShardError: not a counterfactual folder, or a missing/corrupt/mismatched file.
+        DataFolderError: a shard or counterfactual file differs from its index record.
     """
     index = load_index(data_dir) if index is None else index
     for rec in index["shards"]:
         path = Path(data_dir) / rec["file"]
         if "counterfactual_file" not in rec:
             raise ShardError(f"{path}: no counterfactual_file in its index record; not a counterfactual folder")
-        scenes = read_shard(path)
-        cfs = read_records(Path(data_dir) / rec["counterfactual_file"])
+        scenes = read_shard(path, rec)
+        cfs = read_records(Path(data_dir) / rec["counterfactual_file"], rec)
         if len(cfs) != len(scenes):
             raise ShardError(f"{path}: {len(scenes)} scenes but {len(cfs)} counterfactual records")
         for scene, cf in zip(scenes, cfs, strict=True):

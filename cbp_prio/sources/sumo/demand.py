@@ -7,6 +7,11 @@ each drawn from the seed: car-following model EIDM or IDM, ``tau`` (desired time
 eagerness (``lcAssertive``, ``lcSpeedGain``, ``lcCooperative``). About 5-10 % are trucks (vClass truck,
 length 10-14 m). Trips come from SUMO's ``randomTrips.py`` (run with the venv's python) with
 ``--seed``, ``--period`` and ``--fringe-factor`` drawn per work unit.
+
+Both files are written atomically, and a rerun reuses them only when complete: `write_vtypes`
+rewrites a file that differs from the text the unit's generator gives (an empty or damaged file
+included), `write_trips` runs randomTrips in a private scratch folder (``.build-*`` beside the trips
+file, removed afterwards), so that parallel units never share its ``routes.rou.xml``.
 """
 
 from __future__ import annotations
@@ -14,11 +19,14 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
 import numpy as np
+
+from cbp_prio.io_utils import BUILD_PREFIX, write_text_atomic
 
 NUM_CAR_TYPES: Final = 10
 NUM_TRUCK_TYPES: Final = 2
@@ -57,13 +65,39 @@ def sumo_tools_dir() -> Path:
     return Path(sumo.SUMO_HOME) / "tools"
 
 
-def write_vtypes(path: Path, rng: np.random.Generator, truck_share: float) -> None:
-    """Write the ``mix`` vType distribution of heterogeneous drivers to an additional file.
+def write_vtypes(path: Path, rng: np.random.Generator, truck_share: float) -> bool:
+    """Write the ``mix`` vType distribution of heterogeneous drivers to an additional file (atomically).
+
+    A file that already holds exactly this text is kept; any other content (an empty file, a
+    damaged one, another unit's) is replaced.
 
     Args:
         path: destination ``.add.xml``.
         rng: generator of this work unit.
         truck_share: probability mass of the truck types.
+
+    Returns:
+        Whether the file was (re)written.
+    """
+    text = vtypes_text(rng, truck_share)
+    try:
+        if Path(path).read_text(encoding="utf-8") == text:
+            return False
+    except (FileNotFoundError, UnicodeDecodeError):
+        pass
+    write_text_atomic(path, text)
+    return True
+
+
+def vtypes_text(rng: np.random.Generator, truck_share: float) -> str:
+    """The additional file of `write_vtypes` (a pure function of the generator's state).
+
+    Args:
+        rng: generator of this work unit.
+        truck_share: probability mass of the truck types.
+
+    Returns:
+        The XML text.
     """
     lines = ["<additional>", '  <vTypeDistribution id="mix">']
     car_w = (1.0 - truck_share) / NUM_CAR_TYPES
@@ -99,7 +133,7 @@ def write_vtypes(path: Path, rng: np.random.Generator, truck_share: float) -> No
             f'lcAssertive="{rng.uniform(0.5, 1.2):.2f}"/>'
         )
     lines += ["  </vTypeDistribution>", "</additional>", ""]
-    path.write_text("\n".join(lines))
+    return "\n".join(lines)
 
 
 def demand_spec(rng: np.random.Generator, kind: str, total_lane_km: float) -> DemandSpec:
@@ -146,8 +180,10 @@ def write_trips(net_file: Path, out_file: Path, seed: int, spec: DemandSpec, end
     ]
     env = dict(os.environ)
     env.setdefault("SUMO_HOME", str(sumo_tools_dir().parent))
-    # --validate makes randomTrips leave a routes.rou.xml in its working folder: keep it beside the trips
-    workdir = Path(out_file).resolve().parent
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env, cwd=workdir)
+    # --validate makes randomTrips leave a routes.rou.xml in its working folder: a private one per call
+    parent = Path(out_file).resolve().parent
+    parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=parent, prefix=BUILD_PREFIX) as workdir:
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env, cwd=workdir)
     if proc.returncode != 0 or not out_file.exists():
         raise DemandError(f"randomTrips failed ({proc.returncode}) on {net_file}: {proc.stderr[-2000:]}")

@@ -9,7 +9,15 @@ sets use S < 1000 and held-out sets S >= 1000 (`TEST_SEED_MIN`).
 Unit u writes shards ``u * shards_per_unit ...`` of ``shard_size`` scenes each (the last shard of the
 run may be smaller). The parent process records each finished shard in ``index.json`` (atomically);
 re-running with the same arguments skips shards that the index lists and whose sha256 matches,
-redoes the others, and deletes stale temp files. The same arguments give byte-identical shards.
+redoes the others, and deletes what a killed run left (``.tmp-*`` files and folders of atomic writes,
+``.build-*`` scratch folders of the SUMO tools, in the folder and in ``_networks/``). The same
+arguments give byte-identical shards, however often a run is killed and resumed.
+
+A run holds the output folder's lock (`cbp_prio.io_utils.folder_lock`) from start to end: a second
+run on the same folder stops with `FolderLockedError` naming the first, instead of both writing
+the shared ``_networks/`` cache. Every file a rerun reuses from ``_networks/`` is written atomically
+and checked before reuse (networks and trips exist only once complete; a unit's driver types are
+rewritten when the file differs from what the unit seed gives).
 """
 
 from __future__ import annotations
@@ -25,12 +33,13 @@ from typing import Any, Final, TypeVar
 
 import numpy as np
 
-from cbp_prio.io_utils import atomic_path
+from cbp_prio.io_utils import atomic_path, folder_lock, remove_leftovers
 from cbp_prio.scene import Scene
 from cbp_prio.sources.shards import (
     ShardError,
     file_sha256,
     load_index,
+    record_files,
     shard_name,
     write_index,
     write_shard,
@@ -171,8 +180,7 @@ def simulate_unit(
     rng_demand = np.random.default_rng([unit.seed, 1])
     dspec = demand.demand_spec(rng_demand, spec.kind, nm.total_lane_km)
     add_file = cache_dir / f"unit-{unit.seed}.vtypes.add.xml"
-    if not add_file.exists():
-        demand.write_vtypes(add_file, rng_demand, dspec.truck_share)
+    demand.write_vtypes(add_file, rng_demand, dspec.truck_share)  # rewritten unless it holds exactly this
     need = unit.num_scenes
     cut_every = max(1, round(cfg.cut_every_s / FRAME_S))
     first = round(cfg.warmup_s / FRAME_S)
@@ -312,16 +320,6 @@ def _base_index(cfg: GenerateConfig) -> dict[str, Any]:
     }
 
 
-def _record_files(rec: dict[str, Any]) -> list[tuple[str, Any]]:
-    """(file name, recorded sha256) of every file of a shard record: ``file``/``sha256`` and each
-    ``<name>_file``/``<name>_sha256`` pair (extensions such as the counterfactual records)."""
-    pairs = [(str(rec["file"]), rec.get("sha256"))]
-    for key in sorted(rec):
-        if key.endswith("_file") and key != "file":
-            pairs.append((str(rec[key]), rec.get(key[: -len("file")] + "sha256")))
-    return pairs
-
-
 def _finished_shards(out_dir: Path, base: dict[str, Any]) -> tuple[dict[int, dict[str, Any]], list[Any]]:
     try:
         index = load_index(out_dir)
@@ -337,8 +335,8 @@ def _finished_shards(out_dir: Path, base: dict[str, Any]) -> tuple[dict[int, dic
             )
     done = {}
     for rec in index["shards"]:
-        files = _record_files(rec)
-        if all((out_dir / name).exists() and file_sha256(out_dir / name) == sha for name, sha in files):
+        files = record_files(rec)
+        if all((out_dir / name).exists() and file_sha256(out_dir / name) == sha for _, name, sha in files):
             done[int(rec["shard"])] = rec
     runs = index.get("runs", [])
     return done, list(runs) if isinstance(runs, list) else []
@@ -409,47 +407,51 @@ def run_units(
 
     Returns:
         The final index.
+
+    Raises:
+        FolderLockedError: another run holds ``out_dir``.
+        ShardError: ``out_dir`` holds data of other arguments.
     """
     out_dir = Path(out_dir).resolve()  # SUMO's tools run in other working folders: no relative paths
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in out_dir.glob(".tmp-*"):
-        stale.unlink(missing_ok=True)
-    done, runs = _finished_shards(out_dir, base_index)
-    index = dict(base_index)
-    todo = [u for u in units if any(k not in done for k, _ in u.shards)]
-    all_shards = {k for u in units for k, _ in u.shards}
-    total = sum(u.num_scenes for u in units)
-    t0 = time.perf_counter()
-    made = 0
+    with folder_lock(out_dir, f"{base_index['generator']} {base_index['generator_version']}"):
+        remove_leftovers(out_dir)
+        remove_leftovers(out_dir / NETWORK_DIR)
+        done, runs = _finished_shards(out_dir, base_index)
+        index = dict(base_index)
+        todo = [u for u in units if any(k not in done for k, _ in u.shards)]
+        all_shards = {k for u in units for k, _ in u.shards}
+        total = sum(u.num_scenes for u in units)
+        t0 = time.perf_counter()
+        made = 0
 
-    def save() -> None:
-        recs = [done[k] for k in sorted(done)]
-        index["shards"] = recs
-        index["summary"] = summarize_records(recs)
-        index["complete"] = set(done) == all_shards
-        this_run = {"executor": executor, "workers": workers, "scenes": made,
-                    "seconds": round(time.perf_counter() - t0, 3), "load_average_1min": os.getloadavg()[0]}
-        index["runs"] = runs + ([this_run] if made else [])
-        write_index(out_dir, index)
+        def save() -> None:
+            recs = [done[k] for k in sorted(done)]
+            index["shards"] = recs
+            index["summary"] = summarize_records(recs)
+            index["complete"] = set(done) == all_shards
+            this_run = {"executor": executor, "workers": workers, "scenes": made,
+                        "seconds": round(time.perf_counter() - t0, 3), "load_average_1min": os.getloadavg()[0]}
+            index["runs"] = runs + ([this_run] if made else [])
+            write_index(out_dir, index)
 
-    save()
-    from tqdm import tqdm
+        save()
+        from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=sum(r["num_scenes"] for r in done.values()), unit="scene",
-               disable=not progress, smoothing=0.05)
-    jobs = [(u, cfg, out_dir, frozenset(k for k, _ in u.shards if k in done)) for u in todo]
-    try:
-        for res in map_units(worker, jobs, workers, executor=executor, isolate=isolate, ray_address=ray_address):
-            for rec in res.records:
-                done[int(rec["shard"])] = rec
-                bar.update(rec["num_scenes"])
-                made += int(rec["num_scenes"])
-            save()
-            if on_result is not None:
-                on_result(res)
-    finally:
-        bar.close()
-    return index
+        bar = tqdm(total=total, initial=sum(r["num_scenes"] for r in done.values()), unit="scene",
+                   disable=not progress, smoothing=0.05)
+        jobs = [(u, cfg, out_dir, frozenset(k for k, _ in u.shards if k in done)) for u in todo]
+        try:
+            for res in map_units(worker, jobs, workers, executor=executor, isolate=isolate, ray_address=ray_address):
+                for rec in res.records:
+                    done[int(rec["shard"])] = rec
+                    bar.update(rec["num_scenes"])
+                    made += int(rec["num_scenes"])
+                save()
+                if on_result is not None:
+                    on_result(res)
+        finally:
+            bar.close()
+        return index
 
 
 def run_rate(index: dict[str, Any]) -> float:
