@@ -56,7 +56,6 @@ from cbp_prio.manifest import (
     CheckpointSpec,
     GraphSpec,
     Manifest,
-    TensorSpec,
     Verification,
     VerificationCase,
     check_consistency,
@@ -68,19 +67,12 @@ from cbp_prio.model.network import CBPModel
 from cbp_prio.runtime import MARGINAL
 from cbp_prio.scene import Scene
 from cbp_prio.sources.synthetic import synthetic_scene
+from export.onnx_graph import MAX_DIM, MEANS_TOLERANCE_M, OPSET, ExportVerificationError, export_graph, io_spec
 
-OPSET: Final = 18
-MEANS_TOLERANCE_M: Final = 1e-4
-"""Largest allowed |onnxruntime - torch| of predicted means [m]."""
 E2E_ERROR_FACTOR: Final = 2.0
 """End to end, onnxruntime's float32 error (vs float64) may be this many times torch float32's."""
 EXAMPLE_SIZES: Final = {"A": 7, "L": 5, "Q": 3, "N": 4}
 """Sizes of the example inputs the graphs are traced with (>= 2 and pairwise different)."""
-_MAX_DIM: Final = 1 << 16
-
-
-class ExportVerificationError(RuntimeError):
-    """onnxruntime and torch disagree (or produce non-finite values) on a verification case."""
 
 
 class EncoderGraph(nn.Module):
@@ -197,10 +189,10 @@ def _example_query_inputs(config: ExperimentConfig, model: CBPModel) -> dict[str
 def _dims() -> dict[str, Any]:
     Dim = torch.export.Dim
     return {
-        "A": Dim("A", min=1, max=_MAX_DIM),
-        "L": Dim("L", min=0, max=_MAX_DIM),
-        "Q": Dim("Q", min=1, max=_MAX_DIM),
-        "N": Dim("N", min=1, max=_MAX_DIM),
+        "A": Dim("A", min=1, max=MAX_DIM),
+        "L": Dim("L", min=0, max=MAX_DIM),
+        "Q": Dim("Q", min=1, max=MAX_DIM),
+        "N": Dim("N", min=1, max=MAX_DIM),
     }
 
 
@@ -228,60 +220,7 @@ QUERY_HEAD_DYNAMIC: Final = {
 def _export_one(
     module: nn.Module, inputs: dict[str, Tensor], dynamic: dict[str, str], output_names: Sequence[str]
 ) -> onnx.ModelProto:
-    dims = _dims()
-    dynamic_shapes = {name: {1: dims[axis]} for name, axis in dynamic.items()}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        program = torch.onnx.export(
-            module,
-            tuple(inputs.values()),
-            dynamo=True,
-            dynamic_shapes=dynamic_shapes,
-            opset_version=OPSET,
-            input_names=list(inputs),
-            output_names=list(output_names),
-            verbose=False,
-        )
-    assert program is not None
-    proto = program.model_proto
-    _name_dynamic_dims(proto, dynamic)
-    _strip_debug_metadata(proto)
-    return proto
-
-
-def _strip_debug_metadata(proto: onnx.ModelProto) -> None:
-    """Drop the exporter's per-node debug metadata (stack traces, fx names, local paths; ~3/4 of a small graph)."""
-    for node in proto.graph.node:
-        del node.metadata_props[:]
-        node.doc_string = ""
-    for value in (*proto.graph.value_info, *proto.graph.input, *proto.graph.output):
-        del value.metadata_props[:]
-
-
-def _name_dynamic_dims(proto: onnx.ModelProto, dynamic: dict[str, str]) -> None:
-    """Give the graph inputs' dynamic axis the manifest's name (A, L, Q, N)."""
-    for value in proto.graph.input:
-        axis = dynamic.get(value.name)
-        if axis is None:
-            continue
-        dim = value.type.tensor_type.shape.dim[1]
-        if dim.HasField("dim_param") or not dim.HasField("dim_value"):
-            dim.dim_param = axis
-
-
-def _shape_of(value: onnx.ValueInfoProto) -> list[int | str]:
-    out: list[int | str] = []
-    for d in value.type.tensor_type.shape.dim:
-        out.append(d.dim_value if d.HasField("dim_value") else (d.dim_param or "?"))
-    return out
-
-
-def _io_spec(proto: onnx.ModelProto) -> tuple[tuple[TensorSpec, ...], tuple[TensorSpec, ...]]:
-    def one(v: onnx.ValueInfoProto) -> TensorSpec:
-        elem = onnx.helper.tensor_dtype_to_np_dtype(v.type.tensor_type.elem_type)
-        return TensorSpec(v.name, tuple(_shape_of(v)), str(np.dtype(elem)))
-
-    return tuple(one(v) for v in proto.graph.input), tuple(one(v) for v in proto.graph.output)
+    return export_graph(module, inputs, _dims(), dynamic, output_names)
 
 
 # ---------------------------------------------------------------------- verification
@@ -623,7 +562,7 @@ def _export_into(
     for key, file, proto in (("encoder", ENCODER_FILE, enc_proto), ("query_head", QUERY_HEAD_FILE, qh_proto)):
         data = proto.SerializeToString()
         write_bytes_atomic(out / file, data)
-        inputs, outputs = _io_spec(proto)
+        inputs, outputs = io_spec(proto)
         graphs[key] = GraphSpec(file, sha256_bytes(data), len(data), inputs, outputs)
     write_bytes_atomic(out / CHECKPOINT_FILE, ckpt_bytes)
 

@@ -39,7 +39,6 @@ F future steps, D = 5F quadratic features, S final slots.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,16 +68,8 @@ from cbp_prio.interactivity import MI_REFERENCES, kl_step_indices
 from cbp_prio.io_utils import sha256_bytes, write_bytes_atomic
 from cbp_prio.manifest import GraphSpec
 from cbp_prio.model.network import CBPModel
-from export.onnx_export import (
-    MEANS_TOLERANCE_M,
-    OPSET,
-    ExportVerificationError,
-    _io_spec,
-    _name_dynamic_dims,
-    _strip_debug_metadata,
-)
+from export.onnx_graph import MAX_DIM, MEANS_TOLERANCE_M, ExportVerificationError, export_graph, io_spec
 
-_MAX_DIM: Final = 1 << 16
 EXAMPLE_SIZES: Final = {"A": 7, "L": 5, "S": 3}
 """Example sizes the select graph is traced with (pairwise different, so no axis is frozen)."""
 SCORE_RTOL: Final = 2e-3
@@ -425,24 +416,9 @@ def build_select_proto(
     inputs = _example_inputs(model.features)
     axes = _dynamic_axes(list(inputs))
     Dim = torch.export.Dim
-    dims = {"A": Dim("A", min=2, max=_MAX_DIM), "L": Dim("L", min=0, max=_MAX_DIM), "S": Dim("S", min=1, max=_MAX_DIM)}
+    dims = {"A": Dim("A", min=2, max=MAX_DIM), "L": Dim("L", min=0, max=MAX_DIM), "S": Dim("S", min=1, max=MAX_DIM)}
     assert tuple(inputs) == (*ENCODER_INPUTS, *SELECT_EXTRA_INPUTS)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        program = torch.onnx.export(
-            module,
-            tuple(inputs.values()),
-            dynamo=True,
-            dynamic_shapes={name: {1: dims[axis]} for name, axis in axes.items()},
-            opset_version=OPSET,
-            input_names=list(inputs),
-            output_names=list(SELECT_OUTPUTS),
-            verbose=False,
-        )
-    assert program is not None
-    proto = program.model_proto
-    _name_dynamic_dims(proto, axes)
-    _strip_debug_metadata(proto)
+    proto = export_graph(module, inputs, dims, axes, SELECT_OUTPUTS)
     for key, value in (
         (METADATA_TOP_MODES, str(module.top_modes)),
         (METADATA_KL, KL_NAME),
@@ -479,7 +455,7 @@ def export_select_graph(
     proto = build_select_proto(model, model_version, top_modes, kl_stride, mi_reference)
     data = proto.SerializeToString()
     write_bytes_atomic(Path(out_dir) / SELECT_FILE, data)
-    inputs, outputs = _io_spec(proto)
+    inputs, outputs = io_spec(proto)
     return GraphSpec(SELECT_FILE, sha256_bytes(data), len(data), inputs, outputs).to_dict()
 
 

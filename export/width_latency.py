@@ -56,8 +56,8 @@ def width_latency(
 
     import cbp_prio
     from cbp_prio.bench.select import load_average, percentiles_ms
-    from cbp_prio.model.network import CBPModel
     from cbp_prio.model.checkpoint import load_model
+    from cbp_prio.model.network import CBPModel
     from cbp_prio.runtime import Predictor
     from cbp_prio.sources.synthetic import synthetic_scene
     from export.onnx_export import export_model

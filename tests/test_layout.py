@@ -4,19 +4,23 @@
 - the core (the package-root modules) imports only the core, numpy, onnxruntime and the standard library;
 - scene sources import only the core and other sources, and so do benchmarks and plots;
 - the training subpackage imports no experiment (report, bench, causal, viz, commands) and no repo tool
-  (``export``, ``planner_demo``).
+  (``export``, ``planner_demo``);
+- no import cycle between the modules of ``cbp_prio``, ``export`` and ``planner_demo``.
 """
 
 from __future__ import annotations
 
 import ast
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "cbp_prio"
+REPO = Path(__file__).resolve().parents[1]
+PACKAGE = REPO / "cbp_prio"
+CYCLE_ROOTS = ("cbp_prio", "export", "planner_demo")
+"""Top-level packages whose modules may not import each other in a cycle."""
 EXPERIMENTS = frozenset({"report", "bench", "causal", "viz", "commands"})
 REPO_TOOLS = frozenset({"export", "planner_demo"})
 CORE_THIRD_PARTY = frozenset({"numpy", "onnxruntime"})
@@ -118,3 +122,109 @@ def test_the_rules_see_function_local_imports(tmp_path: Path) -> None:
 @pytest.mark.parametrize("name", ["runtime_bench", "interactivity_bench", "select_cli"])
 def test_benchmarks_and_commands_are_not_in_the_package_root(name: str) -> None:
     assert not (PACKAGE / f"{name}.py").exists()
+
+
+def _module_names(root: Path, packages: Sequence[str]) -> dict[str, Path]:
+    """Dotted module name -> file of every ``.py`` under ``root/<package>`` (a package by its ``__init__``)."""
+    out = {}
+    for pkg in packages:
+        for path in sorted((root / pkg).rglob("*.py")):
+            parts = path.relative_to(root).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return out
+
+
+def import_graph(root: Path, packages: Sequence[str]) -> dict[str, set[str]]:
+    """Module -> the modules it imports, among those of ``packages`` (every import statement, at module
+    level or inside a function; ``from P import n`` is an edge to ``P.n`` when that is a module, else to ``P``;
+    relative imports resolved; an edge to a module does not add one to its parent packages).
+
+    Args:
+        root: the folder holding the packages.
+        packages: top-level package names.
+
+    Returns:
+        The adjacency sets (self-imports dropped).
+    """
+    modules = _module_names(root, packages)
+
+    def known(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        edges: set[str | None] = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+            if isinstance(node, ast.Import):
+                edges.update(known(alias.name) for alias in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    pkg = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+                    base = ".".join([*pkg[: len(pkg) - node.level + 1], *([base] if base else [])])
+                edges.update(f"{base}.{a.name}" if f"{base}.{a.name}" in modules else known(base) for a in node.names)
+        graph[name] = {e for e in edges if e is not None and e != name}
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of a graph: its strongly connected components of more than one module.
+
+    Args:
+        graph: module -> imported modules (`import_graph`).
+
+    Returns:
+        Each cycle's modules, sorted; the cycles sorted.
+    """
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's algorithm
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(cycles)
+
+
+def test_no_import_cycle_between_modules() -> None:
+    cycles = import_cycles(import_graph(REPO, CYCLE_ROOTS))
+    assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_the_cycle_check_sees_function_local_and_relative_imports(tmp_path: Path) -> None:
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    for f in ("__init__.py", "sub/__init__.py", "c.py"):
+        (pkg / f).write_text("")
+    (pkg / "a.py").write_text("import os\n\ndef f():\n    from pkg.sub import b\n")
+    (pkg / "sub" / "b.py").write_text("from .. import a\nfrom ..c import X\n")
+    graph = import_graph(tmp_path, ["pkg"])
+    assert graph["pkg.a"] == {"pkg.sub.b"} and graph["pkg.sub.b"] == {"pkg.a", "pkg.c"}
+    assert import_cycles(graph) == [["pkg.a", "pkg.sub.b"]]
+    (pkg / "a.py").write_text("")
+    assert import_cycles(import_graph(tmp_path, ["pkg"])) == []

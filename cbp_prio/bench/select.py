@@ -8,9 +8,15 @@ the printed ratios hold even on a busy machine where absolute times drift:
 - ``predict_conditional`` with 32 candidate plans vs one plan;
 - ``--memory``: RSS after 100 and after 10,000 ``select`` calls.
 
-The torch-eager side is `export.torch_eager.torch_predictor`, imported only when it runs
-(``--no-torch`` skips it; it needs torch and the repository's ``export/``); this module and the
-runtime it measures never load torch. Scenes come from
+The torch-eager side is a hook: ``--torch-adapter MODULE`` names a module with
+``torch_predictor(checkpoint, reference, threads) -> Predictor`` (the reference is the onnxruntime
+predictor of the same models folder), imported only when it runs. The default, `DEFAULT_TORCH_ADAPTER`,
+is the repository's ``export/torch_eager.py``: importable from a checkout's root with torch installed
+(``python -m cbp_prio.cli bench-select``, or ``PYTHONPATH=.``), not from an installed wheel, which has
+neither ``export/`` nor the checkpoint. Where the default adapter, torch or the checkpoint is missing,
+the torch-eager columns are skipped with a note and onnxruntime runs alone; an adapter named with
+``--torch-adapter`` that cannot run is an error; ``--no-torch`` skips the side without a note. This
+module and the runtime it measures never load torch. Scenes come from
 `cbp_prio.sources.synthetic.synthetic_scene`, numpy-only straight-road scenes.
 """
 
@@ -21,6 +27,7 @@ import importlib
 import math
 import os
 import platform
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -33,8 +40,8 @@ from cbp_prio.sources.synthetic import synthetic_scene
 
 HELP = "time select() on synthetic scenes: onnxruntime vs torch eager, stage profile, plan batching, memory"
 
-TORCH_ADAPTER = "export.torch_eager"
-"""Module of the torch-eager predictor (repository ``export/``; needs torch)."""
+DEFAULT_TORCH_ADAPTER = "export.torch_eager"
+"""Module of the torch-eager predictor used unless ``--torch-adapter`` names another (repository ``export/``)."""
 
 
 # ---------------------------------------------------------------------- measurement helpers
@@ -215,6 +222,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strategy", default="mi")
     parser.add_argument("--plans", type=int, default=32, help="plans of the batched predict_conditional case")
     parser.add_argument("--no-torch", action="store_true", help="skip the torch-eager side")
+    parser.add_argument(
+        "--torch-adapter",
+        default=None,
+        metavar="MODULE",
+        help="module with torch_predictor(checkpoint, reference, threads) for the torch-eager side (default: "
+        f"{DEFAULT_TORCH_ADAPTER}, from a checkout's root; skipped with a note where it, torch or the checkpoint "
+        "is missing)",
+    )
     parser.add_argument("--memory", action="store_true", help="only the RSS check (--calls select calls)")
     parser.add_argument("--calls", type=int, default=10_000, help="select calls of --memory")
     parser.add_argument("--json", dest="json_out", default=None, help="also write the results here")
@@ -240,15 +255,33 @@ def _table(rows: Sequence[Mapping[str, Any]], names: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
-def _torch_adapter() -> Any:
-    """The torch-eager adapter module, or a clear exit when torch or ``export/`` is missing."""
-    try:
-        return importlib.import_module(TORCH_ADAPTER)
-    except ImportError as e:
-        raise SystemExit(
-            f"bench-select: the torch-eager side needs torch and the repository's export/ ({e}); "
-            "install the 'train' extra in a checkout, or pass --no-torch"
-        ) from e
+def torch_side(adapter: str | None, checkpoint: Path) -> tuple[Any, str | None]:
+    """The torch-eager adapter's ``torch_predictor``, or why the torch-eager side cannot run.
+
+    Args:
+        adapter: the module named by ``--torch-adapter`` (None: `DEFAULT_TORCH_ADAPTER`).
+        checkpoint: the torch checkpoint the adapter would load.
+
+    Returns:
+        ``(torch_predictor, None)``, or ``(None, reason)`` when the default adapter, torch or the
+        checkpoint is missing.
+
+    Raises:
+        SystemExit: a module named with ``--torch-adapter`` cannot run (the reason is in the message).
+    """
+    name = adapter or DEFAULT_TORCH_ADAPTER
+    fn, reason = None, None
+    if not checkpoint.is_file():
+        reason = f"no checkpoint {checkpoint} (pass --checkpoint)"
+    else:
+        try:
+            fn = getattr(importlib.import_module(name), "torch_predictor", None)
+            reason = None if fn is not None else f"{name} has no torch_predictor"
+        except ImportError as e:
+            reason = f"{name} cannot be imported ({e}): it needs torch and, for the default, a checkout's root"
+    if reason is not None and adapter is not None:
+        raise SystemExit(f"bench-select: --torch-adapter {adapter}: {reason}")
+    return fn, reason
 
 
 def run(args: argparse.Namespace) -> int:
@@ -284,7 +317,11 @@ def run(args: argparse.Namespace) -> int:
         predictors: dict[str, Any] = {"onnxruntime": ort_pred}
         if not args.no_torch:
             ckpt = Path(args.checkpoint) if args.checkpoint else models / CHECKPOINT_FILE
-            predictors["torch"] = _torch_adapter().torch_predictor(ckpt, ort_pred, threads=args.threads)
+            torch_predictor, skipped = torch_side(args.torch_adapter, ckpt)
+            if skipped is not None:
+                print(f"note: torch-eager columns skipped: {skipped}; onnxruntime only", file=sys.stderr)
+            else:
+                predictors["torch"] = torch_predictor(ckpt, ort_pred, threads=args.threads)
         rows = bench_select(predictors, args.agents, args.budgets, args.repeats, strategy=args.strategy)
         result["select"] = rows
         print(
@@ -311,7 +348,7 @@ def run(args: argparse.Namespace) -> int:
     result["machine"]["loadavg_after"] = load_average()
     print(f"load average {result['machine']['loadavg_before']} before, {result['machine']['loadavg_after']} after")
     if args.json_out:
-        write_json_atomic(args.json_out, result if args.memory else issue_json(result, args.plans))
+        write_json_atomic(args.json_out, result if args.memory else latency_json(result, args.plans))
     return 0
 
 
@@ -335,8 +372,8 @@ def machine_summary() -> dict[str, Any]:
     return {"cpu": cpu, "logical_cpus": os.cpu_count(), "loadavg_before": load_average()}
 
 
-def issue_json(result: Mapping[str, Any], plans: int) -> dict[str, Any]:
-    """The ``--json`` document of a latency run (the layout issue 10 asks for).
+def latency_json(result: Mapping[str, Any], plans: int) -> dict[str, Any]:
+    """The ``--json`` document of a latency run (the layout of ``reports/runtime/bench_select.json``).
 
     Args:
         result: what `run` measured (``select`` rows, ``plans_<backend>`` dicts).

@@ -20,11 +20,11 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")
-def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny untrained model exported once per session (the folder the runtime tests share)."""
-    from export.testing import tiny_models_dir
+def tiny_models() -> Path:
+    """A tiny untrained model with its checkpoint (the shared read-only export)."""
+    from export.testing import cached_tiny_models
 
-    return tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_model")
+    return cached_tiny_models("early")
 
 
 def test_bench_select_onnxruntime_vs_torch_eager(tiny_models: Path) -> None:
@@ -76,16 +76,38 @@ def test_bench_select_no_torch_never_imports_torch(tiny_models: Path, tmp_path: 
     assert len(machine["loadavg_before"]) == 3 and len(machine["loadavg_after"]) == 3
 
 
-def test_bench_select_without_torch_says_how_to_skip_it(tiny_models: Path) -> None:
+def _run_bench(models: Path, cwd: Path, *extra: str, hide_torch: bool = False) -> subprocess.CompletedProcess[str]:
+    """``cbp-prio bench-select`` on ``models`` in a fresh interpreter started in ``cwd`` (on its ``sys.path``,
+    as for ``python -m`` from a checkout's root; elsewhere ``export`` is not importable, as from an install)."""
     code = textwrap.dedent(
         f"""
         import sys
-        sys.modules["torch"] = None
+        {'sys.modules["torch"] = None' if hide_torch else ''}
         from cbp_prio.cli import main
-        main(["bench-select", "--models", {str(tiny_models)!r}, "--agents", "6", "--budgets", "2",
-              "--repeats", "1"])
+        raise SystemExit(main(["bench-select", "--models", {str(models)!r}, "--agents", "6", "--budgets", "2",
+                               "--repeats", "1", "--plans", "2", *{list(extra)!r}]))
         """
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_ROOT, timeout=300)
-    assert out.returncode != 0
-    assert "--no-torch" in out.stderr
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_bench_select_from_an_install_runs_onnxruntime_only_and_says_so(tiny_models: Path, tmp_path: Path) -> None:
+    """Outside the checkout (no ``export`` to import) the default adapter is skipped with a note."""
+    out = _run_bench(tiny_models, tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "torch-eager columns skipped" in out.stderr and "export.torch_eager" in out.stderr
+    assert "| A | budget | onnxruntime p50 ms | onnxruntime p99 ms |" in out.stdout and "torch p50" not in out.stdout
+
+
+def test_bench_select_from_a_checkout_runs_both(tiny_models: Path) -> None:
+    pytest.importorskip("torch")
+    out = _run_bench(tiny_models, REPO_ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "skipped" not in out.stderr and "| torch p50 ms |" in out.stdout
+
+
+def test_a_named_torch_adapter_that_cannot_run_is_an_error(tiny_models: Path) -> None:
+    out = _run_bench(tiny_models, REPO_ROOT, "--torch-adapter", "export.torch_eager", hide_torch=True)
+    assert out.returncode != 0 and "--torch-adapter export.torch_eager" in out.stderr
+    default = _run_bench(tiny_models, REPO_ROOT, hide_torch=True)  # the default adapter: skipped, not an error
+    assert default.returncode == 0 and "torch-eager columns skipped" in default.stderr

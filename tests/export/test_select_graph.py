@@ -26,16 +26,15 @@ from cbp_prio.interactivity import kl_matrix, kl_step_indices, mutual_informatio
 from cbp_prio.runtime import Predictor  # noqa: E402
 from cbp_prio.selection import SelectionConfig  # noqa: E402
 from cbp_prio.sources.synthetic import synthetic_scene  # noqa: E402
-from export.select_graph import add_to_models_dir, variational_kl, variational_kl_to_mixture  # noqa: E402
-from export.tiny_model import TINY_MAX_AGENTS, write_tiny_model  # noqa: E402
+from export.select_graph import variational_kl, variational_kl_to_mixture  # noqa: E402
+from export.testing import SelectGraphOptions, cached_tiny_models  # noqa: E402
+from export.tiny_model import TINY_MAX_AGENTS  # noqa: E402
 
 
 @pytest.fixture(scope="module", params=["late", "early"])
-def fused_models(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp(f"fused_{request.param}") / "models"
-    write_tiny_model(out, request.param, keep_checkpoint=True, verify=False)
-    add_to_models_dir(out)
-    return out
+def fused_models(request: pytest.FixtureRequest) -> Path:
+    """A tiny model per fusion with its fused graph (default options, verified when built; read-only)."""
+    return cached_tiny_models(request.param, SelectGraphOptions())
 
 
 @pytest.fixture(scope="module")
@@ -47,12 +46,9 @@ STRIDED = SelectionConfig(top_modes=3, kl_stride=8)
 
 
 @pytest.fixture(scope="module")
-def strided_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny late-fusion folder whose fused graph uses 3 ego modes and every 8th step in the KL."""
-    out = tmp_path_factory.mktemp("fused_strided") / "models"
-    write_tiny_model(out, "late", keep_checkpoint=True, verify=False)
-    add_to_models_dir(out, top_modes=STRIDED.top_modes, kl_stride=STRIDED.kl_stride)
-    return out
+def strided_models() -> Path:
+    """A tiny late-fusion folder whose fused graph uses 3 ego modes and every 8th step in the KL (read-only)."""
+    return cached_tiny_models("late", SelectGraphOptions(top_modes=STRIDED.top_modes, kl_stride=STRIDED.kl_stride))
 
 
 SCENES = {
@@ -255,12 +251,10 @@ MIXTURE = SelectionConfig(mi_reference="query_mixture", kl_stride=2)
 
 
 @pytest.fixture(scope="module")
-def mixture_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def mixture_models() -> Path:
     """A tiny early-fusion folder whose fused graph compares the conditionals with their query mixture."""
-    out = tmp_path_factory.mktemp("fused_mixture") / "models"
-    write_tiny_model(out, "early", keep_checkpoint=True, verify=False)
-    add_to_models_dir(out, top_modes=MIXTURE.top_modes, kl_stride=MIXTURE.kl_stride, mi_reference="query_mixture")
-    return out
+    options = SelectGraphOptions(top_modes=MIXTURE.top_modes, kl_stride=MIXTURE.kl_stride, mi_reference="query_mixture")
+    return cached_tiny_models("early", options)
 
 
 def _without_graph(folder: Path, out: Path) -> Predictor:
@@ -291,12 +285,12 @@ def test_mixture_graph_equals_the_staged_mixture_estimate(mixture_models: Path, 
     assert other.timings_ms["fused"] == 0.0  # a graph of another reference is not used
 
 
-def test_bench_json_has_the_issue_layout(predictor: Predictor) -> None:
-    from cbp_prio.bench.select import bench_plans, bench_select, issue_json
+def test_bench_json_has_the_documented_layout(predictor: Predictor) -> None:
+    from cbp_prio.bench.select import bench_plans, bench_select, latency_json
 
     rows = bench_select({"onnxruntime": predictor}, [6], [2], repeats=2, warmup=1)
     assert rows[0]["onnxruntime_stages_ms"]["fused"] > 0.0
-    doc = issue_json({"select": rows, "plans_onnxruntime": bench_plans(predictor, 4, 2, num_agents=6, budget=2)}, 4)
+    doc = latency_json({"select": rows, "plans_onnxruntime": bench_plans(predictor, 4, 2, num_agents=6, budget=2)}, 4)
     assert set(doc) == {"cases", "predict_conditional", "model_version", "threads", "machine"}
     assert set(doc["cases"][0]) == {
         "agents",
