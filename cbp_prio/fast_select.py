@@ -29,7 +29,7 @@ from cbp_prio.errors import ModelFileError
 from cbp_prio.features import ENCODER_INPUTS
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.interactivity import MI_REFERENCES
-from cbp_prio.io_utils import sha256_bytes
+from cbp_prio.io_utils import resolve_inside, sha256_bytes
 
 SELECT_FILE: Final = "cbp_select.onnx"
 SELECT_KEY: Final = "select"
@@ -116,15 +116,18 @@ def load_select_graph(root: Path, entry: Mapping[str, Any], threads: int = 1) ->
         The loaded graph.
 
     Raises:
-        ModelFileError: malformed entry, file missing or outside the folder, sha256 mismatch, or a
-            bad interface (see `FusedSelect.from_session`).
+        ModelFileError: malformed entry, file missing or outside the folder (a symlink to a file
+            elsewhere included), sha256 mismatch, or a bad interface (see `FusedSelect.from_session`).
     """
     import onnxruntime as ort
 
     where = f"{root / _MANIFEST_FILE} graphs.{SELECT_KEY}"
     file, sha = entry.get("file"), entry.get("sha256")
-    if not isinstance(file, str) or not isinstance(sha, str) or Path(file).name != file or file in ("", ".", ".."):
-        raise ModelFileError(f"{where}: needs a plain file name and a sha256, got file={file!r}, sha256={sha!r}")
+    if not isinstance(file, str) or not isinstance(sha, str) or resolve_inside(root, file) is None:
+        raise ModelFileError(
+            f"{where}: needs a sha256 and a file name inside the models folder {root} (once symlinks are "
+            f"resolved), got file={file!r}, sha256={sha!r}"
+        )
     path = root / file
     try:
         data = path.read_bytes()

@@ -12,9 +12,10 @@ back unchanged. Format 1 (feature constants repeated at the top level, ``batch_s
 on read by `upgrade_v1`, which refuses a v1 file whose repeated constants disagree.
 
 `check_consistency` compares the manifest with the runtime's constants (`cbp_prio.config`: dt,
-history and future steps, top modes) and with the input/output names and shapes the runtime feeds
-(`expected_io`); `check_session_io` compares a loaded graph's own metadata with the manifest;
-`graph_path` keeps graph files inside the models folder. `cbp_prio.runtime.Predictor.load` runs all
+history and future steps, top modes, and every other `FeatureConfig` field: `RUNTIME_FEATURES`)
+and with the input/output names and shapes the runtime feeds (`expected_io`); `check_session_io`
+compares a loaded graph's own metadata with the manifest; `graph_path` keeps graph files inside the
+models folder once symlinks are resolved. `cbp_prio.runtime.Predictor.load` runs all
 of them before the first inference.
 
 Shapes: A agents, L lanes, Q queries, N predicted agents, H history steps, F future steps,
@@ -34,6 +35,7 @@ from typing import Any, Final, Protocol
 from cbp_prio.config import DT_S, FUTURE_STEPS, HISTORY_STEPS, TOP_MODES, FeatureConfig
 from cbp_prio.errors import ModelFileError
 from cbp_prio.features import AGENT_FEATURES, ENCODER_INPUTS, LANE_FEATURES
+from cbp_prio.io_utils import resolve_inside
 
 MODEL_FORMAT_VERSION: Final = 2
 """Version of the models-folder layout this package writes and reads (1 is upgraded on read)."""
@@ -63,6 +65,11 @@ DYNAMIC_AXES: Final = {
 }
 """The graphs' dynamic axes (batch is always 1)."""
 _DT_TOLERANCE_S: Final = 1e-9
+RUNTIME_FEATURES: Final = FeatureConfig()
+"""The features the runtime computes. A manifest's ``feature_config`` must equal it in every field (the
+scales and lane settings the network was trained on cannot be changed by editing the manifest), except
+``max_agents``: the deployment's agent cap, which a model folder may set lower (a smaller cap is cheaper;
+the agents beyond it are reported as dropped), never higher."""
 
 Dim = int | str
 """A tensor dimension: a fixed size or the name of a dynamic axis."""
@@ -678,6 +685,17 @@ def check_consistency(manifest: Manifest, where: str = MANIFEST_FILE) -> None:
         raise ModelFileError(
             f"{where}: feature_config.future_steps = {fc.future_steps}, the runtime predicts {FUTURE_STEPS}"
         )
+    for f in dataclasses.fields(FeatureConfig):
+        have, want = getattr(fc, f.name), getattr(RUNTIME_FEATURES, f.name)
+        if f.name in ("dt_s", "history_steps", "future_steps", "lane_points"):
+            continue  # checked above, or by the graphs' shapes below
+        if f.name == "max_agents" and have > want:
+            raise ModelFileError(f"{where}: feature_config.max_agents = {have}, above the runtime's cap {want}")
+        if f.name != "max_agents" and have != want:
+            raise ModelFileError(
+                f"{where}: feature_config.{f.name} = {have!r}, the runtime computes features with {want!r} "
+                "(the value the network was trained with; a manifest cannot change it)"
+            )
     if manifest.num_modes < TOP_MODES:
         raise ModelFileError(
             f"{where}: num_modes = {manifest.num_modes}, the runtime needs at least its {TOP_MODES} top modes"
@@ -760,11 +778,11 @@ def graph_path(root: Path, key: str, spec: GraphSpec, where: str) -> Path:
         ``root / spec.file``.
 
     Raises:
-        ModelFileError: the name has a folder part, is absolute or leaves the folder (``../x.onnx``).
+        ModelFileError: the name has a folder part, is absolute or leaves the folder (``../x.onnx``, or a
+            symlink to a file elsewhere).
     """
     name = spec.file
-    candidate = (root / name).resolve()
-    if Path(name).name != name or name in (".", "..") or candidate.parent != root.resolve():
+    if resolve_inside(root, name) is None:
         raise ModelFileError(
             f"{where}: graphs.{key}.file = {name!r} must be a file name inside the models folder {root}"
         )

@@ -4,17 +4,27 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import stat
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cbp_prio.io_utils import (
+    LOCK_NAME,
     TEMP_PREFIX,
+    FolderLockedError,
     atomic_directory,
     atomic_path,
+    folder_lock,
+    lock_holder,
     open_atomic,
+    read_jsonl,
+    remove_leftovers,
+    resolve_inside,
     sha256_bytes,
     sha256_file,
     write_bytes_atomic,
@@ -93,3 +103,74 @@ def test_sha256_helpers_match_hashlib_and_agree(tmp_path: Path) -> None:
     assert sha256_bytes(b"") == "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855"
     with pytest.raises(FileNotFoundError):
         sha256_file(tmp_path / "missing")
+
+
+def test_a_held_folder_lock_refuses_a_second_holder_naming_the_first(tmp_path: Path) -> None:
+    code = ("import sys\nfrom cbp_prio.io_utils import folder_lock\n"
+            "with folder_lock(sys.argv[1], 'cbp-prio convert'):\n print('held', flush=True)\n sys.stdin.readline()\n")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        fields = lock_holder(tmp_path)
+        assert fields is not None and fields["pid"] == holder.pid and fields["command"] == "cbp-prio convert"
+        message = rf"in use by pid {holder.pid} \(cbp-prio convert on host .*since "
+        with pytest.raises(FolderLockedError, match=message), folder_lock(tmp_path, "cbp-prio convert"):
+            pass
+    finally:
+        assert holder.stdin is not None
+        holder.stdin.write("\n")
+        holder.stdin.close()
+        holder.wait()
+    assert lock_holder(tmp_path) is None and not (tmp_path / LOCK_NAME).exists()  # released: file removed
+
+
+def test_a_lock_file_whose_owner_died_is_taken_over(tmp_path: Path) -> None:
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (tmp_path / LOCK_NAME).write_text(json.dumps({"pid": int(dead.stdout), "command": "killed run"}))
+    assert lock_holder(tmp_path) is None
+    with folder_lock(tmp_path, "rerun") as path:
+        assert json.loads(path.read_text())["pid"] == os.getpid()
+        with pytest.raises(FolderLockedError, match=rf"pid {os.getpid()} \(rerun"), folder_lock(tmp_path, "again"):
+            pass  # also refused within one process
+    assert not path.exists()
+
+
+def test_read_jsonl_drops_a_torn_last_line_only(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    log = tmp_path / "metrics.jsonl"
+    assert read_jsonl(log) == []
+    log.write_text('{"step": 1}\n{"step": 2}\n')
+    assert read_jsonl(log) == [{"step": 1}, {"step": 2}]
+    for torn in ('{"step": 3, "lo', '{"step": 3}'):  # cut inside the row, or before its newline
+        log.write_text('{"step": 1}\n{"step": 2}\n' + torn)
+        assert read_jsonl(log) == [{"step": 1}, {"step": 2}]
+        assert f"{log}: line 3" in capsys.readouterr().err
+    log.write_text('{"step": 1}\n{"st\n{"step": 3}\n')
+    with pytest.raises(ValueError, match=r"metrics.jsonl: line 2 is not a JSON object"):
+        read_jsonl(log)
+
+
+def test_remove_leftovers_removes_temp_files_and_folders_only(tmp_path: Path) -> None:
+    (tmp_path / ".tmp-a.npz").write_bytes(b"x")
+    (tmp_path / ".tmp-b").mkdir()
+    (tmp_path / ".tmp-b" / "part.npy").write_bytes(b"x")
+    (tmp_path / ".build-c").mkdir()
+    (tmp_path / "shard-00000.npz").write_bytes(b"keep")
+    (tmp_path / LOCK_NAME).write_text("{}")
+    removed = remove_leftovers(tmp_path)
+    assert sorted(p.name for p in removed) == [".build-c", ".tmp-a.npz", ".tmp-b"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [LOCK_NAME, "shard-00000.npz"]
+    assert remove_leftovers(tmp_path / "missing") == []
+
+
+def test_resolve_inside_follows_symlinks(tmp_path: Path) -> None:
+    root = tmp_path / "models"
+    root.mkdir()
+    (root / "a.onnx").write_bytes(b"x")
+    (tmp_path / "outside.onnx").write_bytes(b"x")
+    (root / "link.onnx").symlink_to(root / "a.onnx")
+    (root / "escape.onnx").symlink_to(tmp_path / "outside.onnx")
+    assert resolve_inside(root, "a.onnx") == (root / "a.onnx").resolve()
+    assert resolve_inside(root, "link.onnx") == (root / "a.onnx").resolve()
+    for name in ("escape.onnx", "../outside.onnx", "/tmp/x.onnx", "sub/a.onnx", "..", ".", ""):
+        assert resolve_inside(root, name) is None, name

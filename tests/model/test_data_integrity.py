@@ -216,6 +216,20 @@ def test_a_torn_last_metrics_line_is_dropped_on_resume(
     _same_weights(run, reference)
 
 
+def test_evaluate_refuses_a_replaced_shard_in_one_line(
+    straight: tuple[Path, Path, Path, float], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _, pristine, run, _ = straight
+    data = tmp_path / "data"
+    shutil.copytree(pristine, data)
+    shutil.copyfile(data / shard_name(1), data / shard_name(0))  # evaluate scored it with rc 0 before
+    rc = main(["evaluate", "--data", str(data), "--model", str(run / "model.pt"), "--max-scenes", "6"])
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]  # after the progress bar's line
+    assert rc == 2 and "Traceback" not in err and last.startswith("cbp-prio evaluate: error: "), err
+    assert f"{data}: shard-00000.npz: sha256" in last
+
+
 def test_resume_without_a_checkpoint_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(["train", "--data", str(tmp_path / "never-read"), "--out", str(tmp_path / "run"), "--resume",
                "--no-progress"])

@@ -144,3 +144,19 @@ def test_an_intact_counterfactual_folder_reads_everywhere(tmp_path: Path) -> Non
     assert len(list(iter_labels(root))) == 2 * SCENES
     materialise(root, tmp_path / "branches", progress=False)
     assert json.loads((tmp_path / "branches" / "index.json").read_text())["shards"][0]["num_scenes"] == 2 * SCENES
+
+
+def test_causal_bench_refuses_a_replaced_record_file_in_one_line(
+    tmp_path: Path, tiny_model_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cbp_prio.cli import main
+
+    root = write_cf_folder(tmp_path / "cf")
+    args = ["causal-bench", "--data", str(root), "--model", str(tiny_model_dir), "--json", str(tmp_path / "b.json"),
+            "--no-figures", "--no-progress"]
+    assert main(args) == 0
+    capsys.readouterr()
+    shutil.copyfile(root / cf_name(1), root / cf_name(0))  # the bench scored it with rc 0 before
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("cbp-prio causal-bench: error: ") and "cf-00000.npz: sha256" in err
