@@ -19,9 +19,11 @@ is refused (`cbp_prio.sources.shards.DataFolderError`). Arrays: a missing, trunc
 array is refused with `FeatureCacheError` naming its file (delete the ``all-*`` folder to rebuild),
 and a build whose arrays are not finite is refused naming the source shard. Checks are fast by
 default: a file whose size and mtime (ns) equal those recorded at write time is taken as written,
-any other is hashed in full; ``verify="full"`` hashes every file (a shard of 500 scenes, 9 MB,
-hashes in ~11 ms; the arrays of 100,000 scenes, ~10 GB, in ~12 s). An index without sha256 (a
-folder written by hand) keys the cache by the shards' own sha256, computed on every load.
+any other is hashed in full; ``verify="full"`` (and ``cbp-prio fsck DATA_DIR``) hashes every file.
+Hashing runs at ~0.8 GB/s here (a 9 MB shard of 500 SUMO scenes in 11 ms); the cached arrays take
+54 kB per scene, so a full check of 100,000 scenes hashes 5.4 GB, about 7 s, which the fast check
+saves on every start. An index without sha256 (a folder written by hand) keys the cache by the
+shards' own sha256, computed on every load.
 
 Shapes: S scenes, A agents (padded), H history, L lanes, P points, F future steps, B batch,
 N targets per sample.

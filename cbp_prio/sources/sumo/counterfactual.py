@@ -718,7 +718,8 @@ def generate_counterfactuals(
         The final index.
     """
     return run_units(out_dir, base_index(cfg), plan_units(cfg.base), cfg, _cf_worker, _summarize_cf,
-                     workers=workers, progress=progress, executor=executor, ray_address=ray_address, isolate=True)
+                     workers=workers, progress=progress, executor=executor, ray_address=ray_address, isolate=True,
+                     command="cbp-prio counterfactuals")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -385,6 +385,7 @@ def run_units(
     executor: str = "local",
     ray_address: str | None = None,
     isolate: bool = False,
+    command: str = "cbp-prio generate",
 ) -> dict[str, Any]:
     """Run (or resume) the units of a sharded data folder: skip finished shards, index, progress, rate.
 
@@ -404,6 +405,7 @@ def run_units(
         executor: ``"local"`` or ``"ray"``.
         ray_address: Ray cluster address (None: local instance).
         isolate: never run a unit in this process (for workers that fork).
+        command: what holds the folder's lock, for the message a second run gets.
 
     Returns:
         The final index.
@@ -413,7 +415,7 @@ def run_units(
         ShardError: ``out_dir`` holds data of other arguments.
     """
     out_dir = Path(out_dir).resolve()  # SUMO's tools run in other working folders: no relative paths
-    with folder_lock(out_dir, f"{base_index['generator']} {base_index['generator_version']}"):
+    with folder_lock(out_dir, command):
         remove_leftovers(out_dir)
         remove_leftovers(out_dir / NETWORK_DIR)
         done, runs = _finished_shards(out_dir, base_index)
