@@ -5,6 +5,8 @@ Examples::
     python -m planner_demo --scenario merge --episodes 3 --budget 4 --strategy cv --seed 0 \\
         --json out/merge.json --frames out/merge.png
     python -m planner_demo --demo            # one short episode per scenario, summary table, picture
+    python -m planner_demo --suite hard --scenario cut_in --seed 0 --episodes 2 --strategy mi --budget 4 \\
+        --selector stateful --json out/cut_in.json
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Final
 
+from planner_demo import hard_suite  # noqa: F401 - registers the hard suite in SCENARIOS and SUITES
 from planner_demo.config import LoopConfig
 from planner_demo.predictions import (
     CHEAP_TIERS,
@@ -27,9 +30,10 @@ from planner_demo.predictions import (
     ProviderUnavailableError,
     make_provider,
 )
-from planner_demo.scenarios import SCENARIOS
+from planner_demo.scenarios import SCENARIOS, SUITES
+from planner_demo.stateful import SELECTORS, provider_name
 
-DEMO_SCENARIOS: Final = ("merge", "left_turn", "roundabout", "car_following", "random")
+DEMO_SCENARIOS: Final = SUITES["easy"]
 DEMO_DURATION_S: Final = 20.0
 EPISODE_DURATION_S: Final = 30.0
 DEFAULT_WORKDIR: Final = Path(tempfile.gettempdir()) / "cbp_prio_planner_demo"
@@ -150,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=Path, default=None, help="PNG strip of frames of the first episode")
     p.add_argument("--workdir", type=Path, default=DEFAULT_WORKDIR, help="networks and demand (cached)")
     p.add_argument("--demo", action="store_true", help="one short episode per scenario, table and picture")
+    p.add_argument("--suite", choices=sorted(SUITES), default=None,
+                   help="the scenario must belong to this suite; with --demo, one episode per scenario of it")
+    p.add_argument("--selector", choices=SELECTORS, default="stateless",
+                   help="stateful: the selection strategy through cbp_prio.Selector (hysteresis)")
     return p
 
 
@@ -167,17 +175,24 @@ def run(args: argparse.Namespace) -> int:
     from planner_demo.closed_loop import EpisodeResult, run_episode
     from planner_demo.frames import save_frames
     from planner_demo.io import format_table, summarize, write_json_atomic
+    from planner_demo.outcomes import outcome_summary
 
+    strategy = provider_name(args.strategy, args.selector)
+    if args.suite is not None and not args.demo and args.scenario not in SUITES[args.suite]:
+        print(f"error: scenario {args.scenario!r} is not in the {args.suite} suite ({', '.join(SUITES[args.suite])})",
+              file=sys.stderr)
+        return 2
     try:
-        provider = make_provider(args.strategy, args.cheap_tier)
+        provider = make_provider(strategy, args.cheap_tier)
     except ProviderUnavailableError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.demo:
-        jobs = [(name, args.seed) for name in DEMO_SCENARIOS]
+        demo_scenarios = DEMO_SCENARIOS if args.suite is None else SUITES[args.suite]
+        jobs = [(name, args.seed) for name in demo_scenarios]
         duration = DEMO_DURATION_S if args.duration_s is None else args.duration_s
         frames_path = args.frames or (args.workdir / "demo_frames.png")
-        frames_scenario = "left_turn"
+        frames_scenario = "left_turn" if "left_turn" in demo_scenarios else demo_scenarios[0]
     else:
         jobs = [(args.scenario, args.seed + i) for i in range(args.episodes)]
         duration = EPISODE_DURATION_S if args.duration_s is None else args.duration_s
@@ -189,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
     frame_done = False
     for name, seed in tqdm(jobs, desc="episodes", unit="ep"):
         want_frames = frames_path is not None and not frame_done and name == frames_scenario
-        res = run_episode(name, seed, args.strategy, args.budget, args.workdir, loop_cfg, record=want_frames,
+        res = run_episode(name, seed, strategy, args.budget, args.workdir, loop_cfg, record=want_frames,
                           provider=provider)
         results.append(res)
         if want_frames and frames_path is not None:
@@ -197,15 +212,16 @@ def run(args: argparse.Namespace) -> int:
             frame_done = True
     wall = time.perf_counter() - t0
     rows = [(f"{r.metrics.scenario}/{r.metrics.seed}", summarize([r])) for r in results]
-    summary = summarize(results)
+    summary = {**summarize(results), **outcome_summary(results)}
     rows.append(("all", summary))
     budget = "all" if args.budget is None else str(args.budget)
-    print(f"\nstrategy {args.strategy}, budget {budget}, {len(results)} episodes of {duration:.0f} s "
+    print(f"\nstrategy {strategy}, budget {budget}, {len(results)} episodes of {duration:.0f} s "
           f"in {wall:.1f} s wall time")
     print(format_table(rows))
     if args.json is not None:
         write_json_atomic(args.json, {
-            "strategy": args.strategy, "budget": budget, "cheap_tier": args.cheap_tier, "duration_s": duration,
+            "strategy": strategy, "budget": budget, "cheap_tier": args.cheap_tier, "duration_s": duration,
+            "suite": args.suite,
             "wall_time_s": wall,
             "episodes": [r.metrics.to_json() for r in results], "summary": summary,
         })

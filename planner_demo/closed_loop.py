@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -55,14 +56,24 @@ from cbp_prio.config import TrafficLightState
 from cbp_prio.geometry import wrap_angle
 from cbp_prio.scene import Scene
 from cbp_prio.sources.sumo.networks import sumo_binary
+from planner_demo import hard_suite  # noqa: F401 - registers the hard suite's families (run_episode by name)
 from planner_demo.config import LoopConfig, PlannerConfig
 from planner_demo.geometry import box_corners, box_distance, boxes_overlap
 from planner_demo.lanes import LaneGraph, LanePath, project_on_polyline
 from planner_demo.planner import PlannerRunTimeWrapper, PredictivePlanner
 from planner_demo.predictions import PredictionProvider, make_provider, observed_others
-from planner_demo.scenarios import EGO_ROUTE, EGO_TYPE, ScenarioFiles, build_scenario
+from planner_demo.scenarios import (
+    EGO_ROUTE,
+    EGO_TYPE,
+    BrakeAhead,
+    CutIn,
+    ScenarioFiles,
+    ScriptedEvent,
+    build_scenario,
+)
 from planner_demo.scene_builder import AgentSnapshot, HistoryBuffer, sumo_angle, sumo_heading
 from planner_demo.state import EgoState, PlannedTrajectory, PlannerInput, PlannerOutput
+from planner_demo.stateful import reset_provider
 from planner_demo.ttc import (
     DEFAULT_NEAR_MISS,
     DEFAULT_TTC,
@@ -86,6 +97,16 @@ FRONT_BUMPER_M: Final = 0.2
 SAME_DIRECTION_DEG: Final = 45.0
 """Headings closer than this count as driving the same way (collision kinds)."""
 COLLISION_KINDS: Final = ("ego_rear_ends", "rear_ended", "side_junction")
+SPEED_MODE_DEFAULT: Final = 31
+"""SUMO's default speed mode (all checks on)."""
+SPEED_MODE_MAX_DECEL: Final = 4
+"""Its bit 2: regard the driver's maximum deceleration."""
+LANE_CHANGE_MODE_DEFAULT: Final = 1621
+"""SUMO's default lane-change mode."""
+LANE_CHANGE_MODE_FORCED: Final = 1365
+"""The default with bits 9-8 = 01: a TraCI lane change only avoids immediate collisions."""
+EVENT_PREFIX: Final = "event_"
+"""Prefix of the trace counters of started scripted events."""
 METRICS_VERSION: Final = 2
 """`EpisodeMetrics.metrics_version` of new episodes: 2 = ``min_ttc_s`` is nuPlan's TTC, with the
 near-miss and stability figures; 1 = a record of the first study (``min_ttc_s`` = gap over closing
@@ -141,6 +162,7 @@ class EpisodeMetrics:
         selection_dwell_s_mean: mean stay of an agent in the top tier [s] (None: nobody selected).
         prediction_ms_mean: the provider's time per cycle, mean [ms] (None: not measured).
         metrics_version: `METRICS_VERSION` of the code that measured the episode.
+        events_fired: scripted events that started, per kind (``brake_ahead``, ``cut_in``, ``close_gap``).
     """
 
     scenario: str
@@ -184,6 +206,7 @@ class EpisodeMetrics:
     selection_dwell_s_mean: float | None = None
     prediction_ms_mean: float | None = None
     metrics_version: int = METRICS_VERSION
+    events_fired: dict[str, int] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict (non-finite floats become None).
@@ -801,6 +824,7 @@ def measure(trace: EpisodeTrace) -> EpisodeMetrics:
         selection_changes_per_10s=changes_10s,
         selection_dwell_s_mean=dwell_s,
         prediction_ms_mean=_mean(pred_ms) if pred_ms else None,
+        events_fired={k[len(EVENT_PREFIX):]: int(v) for k, v in trace.counters.items() if k.startswith(EVENT_PREFIX)},
     )
 
 
@@ -849,6 +873,7 @@ def run_episode(
     files = scenario if isinstance(scenario, ScenarioFiles) else build_scenario(scenario, seed, Path(workdir))
     graph = lane_graph(files.net_file)
     planner = PredictivePlanner(graph, provider or make_provider(strategy), planner_cfg or PlannerConfig())
+    reset_provider(planner.provider)  # a stateful selection starts afresh every episode
     with contextlib.suppress(Exception):  # a previous run left one open
         traci.close()
     traci.start(_sumo_command(files, seed, lc))
@@ -863,7 +888,8 @@ def run_episode(
 
 def _insert_ego(traci: Any, files: ScenarioFiles, lc: LoopConfig) -> tuple[EgoState, tuple[float, float]]:
     """Warm the network up, insert the ego and hand it to the planner; its state and size."""
-    for _ in range(int(round(lc.warmup_s / lc.sim_step_s))):
+    warmup_s = lc.warmup_s if files.warmup_s is None else files.warmup_s
+    for _ in range(int(round(warmup_s / lc.sim_step_s))):
         traci.simulationStep()
     first_lane = traci.edge.getLaneNumber(files.ego_route[0]) if files.ego_route else 1
     traci.vehicle.add(
@@ -910,24 +936,69 @@ class _RouteProgress:
         return self.path is not None and self.s_m >= self.path.length_m - 2.0
 
 
-class _LeaderBrake:
-    """The ``car_following`` event: the ego's leader slows to 2 m/s for 6 s, then drives on."""
+class _EventRun:
+    """One scripted event at run time: who it controls, until when (`planner_demo.scenarios`)."""
 
-    def __init__(self, at_s: float | None) -> None:
-        self.at_s = at_s
+    def __init__(self, event: ScriptedEvent) -> None:
+        self.event = event
         self.vid: str | None = None
         self.until_s = 0.0
 
-    def update(self, traci: Any, t_s: float) -> None:
-        if self.at_s is None:
-            return
-        if self.vid is None and t_s >= self.at_s:
-            leader = traci.vehicle.getLeader(EGO_ID, 120.0)
-            if leader and leader[0]:
-                self.vid, self.until_s = leader[0], t_s + 6.0
-                traci.vehicle.slowDown(self.vid, 2.0, 2.0)
-        elif self.vid is not None and t_s >= self.until_s and self.vid in traci.vehicle.getIDList():
+    def _pick(self, traci: Any) -> str | None:
+        ev = self.event
+        if isinstance(ev, BrakeAhead):
+            vid = EGO_ID
+            for _ in range(ev.rank):
+                leader = traci.vehicle.getLeader(vid, ev.look_m)
+                if not (leader and leader[0]):
+                    return None
+                vid = leader[0]
+            return str(vid)
+        if isinstance(ev, CutIn):
+            near = [n for mode in (2, 3) for n in traci.vehicle.getNeighbors(EGO_ID, mode)]  # right, left leaders
+            ok = [(float(d), str(v)) for v, d in near if ev.min_gap_m <= d <= ev.max_gap_m]
+        else:
+            near = list(traci.vehicle.getNeighbors(EGO_ID, 1 if ev.side == "left" else 0))  # followers
+            ok = [(float(d), str(v)) for v, d in near if 0.0 <= d <= ev.max_gap_m]
+        return min(ok)[1] if ok else None
+
+    def update(self, traci: Any, t_s: float, fired: Counter[str]) -> None:
+        """Start the event when it is due and its vehicle exists, release the vehicle when it is over.
+
+        Args:
+            traci: the libsumo module.
+            t_s: time since the ego's insertion [s].
+            fired: started events per kind (``brake_ahead``, ``cut_in``, ``close_gap``), updated.
+        """
+        ev = self.event
+        if self.vid is None:
+            window = getattr(ev, "window_s", float("inf"))
+            if not ev.at_s <= t_s <= ev.at_s + window:
+                return
+            vid = self._pick(traci)
+            if vid is None:
+                return
+            self.vid, self.until_s = vid, t_s + ev.hold_s
+            ego_speed = float(traci.vehicle.getSpeed(EGO_ID))
+            if isinstance(ev, BrakeAhead):
+                if ev.hard:
+                    traci.vehicle.setSpeedMode(vid, SPEED_MODE_DEFAULT & ~SPEED_MODE_MAX_DECEL)
+                traci.vehicle.slowDown(vid, ev.speed_mps, ev.slow_down_s)
+                fired["brake_ahead"] += 1
+            elif isinstance(ev, CutIn):
+                traci.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_FORCED)
+                traci.vehicle.changeLane(vid, int(traci.vehicle.getLaneIndex(EGO_ID)), ev.hold_s)
+                traci.vehicle.setSpeed(vid, max(0.0, ego_speed - ev.speed_delta_mps))
+                fired["cut_in"] += 1
+            else:
+                traci.vehicle.setSpeed(vid, ego_speed + ev.speed_delta_mps)
+                fired["close_gap"] += 1
+        elif t_s >= self.until_s and self.vid in traci.vehicle.getIDList():
             traci.vehicle.setSpeed(self.vid, -1)
+            if isinstance(ev, BrakeAhead) and ev.hard:
+                traci.vehicle.setSpeedMode(self.vid, SPEED_MODE_DEFAULT)
+            if isinstance(ev, CutIn):
+                traci.vehicle.setLaneChangeMode(self.vid, LANE_CHANGE_MODE_DEFAULT)
             self.until_s = float("inf")
 
 
@@ -1003,7 +1074,8 @@ def simulate(
     route_len_guess = sum(traci.lane.getLength(f"{e}_0") for e in files.ego_route) + 50.0
     progress = _RouteProgress(
         graph.path_ahead(start_lane, ego.xy, files.ego_route, route_len_guess) if start_lane else None)
-    brake = _LeaderBrake(files.leader_brake_at_s)
+    events = [_EventRun(e) for e in files.all_events]
+    fired: Counter[str] = Counter()
     record_every = max(1, int(round(lc.history_dt_s / dt)))
     plan: PlannedTrajectory | None = None
     plan_t0 = 0.0
@@ -1025,7 +1097,8 @@ def simulate(
             cycles.append(_cycle_record(t_rel, buffer.latest, ego, lc, scene, out))
             if record:
                 frames.append(_frame(t_rel, ego, size, buffer, scene, out))
-        brake.update(traci, t_rel)
+        for ev in events:
+            ev.update(traci, t_rel, fired)
         ego = _advance(plan, t_rel + dt - plan_t0, ego, dt, t_rel + dt)
         front = ego.xy + 0.5 * size[0] * np.array([math.cos(ego.heading_rad), math.sin(ego.heading_rad)])
         traci.vehicle.moveToXY(
@@ -1041,7 +1114,8 @@ def simulate(
     return EpisodeTrace(
         scenario=files.name, seed=files.seed, strategy=strategy, budget=budget, dt_s=dt, ego_size_lw=size,
         route_length_m=progress.length_m, steps=tuple(steps), cycles=tuple(cycles),
-        cycle_times_ms=tuple(timed.runtimes_ms), counters=dict(planner.counters),
+        cycle_times_ms=tuple(timed.runtimes_ms),
+        counters={**planner.counters, **{f"{EVENT_PREFIX}{k}": v for k, v in fired.items()}},
         wall_time_s=float(time.perf_counter() - wall0), frames=tuple(frames),
     )
 

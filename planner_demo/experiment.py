@@ -1,5 +1,9 @@
 """``python -m planner_demo.experiment``: the budget study, prediction strategies x budgets in closed loop.
 
+Two suites of scenarios (``--suite``, `planner_demo.scenarios.SUITES`): ``easy`` (the first study's
+five scenarios, the default, reported in ``reports/planner``) and ``hard`` (`planner_demo.hard_suite`,
+reported in ``reports/planner/hard``); ``--list`` prints a suite's scenario names.
+
 Every cell (strategy, budget) of the grid runs on the same fixed episodes (episode i: scenario
 ``scenarios[i % len(scenarios)]``, seed ``seed + i``), so the cells differ only in which agents get
 the plan-conditional prediction. Every agent outside the budget keeps the cheap tier
@@ -21,6 +25,18 @@ Written into ``--out``:
 - ``planner_experiment.md``: the table; ``planner_experiment.png``: at-fault rate (with its
   interval) and cycle time p50 against the budget, one line per strategy.
 
+Every cell also gets the near-miss figures (`outcome_summary`: ``near_miss_rate`` and
+``near_miss_ci95``, ``at_fault_or_near_miss_rate`` and its interval, ``rows_per_cycle_mean`` =
+conditional query-head rows per planner cycle pooled over the cells' cycles, ``prediction_ms_p50``,
+selected-set changes per 10 s and dwell, and the same per scenario in ``by_scenario``). The JSON's
+``calibration`` is the paired exact McNemar test of ``cheap-0`` against ``all-all`` on "at-fault
+collision or near-miss" (`calibration`: ``cheap_vs_all_p``, and ``holds`` when ``cheap-0`` is worse at
+p < 0.05), overall and per scenario; ``comparisons["paired_near_miss"]`` the same test for the key
+pairs and ``comparisons["stability"]`` each ``<strategy>_stateful`` cell against its stateless cell
+(``--selector stateful`` runs the stateful variants of the selection strategies, ``both`` both).
+``planner_experiment_frontier.png`` plots each cell's at-fault-or-near-miss rate against its
+conditional rows per cycle.
+
 Episodes run through ``cbp_prio.sources.sumo.executors.map_units`` (``--executor local`` with
 ``--workers`` processes, or ``--executor ray``: one Ray task per episode).
 """
@@ -28,11 +44,13 @@ Episodes run through ``cbp_prio.sources.sumo.executors.map_units`` (``--executor
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import io
 import json
 import math
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -41,15 +59,24 @@ from typing import Any, Final
 import numpy as np
 
 from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic, write_text_atomic
-from planner_demo.cli import DEFAULT_WORKDIR, DEMO_SCENARIOS, parse_budget, parse_count, parse_duration_s, parse_seed
+from planner_demo.cli import DEFAULT_WORKDIR, parse_budget, parse_count, parse_duration_s, parse_seed
 from planner_demo.closed_loop import METRICS_VERSION, EpisodeMetrics, EpisodeResult
 from planner_demo.config import LoopConfig
+from planner_demo.hard_suite import HARD_FAMILIES, HARD_KNOBS, knobs_digest
+from planner_demo.outcomes import outcome_summary
 from planner_demo.predictions import CHEAP_TIERS, DEFAULT_CHEAP_TIER, PredictionProvider
+from planner_demo.scenarios import SUITES
+from planner_demo.stateful import SELECTORS, STATEFUL_SUFFIX, base_strategy, provider_name
 
 DEFAULT_STRATEGIES: Final = ("mi", "distance", "hybrid", "all", "cheap")
 DEFAULT_BUDGETS: Final = ("0", "1", "2", "4", "8", "all")
 SELECTION_STRATEGIES: Final = frozenset({"mi", "distance", "hybrid"})
-"""Strategies that choose the top tier by a score (budget 0 = ``cheap``, budget all = ``all``)."""
+"""Strategies that choose the top tier by a score (budget 0 = ``cheap``, budget all = ``all``); their
+``_stateful`` variants alike."""
+DEFAULT_OUT: Final = {"easy": Path("reports/planner"), "hard": Path("reports/planner/hard")}
+"""Where each suite's report goes by default."""
+CALIBRATION_P: Final = 0.05
+"""``cheap-0`` must be worse than ``all-all`` at this level for the suite to be hard enough."""
 
 
 def grid(strategies: Sequence[str], budgets: Sequence[int | None]) -> list[tuple[str, int | None]]:
@@ -75,7 +102,7 @@ def grid(strategies: Sequence[str], budgets: Sequence[int | None]) -> list[tuple
                 continue
             same_as_cheap = b == 0 and "cheap" in strategies
             same_as_all = b is None and "all" in strategies
-            if s in SELECTION_STRATEGIES and (same_as_cheap or same_as_all):
+            if base_strategy(s) in SELECTION_STRATEGIES and (same_as_cheap or same_as_all):
                 continue
             out.append((s, b))
     return out
@@ -148,6 +175,51 @@ def provider_version(strategy: str, cheap: str) -> str:
     return f"{getattr(prov, 'version', prov.name)}/cheap={cheap if strategy != 'cv' else 'cv'}"
 
 
+def expand_selector(strategies: Sequence[str], selector: str) -> list[str]:
+    """The strategies a ``--selector`` choice runs.
+
+    Args:
+        strategies: strategy names.
+        selector: ``stateless``, ``stateful`` (each selection strategy as its ``_stateful`` variant) or
+            ``both`` (each selection strategy followed by its variant).
+
+    Returns:
+        The strategies, in order, without repeats.
+    """
+    out: list[str] = []
+    for s in strategies:
+        names = [s, provider_name(s, "stateful")] if selector == "both" else [
+            provider_name(s, selector) if selector in SELECTORS else s]
+        out += [n for n in names if n not in out]
+    return out
+
+
+def scenario_tag(scenarios: Sequence[str]) -> str:
+    """The part of a record's version that says which scenario settings made it.
+
+    Args:
+        scenarios: the study's scenarios.
+
+    Returns:
+        ``"/hard=<knobs digest>"`` when a hard family is among them (its files depend on the knobs),
+        else ``""``.
+    """
+    return f"/hard={knobs_digest()}" if set(scenarios) & set(HARD_FAMILIES) else ""
+
+
+def scenario_knobs(scenarios: Sequence[str]) -> dict[str, Any]:
+    """The knobs of the hard families among the scenarios (stored with the study's report).
+
+    Args:
+        scenarios: the study's scenarios.
+
+    Returns:
+        Family -> its `planner_demo.hard_suite.FamilyKnobs` as a dict, and ``digest`` (empty without one).
+    """
+    knobs = {sc: dataclasses.asdict(HARD_KNOBS[sc]) for sc in scenarios if sc in HARD_KNOBS}
+    return {**knobs, "digest": knobs_digest()} if knobs else {}
+
+
 def run_job(job: StudyJob) -> dict[str, Any]:
     """Run one episode (module level, so worker processes and Ray tasks can call it).
 
@@ -163,13 +235,15 @@ def run_job(job: StudyJob) -> dict[str, Any]:
 
     base = {"label": job.label, "episode": job.episode, "provider_version": job.version, "scenario": job.scenario,
             "seed": job.seed, "duration_s": job.duration_s}
+    cpu0 = time.process_time()
     try:
         res = run_episode(job.scenario, job.seed, job.strategy, job.budget, Path(job.workdir),
                           replace(LoopConfig(), duration_s=job.duration_s), provider=_provider(job.strategy, job.cheap))
     except Exception as exc:  # noqa: BLE001 - one broken episode must not end the study
         return {**base, "error": f"{job.scenario}/{job.seed}: {type(exc).__name__}: {exc}"}
     return {**base, "metrics": res.metrics.to_json(), "cycle_times_ms": list(res.cycle_times_ms),
-            "cycle_rows": list(res.cycle_rows), "cycle_prediction_ms": list(res.cycle_prediction_ms)}
+            "cycle_rows": list(res.cycle_rows), "cycle_prediction_ms": list(res.cycle_prediction_ms),
+            "cpu_s": time.process_time() - cpu0}
 
 
 def load_cell(
@@ -262,31 +336,148 @@ def paired_metric(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]], ke
             "median_difference": float(np.median(diffs)) if diffs else None, "p_value": _sign_test_p(hi, lo)}
 
 
-def paired_at_fault(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """At-fault outcomes of two cells on the episodes both ran (the same scenario and seed in every
-    cell), with an exact two-sided sign test on the discordant episodes (McNemar's exact test).
+OUTCOMES: Final = {
+    "at_fault": lambda m: bool(m.get("at_fault", False)),
+    "at_fault_or_near_miss": lambda m: bool(m.get("at_fault", False) or m.get("near_miss") or False),
+}
+"""Per-episode binary outcomes the paired tests compare (an episode without a near-miss figure counts
+only its at-fault collision)."""
+
+
+def paired_outcome(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]], outcome: str) -> dict[str, Any]:
+    """A binary outcome of two cells on the episodes both ran, with McNemar's exact test.
 
     Pairing removes the episode-to-episode variance that the Wilson intervals of the two cells carry,
     so it can separate two strategies where the intervals overlap: only episodes where exactly one
-    cell was at fault say anything about which is better.
+    cell had the outcome say anything about which is better (the exact two-sided sign test on them).
+
+    Args:
+        a: stored records of the first cell, by episode index.
+        b: stored records of the second cell.
+        outcome: a key of `OUTCOMES`.
+
+    Returns:
+        ``episodes`` (paired), ``both``, ``only_a``, ``only_b``, ``neither`` and ``p_value`` (1.0 with no
+        discordant episode).
+    """
+    flag = OUTCOMES[outcome]
+    common = sorted(set(a) & set(b))
+    fa = [flag(a[i]["metrics"]) for i in common]
+    fb = [flag(b[i]["metrics"]) for i in common]
+    only_a = sum(x and not y for x, y in zip(fa, fb, strict=True))
+    only_b = sum(y and not x for x, y in zip(fa, fb, strict=True))
+    both = sum(x and y for x, y in zip(fa, fb, strict=True))
+    return {"episodes": len(common), "both": both, "only_a": only_a, "only_b": only_b,
+            "neither": len(common) - both - only_a - only_b, "p_value": _sign_test_p(only_a, only_b)}
+
+
+def paired_at_fault(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """At-fault outcomes of two cells on the episodes both ran (`paired_outcome`), and the paired figures.
 
     Args:
         a: stored records of the first cell, by episode index.
         b: stored records of the second cell.
 
     Returns:
-        ``episodes`` (paired), ``both``, ``only_a``, ``only_b``, ``neither`` and ``p_value`` (1.0 with no
-        discordant episode), and ``metrics``: `paired_metric` of each of `PAIRED_METRICS`.
+        `paired_outcome` of ``at_fault``, and ``metrics``: `paired_metric` of each of `PAIRED_METRICS`.
     """
-    common = sorted(set(a) & set(b))
-    fa = [bool(a[i]["metrics"].get("at_fault", False)) for i in common]
-    fb = [bool(b[i]["metrics"].get("at_fault", False)) for i in common]
-    only_a = sum(x and not y for x, y in zip(fa, fb, strict=True))
-    only_b = sum(y and not x for x, y in zip(fa, fb, strict=True))
-    both = sum(x and y for x, y in zip(fa, fb, strict=True))
-    return {"episodes": len(common), "both": both, "only_a": only_a, "only_b": only_b,
-            "neither": len(common) - both - only_a - only_b, "p_value": _sign_test_p(only_a, only_b),
-            "metrics": {key: paired_metric(a, b, key) for key in PAIRED_METRICS}}
+    return {**paired_outcome(a, b, "at_fault"), "metrics": {key: paired_metric(a, b, key) for key in PAIRED_METRICS}}
+
+
+def _rate(records: dict[int, dict[str, Any]], outcome: str) -> float | None:
+    flag = OUTCOMES[outcome]
+    return float(np.mean([flag(r["metrics"]) for r in records.values()])) if records else None
+
+
+def calibration(records: dict[str, dict[int, dict[str, Any]]]) -> dict[str, Any]:
+    """Whether prediction matters in the suite: ``cheap-0`` against ``all-all`` on at-fault-or-near-miss.
+
+    Args:
+        records: stored episode records per cell label.
+
+    Returns:
+        ``outcome``, ``cheap_vs_all_p`` (McNemar's exact test, `paired_outcome`; None without both
+        cells), ``cheap_rate``, ``all_rate``, ``only_cheap``, ``only_all``, ``episodes``, ``holds``
+        (``cheap-0`` worse at p < `CALIBRATION_P`; None without both cells) and ``by_scenario``: the same
+        per scenario.
+    """
+    cheap, full = records.get("cheap-0") or {}, records.get("all-all") or {}
+    outcome = "at_fault_or_near_miss"
+
+    def test(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]) -> dict[str, Any]:
+        if not a or not b:
+            return {"cheap_vs_all_p": None, "holds": None, "episodes": 0}
+        r = paired_outcome(a, b, outcome)
+        common = set(a) & set(b)
+        return {"cheap_vs_all_p": r["p_value"], "episodes": r["episodes"], "only_cheap": r["only_a"],
+                "only_all": r["only_b"], "both": r["both"],
+                "cheap_rate": _rate({i: a[i] for i in common}, outcome),
+                "all_rate": _rate({i: b[i] for i in common}, outcome),
+                "holds": bool(r["p_value"] < CALIBRATION_P and r["only_a"] > r["only_b"])}
+
+    scenarios = sorted({str(r["scenario"]) for r in (*cheap.values(), *full.values())})
+    by = {sc: test({i: r for i, r in cheap.items() if r["scenario"] == sc},
+                   {i: r for i, r in full.items() if r["scenario"] == sc}) for sc in scenarios}
+    return {"outcome": outcome, **test(cheap, full), "by_scenario": by}
+
+
+def cell_summary(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """`planner_demo.io.summarize` and `outcome_summary` of a cell, and both per scenario (``by_scenario``).
+
+    Args:
+        records: the cell's stored records by episode index.
+
+    Returns:
+        The summary.
+    """
+    from planner_demo.io import summarize
+
+    results = [result_from(r) for _, r in sorted(records.items())]
+    out = {**summarize(results), **(outcome_summary(results) if results else {})}
+    scenarios = sorted({str(r["scenario"]) for r in records.values()})
+    if len(scenarios) > 1:
+        keep = ("episodes", "at_fault_rate", "near_miss_rate", "at_fault_or_near_miss_rate", "rows_per_cycle_mean",
+                "agents_mean", "min_ttc_s_p5", "progress_m_mean")
+        by: dict[str, dict[str, Any]] = {}
+        for sc in scenarios:
+            part = [result_from(r) for _, r in sorted(records.items()) if r["scenario"] == sc]
+            full = {**summarize(part), **outcome_summary(part)}
+            by[sc] = {k: full.get(k) for k in keep}
+        out["by_scenario"] = by
+    return out
+
+
+def stability(records: dict[str, dict[int, dict[str, Any]]], summaries: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Each ``<strategy>_stateful-<budget>`` cell against ``<strategy>-<budget>``.
+
+    Args:
+        records: stored records per cell label.
+        summaries: summaries per cell label (`cell_summary`).
+
+    Returns:
+        Per stateful label: both cells' selected-set changes per 10 s and dwell, their
+        at-fault-or-near-miss rates, ``changes_ratio`` (stateful over stateless) and ``paired`` =
+        `paired_outcome` on at-fault-or-near-miss (stateless first).
+    """
+    out: dict[str, Any] = {}
+    for label, recs in records.items():
+        strategy, _, budget = label.rpartition("-")
+        if not strategy.endswith(STATEFUL_SUFFIX) or not recs:
+            continue
+        plain = f"{base_strategy(strategy)}-{budget}"
+        if not records.get(plain):
+            continue
+        a, b = summaries.get(plain, {}), summaries.get(label, {})
+        ca, cb = a.get("selection_changes_per_10s_mean"), b.get("selection_changes_per_10s_mean")
+        out[label] = {
+            "stateless": plain, "changes_per_10s_stateless": ca, "changes_per_10s_stateful": cb,
+            "changes_ratio": cb / ca if ca and cb is not None else None,
+            "dwell_s_stateless": a.get("selection_dwell_s_mean"), "dwell_s_stateful": b.get("selection_dwell_s_mean"),
+            "at_fault_or_near_miss_stateless": a.get("at_fault_or_near_miss_rate"),
+            "at_fault_or_near_miss_stateful": b.get("at_fault_or_near_miss_rate"),
+            "paired": paired_outcome(records[plain], recs, "at_fault_or_near_miss"),
+        }
+    return out
 
 
 def comparisons(
@@ -302,7 +493,9 @@ def comparisons(
         ``mi-4`` vs ``distance-4`` and vs ``all-all`` at-fault rates (and whether their intervals
         overlap), cycle p50 at budget 8 and for ``all``, conditional rows saved against ``all``; with
         ``records``, ``paired`` = `paired_at_fault` of ``mi-4`` vs ``distance-4``, ``mi-4`` vs
-        ``all-all`` and ``distance-4`` vs ``all-all`` (where both cells have episodes).
+        ``all-all`` and ``distance-4`` vs ``all-all`` (where both cells have episodes), and
+        ``paired_near_miss`` = `paired_outcome` on at-fault-or-near-miss of those and ``cheap-0`` vs
+        ``all-all``.
     """
 
     def get(label: str, key: str) -> Any:
@@ -327,9 +520,11 @@ def comparisons(
         rows = get(f"{s}-8", "conditional_rows_per_cycle")
         out[f"conditional_rows_saved_{s}8_vs_all"] = (rows_all - rows) if rows is not None and rows_all else None
     if records is not None:
+        pairs = (("mi-4", "distance-4"), ("mi-4", "all-all"), ("distance-4", "all-all"), ("cheap-0", "all-all"))
         out["paired"] = {f"{x}_vs_{y}": paired_at_fault(records[x], records[y])
-                         for x, y in (("mi-4", "distance-4"), ("mi-4", "all-all"), ("distance-4", "all-all"))
-                         if records.get(x) and records.get(y)}
+                         for x, y in pairs[:3] if records.get(x) and records.get(y)}
+        out["paired_near_miss"] = {f"{x}_vs_{y}": paired_outcome(records[x], records[y], "at_fault_or_near_miss")
+                                   for x, y in pairs if records.get(x) and records.get(y)}
     return out
 
 
@@ -357,6 +552,99 @@ def paired_markdown(compared: dict[str, Any]) -> str:
     return ("\n\nPaired by episode (the same scenario and seed in every cell): at-fault collisions, and the "
             "episode's smallest gap, smallest TTC and progress (first cell higher / second higher, "
             "exact sign tests):\n" + paired)
+
+
+def outcome_markdown(summaries: dict[str, dict[str, Any]], calib: dict[str, Any], stab: dict[str, Any]) -> str:
+    """The near-miss table, the calibration and the stability comparison as Markdown.
+
+    Args:
+        summaries: `cell_summary` per cell label.
+        calib: `calibration`.
+        stab: `stability`.
+
+    Returns:
+        The text (a table, then a paragraph per part).
+    """
+
+    def f(v: Any, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    def ci(v: Any) -> str:
+        return "" if not v else f" [{v[0]:.3f}, {v[1]:.3f}]"
+
+    lines = ["| run | episodes | near-miss rate [95% CI] | at fault or near-miss [95% CI] | cond. rows / cycle "
+             "| prediction p50 [ms] | set changes / 10 s | dwell [s] | events |", "|" + "---|" * 9]
+    for label, c in summaries.items():
+        if not c.get("episodes"):
+            continue
+        events = ", ".join(f"{k} {v}" for k, v in sorted(c.get("events_fired", {}).items())) or "-"
+        lines.append(
+            f"| {label} | {c['episodes']} | {f(c.get('near_miss_rate'), '.3f')}{ci(c.get('near_miss_ci95'))} "
+            f"| {f(c.get('at_fault_or_near_miss_rate'), '.3f')}{ci(c.get('at_fault_or_near_miss_ci95'))} "
+            f"| {f(c.get('rows_per_cycle_mean'), '.0f')} | {f(c.get('prediction_ms_p50'), '.1f')} "
+            f"| {f(c.get('selection_changes_per_10s_mean'), '.2f')} | {f(c.get('selection_dwell_s_mean'), '.2f')} "
+            f"| {events} |")
+    text = "\n".join(lines)
+    if calib.get("cheap_vs_all_p") is not None:
+        per = "; ".join(f"{sc} {f(r.get('cheap_rate'), '.2f')} vs {f(r.get('all_rate'), '.2f')} (p = "
+                        f"{f(r.get('cheap_vs_all_p'), '.3g')})" for sc, r in calib["by_scenario"].items())
+        text += (f"\n\nCalibration (at-fault collision or near-miss, `cheap-0` vs `all-all`, McNemar exact): "
+                 f"{calib['cheap_rate']:.3f} vs {calib['all_rate']:.3f} on {calib['episodes']} paired episodes, "
+                 f"only cheap {calib['only_cheap']}, only all {calib['only_all']}, p = {calib['cheap_vs_all_p']:.3g}: "
+                 f"{'holds' if calib['holds'] else 'does not hold'} (needs p < {CALIBRATION_P}). Per scenario: {per}.")
+    for label, r in stab.items():
+        pr = r["paired"]
+        text += (f"\n\nStability, `{r['stateless']}` vs `{label}`: set changes / 10 s "
+                 f"{f(r['changes_per_10s_stateless'], '.2f')} vs {f(r['changes_per_10s_stateful'], '.2f')}, "
+                 f"dwell {f(r['dwell_s_stateless'], '.2f')} vs {f(r['dwell_s_stateful'], '.2f')} s, "
+                 f"at fault or near-miss {f(r['at_fault_or_near_miss_stateless'], '.3f')} vs "
+                 f"{f(r['at_fault_or_near_miss_stateful'], '.3f')} "
+                 f"(only stateless {pr['only_a']}, only stateful {pr['only_b']}, p = {pr['p_value']:.3g}).")
+    return text
+
+
+def save_frontier_plot(summaries: dict[str, dict[str, Any]], path: Path, title: str = "") -> Path:
+    """At-fault-or-near-miss rate (Wilson 95% bars) against conditional rows per cycle, one series per strategy.
+
+    Args:
+        summaries: `cell_summary` per cell label.
+        path: destination ``.png``.
+        title: figure title.
+
+    Returns:
+        The path written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series: dict[str, list[tuple[float, float, list[float], str]]] = {}
+    for label, c in summaries.items():
+        x, y = c.get("rows_per_cycle_mean"), c.get("at_fault_or_near_miss_rate")
+        if not c.get("episodes") or x is None or y is None:
+            continue
+        strategy, _, budget = label.rpartition("-")
+        series.setdefault(strategy, []).append((float(x), float(y), list(c["at_fault_or_near_miss_ci95"]), budget))
+    fig, ax = plt.subplots(figsize=(7, 4.4))
+    for strategy, pts in sorted(series.items()):
+        pts.sort()
+        err = [[max(0.0, p[1] - p[2][0]) for p in pts], [max(0.0, p[2][1] - p[1]) for p in pts]]
+        ax.errorbar([p[0] for p in pts], [p[1] for p in pts], yerr=err, fmt="o-", capsize=3, label=strategy)
+        for p in pts:
+            ax.annotate(p[3], (p[0], p[1]), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel("conditional query-head rows per planner cycle")
+    ax.set_ylabel("at-fault collision or near-miss rate")
+    ax.set_ylim(bottom=0.0)
+    ax.grid(alpha=0.3)
+    if series:
+        ax.legend(fontsize=8)
+    ax.set_title(title or "compute frontier", fontsize=10)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return write_bytes_atomic(path, buf.getvalue())
 
 
 def save_plot(
@@ -429,10 +717,15 @@ def build_parser() -> argparse.ArgumentParser:
     """
     p = argparse.ArgumentParser(prog="python -m planner_demo.experiment", description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=parse_count, default=100, help="episodes per cell (the same seeds in every cell)")
-    p.add_argument("--out", type=Path, default=Path("reports/planner"))
+    p.add_argument("--suite", choices=sorted(SUITES), default="easy", help="scenario suite (default easy)")
+    p.add_argument("--list", action="store_true", help="print the suite's scenario names and exit")
+    p.add_argument("--out", type=Path, default=None, help="report folder (default reports/planner, hard: "
+                   "reports/planner/hard)")
     p.add_argument("--strategies", default=",".join(DEFAULT_STRATEGIES))
     p.add_argument("--budgets", default=",".join(DEFAULT_BUDGETS))
-    p.add_argument("--scenarios", default=",".join(DEMO_SCENARIOS))
+    p.add_argument("--selector", choices=(*SELECTORS, "both"), default="stateless",
+                   help="stateful: the selection strategies through cbp_prio.Selector; both: each both ways")
+    p.add_argument("--scenarios", default=None, help="comma-separated scenarios (default: the suite's)")
     p.add_argument("--seed", type=parse_seed, default=1000)
     p.add_argument("--duration-s", type=parse_duration_s, default=20.0)
     p.add_argument("--cheap-tier", choices=CHEAP_TIERS, default=DEFAULT_CHEAP_TIER)
@@ -454,18 +747,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         Exit code.
     """
     args = build_parser().parse_args(argv)
+    if args.list:
+        print("\n".join(SUITES[args.suite]))
+        return 0
     from tqdm import tqdm
 
     from cbp_prio.sources.sumo.executors import map_units
-    from planner_demo.io import format_table, summarize
+    from planner_demo.io import format_table
     from planner_demo.predictions import ProviderUnavailableError
 
-    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    strategies = expand_selector([s.strip() for s in args.strategies.split(",") if s.strip()], args.selector)
     budgets = [parse_budget(b.strip()) for b in args.budgets.split(",") if b.strip()]
-    scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    scenarios = ([s.strip() for s in args.scenarios.split(",") if s.strip()] if args.scenarios
+                 else list(SUITES[args.suite]))
+    out_dir: Path = args.out if args.out is not None else DEFAULT_OUT[args.suite]
     cells = grid(strategies, budgets)
     episodes = [(i, scenarios[i % len(scenarios)], args.seed + i) for i in range(args.episodes)]
-    runs_dir = args.out / "runs"
+    runs_dir = out_dir / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     unavailable: dict[str, str] = {}
     done: dict[str, dict[int, dict[str, Any]]] = {}
@@ -473,7 +771,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for strategy, budget in cells:
         label = cell_label(strategy, budget)
         try:
-            version: str | None = provider_version(strategy, args.cheap_tier)
+            version: str | None = provider_version(strategy, args.cheap_tier) + scenario_tag(scenarios)
         except ProviderUnavailableError as exc:
             unavailable[strategy], version = str(exc), None
         done[label] = load_cell(runs_dir / f"{label}.jsonl", version, {i: (sc, seed) for i, sc, seed in episodes},
@@ -494,30 +792,34 @@ def main(argv: Sequence[str] | None = None) -> int:
                 fh.write(json.dumps(rec) + "\n")
             done[rec["label"]][int(rec["episode"])] = rec
     # `load_cell` keeps only this study's episodes (index, scenario, seed, length), so `done` needs no filter
-    summaries = {cell_label(s, b): summarize([result_from(r) for _, r in sorted(done[cell_label(s, b)].items())])
-                 for s, b in cells}
+    summaries = {cell_label(s, b): cell_summary(done[cell_label(s, b)]) for s, b in cells}
     for strategy, msg in unavailable.items():
         for s, b in cells:
             if s == strategy:
                 summaries[cell_label(s, b)]["unavailable"] = msg
     compared = comparisons(summaries, done)
-    table = format_table([(label, summaries[label]) for label in summaries]) + paired_markdown(compared)
+    compared["stability"] = stability(done, summaries)
+    calib = calibration(done)
+    table = (format_table([(label, summaries[label]) for label in summaries]) + paired_markdown(compared)
+             + "\n\n" + outcome_markdown(summaries, calib, compared["stability"]))
     header = (f"# {args.title}\n\n{args.episodes} episodes per cell ({', '.join(scenarios)}; seeds "
               f"{args.seed}..{args.seed + args.episodes - 1}; {args.duration_s:.0f} s each; cheap tier "
               f"`{args.cheap_tier}`).\n\n")
     notes = "".join(f"\n- `{s}` unavailable: {msg}" for s, msg in unavailable.items())
     notes += "".join(f"\n- failed episode: {e}" for e in errors)
-    write_text_atomic(args.out / "planner_experiment.md",
+    write_text_atomic(out_dir / "planner_experiment.md",
                       header + table + "\n" + (("\n" + notes.strip() + "\n") if notes else ""))
-    write_json_atomic(args.out / "planner_experiment.json", {
-        "title": args.title, "episodes": args.episodes, "scenarios": scenarios, "seed": args.seed,
-        "duration_s": args.duration_s, "cheap_tier": args.cheap_tier, "runs": summaries,
-        "comparisons": compared, "unavailable": unavailable, "failed_episodes": errors,
+    write_json_atomic(out_dir / "planner_experiment.json", {
+        "title": args.title, "suite": args.suite, "episodes": args.episodes, "scenarios": scenarios,
+        "seed": args.seed, "duration_s": args.duration_s, "cheap_tier": args.cheap_tier, "selector": args.selector,
+        "runs": summaries, "comparisons": compared, "calibration": calib, "knobs": scenario_knobs(scenarios),
+        "unavailable": unavailable, "failed_episodes": errors,
     })
-    save_plot(summaries, cells, args.out / "planner_experiment.png", args.title)
+    save_plot(summaries, cells, out_dir / "planner_experiment.png", args.title)
+    save_frontier_plot(summaries, out_dir / "planner_experiment_frontier.png", args.title)
     print(table)
-    print(f"written: {args.out / 'planner_experiment.md'}, {args.out / 'planner_experiment.json'}, "
-          f"{args.out / 'planner_experiment.png'}")
+    print(f"written: {out_dir / 'planner_experiment.md'}, {out_dir / 'planner_experiment.json'}, "
+          f"{out_dir / 'planner_experiment.png'}, {out_dir / 'planner_experiment_frontier.png'}")
     return 0
 
 

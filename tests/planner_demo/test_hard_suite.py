@@ -1,0 +1,197 @@
+"""The hard suite: driver populations, its families' files, scripted events in SUMO, the study's new
+figures (near-miss rates, calibration, stability) and the stateful provider."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from planner_demo.closed_loop import EpisodeMetrics, EpisodeResult
+from planner_demo.experiment import (
+    calibration,
+    cell_label,
+    expand_selector,
+    grid,
+    paired_outcome,
+    stability,
+)
+from planner_demo.hard_suite import (
+    _ATTRIBUTES,
+    HARD_FAMILIES,
+    HARD_KNOBS,
+    DriverPopulation,
+    knobs_digest,
+    write_population,
+)
+from planner_demo.outcomes import outcome_summary
+from planner_demo.scenarios import SCENARIOS, SUITES, BrakeAhead, CloseGap, CutIn, ScenarioFiles
+
+
+def test_suites_and_list(capsys: pytest.CaptureFixture[str]) -> None:
+    from planner_demo.experiment import main
+
+    assert len(HARD_FAMILIES) >= 6 and set(HARD_FAMILIES) <= set(SCENARIOS)
+    assert SUITES["easy"] == ("merge", "left_turn", "roundabout", "car_following", "random")
+    assert main(["--suite", "hard", "--list"]) == 0
+    assert capsys.readouterr().out.split() == list(HARD_FAMILIES)
+
+
+def test_population_is_seeded_and_drawn_from_its_classes(tmp_path: Path) -> None:
+    pop = DriverPopulation(imperfect_share=(0.5, 0.5), types=40)
+    a, b = tmp_path / "a.add.xml", tmp_path / "b.add.xml"
+    flags = write_population(a, np.random.default_rng(7), pop)
+    write_population(b, np.random.default_rng(7), pop)
+    assert a.read_text() == b.read_text()
+    types = ET.parse(a).getroot().findall("./vTypeDistribution/vType")
+    assert len(types) == 40 and 5 < sum(flags) < 35
+    for vt, bad in zip(types, flags, strict=True):
+        cls = pop.imperfect if bad else pop.careful
+        assert vt.get("id", "").startswith("imp" if bad else "drv")
+        assert (vt.get("carFollowModel") == "Krauss") is bad
+        for name, key, _ in _ATTRIBUTES:
+            lo, hi = getattr(cls, key)
+            slack = 0.051 if name == "actionStepLength" else 0.006  # rounding of the written value
+            assert lo - slack <= float(vt.get(name, "nan")) <= hi + slack, (name, vt.get(name), lo, hi)
+        step = float(vt.get("actionStepLength", "0")) * 10  # a multiple of SUMO's 0.1 s step
+        assert step == pytest.approx(round(step))
+
+
+def test_knobs_digest_follows_the_knobs() -> None:
+    changed = {**HARD_KNOBS, "cut_in": dataclasses.replace(HARD_KNOBS["cut_in"], flow_vph=(1.0, 2.0))}
+    assert knobs_digest() == knobs_digest(dict(HARD_KNOBS)) != knobs_digest(changed)
+
+
+@pytest.mark.parametrize("name", ["zipper_merge", "cut_in", "chain_braking", "roundabout_entry"])
+def test_family_files(name: str, workdir: Path) -> None:
+    from planner_demo.scenarios import build_scenario
+
+    files = build_scenario(name, 0, workdir)
+    again = build_scenario(name, 0, workdir)
+    assert files == again and files.name == name and files.ego_route
+    assert knobs_digest() in str(files.additional_files[0])
+    assert ET.parse(files.additional_files[0]).getroot().find("vTypeDistribution") is not None
+    kinds = {type(e) for e in files.events}
+    assert kinds == {"zipper_merge": {CloseGap}, "cut_in": {CutIn}, "chain_braking": {BrakeAhead},
+                     "roundabout_entry": set()}[name]
+
+
+def test_leader_brake_is_a_brake_ahead_event() -> None:
+    base = ScenarioFiles(name="s", seed=0, net_file=Path("n"), route_files=(), additional_files=(), ego_route=("e",),
+                         ego_depart_lane=0, ego_depart_pos_m=0.0)
+    assert base.all_events == ()
+    cut = CutIn(at_s=1.0)
+    assert dataclasses.replace(base, leader_brake_at_s=5.0, events=(cut,)).all_events == (BrakeAhead(at_s=5.0), cut)
+
+
+def test_scripted_events_fire_in_sumo(workdir: Path) -> None:
+    """One short episode on the highway: the vehicle two ahead brakes, a neighbour cuts in, a follower
+    closes the gap; each starts once and is counted."""
+    pytest.importorskip("libsumo")
+    from planner_demo.closed_loop import run_episode
+    from planner_demo.config import LoopConfig
+    from planner_demo.scenarios import build_scenario
+
+    files = dataclasses.replace(
+        build_scenario("chain_braking", 0, workdir), warmup_s=15.0, ego_depart_lane=1,
+        events=(BrakeAhead(at_s=0.0, rank=2, speed_mps=1.0, slow_down_s=1.0, hold_s=1.0, hard=True),
+                CutIn(at_s=0.0, min_gap_m=0.0, max_gap_m=150.0, window_s=3.0),
+                CloseGap(at_s=0.0, side="right", max_gap_m=150.0, window_s=3.0),
+                CloseGap(at_s=0.0, side="left", max_gap_m=150.0, window_s=3.0)),
+    )
+    m = run_episode(files, 0, "cv", 2, workdir, LoopConfig(duration_s=3.0)).metrics
+    assert m.events_fired.get("brake_ahead") == 1 and m.events_fired.get("cut_in") == 1
+    assert 1 <= m.events_fired.get("close_gap", 0) <= 2
+    assert m.near_miss is not None and m.metrics_version == 2
+
+
+def _rec(scenario: str, at_fault: bool = False, near: bool | None = False, changes: float | None = None,
+         rows: tuple[int, ...] = (4, 8)) -> dict[str, Any]:
+    m = EpisodeMetrics(scenario=scenario, seed=0, strategy="x", budget=2, collided=at_fault, sumo_collisions=0,
+                       overlap_steps=0, first_collision_s=float("nan"), min_distance_m=5.0, min_ttc_s=float("inf"),
+                       progress_m=10.0, route_completion=0.1, mean_abs_jerk_mps3=0.0, mean_speed_mps=5.0,
+                       cycle_ms_p50=1.0, cycle_ms_p99=1.0, cycles=len(rows), fallbacks=0, at_fault=at_fault,
+                       near_miss=near, selection_changes_per_10s=changes, events_fired={"cut_in": 1})
+    return {"scenario": scenario, "metrics": m.to_json(), "cycle_times_ms": [1.0] * len(rows),
+            "cycle_rows": list(rows), "cycle_prediction_ms": [2.0] * len(rows)}
+
+
+def test_calibration_is_mcnemar_on_at_fault_or_near_miss() -> None:
+    # cheap: 5 near-misses and 1 at-fault collision where all has none; all: nothing
+    cheap = {i: _rec("a" if i < 6 else "b", at_fault=i == 0, near=0 < i < 6) for i in range(10)}
+    full = {i: _rec("a" if i < 6 else "b") for i in range(10)}
+    c = calibration({"cheap-0": cheap, "all-all": full})
+    assert c["cheap_vs_all_p"] == pytest.approx(2 * 0.5**6) and c["holds"] is True
+    assert (c["only_cheap"], c["only_all"], c["episodes"]) == (6, 0, 10)
+    assert c["cheap_rate"] == pytest.approx(0.6) and c["all_rate"] == 0.0
+    assert c["by_scenario"]["a"]["only_cheap"] == 6 and c["by_scenario"]["b"]["cheap_vs_all_p"] == 1.0
+    reverse = calibration({"cheap-0": full, "all-all": cheap})
+    assert reverse["holds"] is False and reverse["cheap_vs_all_p"] == c["cheap_vs_all_p"]
+    assert calibration({"cheap-0": cheap})["cheap_vs_all_p"] is None
+    # the at-fault-only test sees one discordant episode
+    assert paired_outcome(cheap, full, "at_fault")["only_a"] == 1
+
+
+def test_outcome_summary_and_stability() -> None:
+    stateless = {i: _rec("a", near=i < 2, changes=20.0) for i in range(4)}
+    stateful = {i: _rec("a", near=i < 1, changes=8.0, rows=(4, 4)) for i in range(4)}
+    results = [EpisodeResult(metrics=EpisodeMetrics.from_json(r["metrics"]), cycle_rows=tuple(r["cycle_rows"]),
+                             cycle_prediction_ms=tuple(r["cycle_prediction_ms"])) for r in stateless.values()]
+    s = outcome_summary(results)
+    assert s["near_miss_rate"] == 0.5 and s["at_fault_or_near_miss_rate"] == 0.5
+    assert s["near_miss_ci95"][0] < 0.5 < s["near_miss_ci95"][1]
+    assert s["rows_per_cycle_mean"] == 6.0 and s["prediction_ms_p50"] == 2.0 and s["events_fired"] == {"cut_in": 4}
+    legacy = EpisodeResult(metrics=dataclasses.replace(results[0].metrics, near_miss=None))
+    assert outcome_summary([legacy])["near_miss_rate"] is None
+    summaries = {"mi-2": {**s}, "mi_stateful-2": {"selection_changes_per_10s_mean": 8.0}}
+    st = stability({"mi-2": stateless, "mi_stateful-2": stateful}, summaries)
+    assert set(st) == {"mi_stateful-2"} and st["mi_stateful-2"]["changes_ratio"] == pytest.approx(0.4)
+    assert (st["mi_stateful-2"]["paired"]["only_a"], st["mi_stateful-2"]["paired"]["only_b"]) == (1, 0)
+
+
+def test_selector_option_expands_the_strategies() -> None:
+    assert expand_selector(["cheap", "mi", "all"], "stateful") == ["cheap", "mi_stateful", "all"]
+    assert expand_selector(["mi", "distance"], "both") == ["mi", "mi_stateful", "distance", "distance_stateful"]
+    assert expand_selector(["mi"], "stateless") == ["mi"]
+    cells = grid(["cheap", "all", "mi_stateful"], [0, 4, None])
+    assert [cell_label(s, b) for s, b in cells] == ["cheap-0", "all-all", "mi_stateful-4"]
+
+
+def test_stateful_provider_holds_its_selection_and_resets() -> None:
+    from cbp_prio.sources.synthetic import synthetic_scene
+    from planner_demo.predictions import ProviderUnavailableError, make_provider
+    from planner_demo.stateful import StatefulCbpProvider, reset_provider
+
+    try:
+        provider = make_provider("distance_stateful")
+    except ProviderUnavailableError as exc:
+        pytest.skip(f"no model: {exc}")
+    assert isinstance(provider, StatefulCbpProvider) and "+stateful(" in provider.version
+    scene = synthetic_scene(8, seed=2)
+    ego = scene.history_xy[scene.ego_index, -1]
+    plans = np.broadcast_to(ego + np.linspace(1.0, 40.0, 40)[:, None] * np.array([1.0, 0.0]), (2, 40, 2)).copy()
+    first = provider.predict(scene, 2, plans)
+    assert first.top.num_agents == 2 and first.rows_conditional == 4
+    assert provider.selected == tuple(int(i) for i in first.top.ids)
+    reset_provider(provider)
+    assert provider.selected == ()
+
+
+def test_cli_runs_a_hard_episode(workdir: Path, tmp_path: Path) -> None:
+    pytest.importorskip("libsumo")
+    from planner_demo.cli import main
+
+    out = tmp_path / "ep.json"
+    assert main(["--suite", "hard", "--scenario", "cut_in", "--seed", "0", "--episodes", "1", "--strategy", "cv",
+                 "--budget", "2", "--duration-s", "1", "--json", str(out), "--workdir", str(workdir)]) == 0
+    data = json.loads(out.read_text())
+    ep = data["episodes"][0]
+    assert data["suite"] == "hard" and ep["scenario"] == "cut_in"
+    assert {"near_miss", "min_ttc_s", "selection_changes_per_10s"} <= set(ep)
+    assert {"near_miss_rate", "at_fault_or_near_miss_rate", "rows_per_cycle_mean"} <= set(data["summary"])
+    assert main(["--suite", "hard", "--scenario", "merge", "--strategy", "cv"]) == 2  # not a hard scenario
