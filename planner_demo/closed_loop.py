@@ -105,6 +105,10 @@ LANE_CHANGE_MODE_DEFAULT: Final = 1621
 """SUMO's default lane-change mode."""
 LANE_CHANGE_MODE_FORCED: Final = 1365
 """The default with bits 9-8 = 01: a TraCI lane change only avoids immediate collisions."""
+NEIGHBOURS_RIGHT: Final = 1
+"""``vehicle.getNeighbors`` mode bit 0: the lane to the right (0: to the left)."""
+NEIGHBOURS_LEADERS: Final = 2
+"""``vehicle.getNeighbors`` mode bit 1: leaders (0: followers)."""
 EVENT_PREFIX: Final = "event_"
 """Prefix of the trace counters of started scripted events."""
 METRICS_VERSION: Final = 2
@@ -162,7 +166,8 @@ class EpisodeMetrics:
         selection_dwell_s_mean: mean stay of an agent in the top tier [s] (None: nobody selected).
         prediction_ms_mean: the provider's time per cycle, mean [ms] (None: not measured).
         metrics_version: `METRICS_VERSION` of the code that measured the episode.
-        events_fired: scripted events that started, per kind (``brake_ahead``, ``cut_in``, ``close_gap``).
+        events_fired: scripted events that started, per kind (``brake_ahead``, ``cut_in``, ``close_gap_left``,
+            ``close_gap_right``).
     """
 
     scenario: str
@@ -954,11 +959,13 @@ class _EventRun:
                     return None
                 vid = leader[0]
             return str(vid)
+        # getNeighbors' mode: bit 0 the side (0 left, 1 right), bit 1 the direction (0 followers, 1 leaders)
         if isinstance(ev, CutIn):
-            near = [n for mode in (2, 3) for n in traci.vehicle.getNeighbors(EGO_ID, mode)]  # right, left leaders
+            near = [n for mode in (NEIGHBOURS_LEADERS, NEIGHBOURS_LEADERS | NEIGHBOURS_RIGHT)
+                    for n in traci.vehicle.getNeighbors(EGO_ID, mode)]
             ok = [(float(d), str(v)) for v, d in near if ev.min_gap_m <= d <= ev.max_gap_m]
         else:
-            near = list(traci.vehicle.getNeighbors(EGO_ID, 1 if ev.side == "left" else 0))  # followers
+            near = list(traci.vehicle.getNeighbors(EGO_ID, NEIGHBOURS_RIGHT if ev.side == "right" else 0))
             ok = [(float(d), str(v)) for v, d in near if 0.0 <= d <= ev.max_gap_m]
         return min(ok)[1] if ok else None
 
@@ -968,7 +975,8 @@ class _EventRun:
         Args:
             traci: the libsumo module.
             t_s: time since the ego's insertion [s].
-            fired: started events per kind (``brake_ahead``, ``cut_in``, ``close_gap``), updated.
+            fired: started events per kind (``brake_ahead``, ``cut_in``, ``close_gap_left``,
+                ``close_gap_right``), updated.
         """
         ev = self.event
         if self.vid is None:
@@ -992,7 +1000,7 @@ class _EventRun:
                 fired["cut_in"] += 1
             else:
                 traci.vehicle.setSpeed(vid, ego_speed + ev.speed_delta_mps)
-                fired["close_gap"] += 1
+                fired[f"close_gap_{ev.side}"] += 1
         elif t_s >= self.until_s and self.vid in traci.vehicle.getIDList():
             traci.vehicle.setSpeed(self.vid, -1)
             if isinstance(ev, BrakeAhead) and ev.hard:

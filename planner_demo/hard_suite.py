@@ -64,6 +64,7 @@ from planner_demo.scenarios import (
     CloseGap,
     CutIn,
     ScenarioFiles,
+    ScriptedEvent,
     background_trips,
     episode_dir,
     follow_main,
@@ -300,6 +301,18 @@ def _main_line_flow(net: Any, d: Path, rng: np.random.Generator, k: FamilyKnobs)
     return main, lanes
 
 
+def _main_line_files(
+    name: str, seed: int, net_file: Path, d: Path, add: Path, main: list[str], lanes: int, rng: np.random.Generator,
+    k: FamilyKnobs, event: ScriptedEvent,
+) -> ScenarioFiles:
+    """The files of a main-line family: the ego on a random lane 20-60 m into the first edge, one event."""
+    return ScenarioFiles(
+        name=name, seed=seed, net_file=net_file, route_files=(d / "ego.rou.xml",), additional_files=(add,),
+        ego_route=tuple(main), ego_depart_lane=int(rng.integers(0, lanes)), ego_depart_pos_m=float(rng.uniform(20, 60)),
+        events=(event,), warmup_s=k.warmup_s,
+    )
+
+
 def _dense_trips(net_file: Path, d: Path, seed: int, rng: np.random.Generator, kind: str, k: FamilyKnobs) -> Path:
     """Background randomTrips ``demand_factor`` times the easy suite's demand of the network kind."""
     trips = d / "background.trips.xml"
@@ -355,11 +368,7 @@ def cut_in(seed: int, workdir: Path) -> ScenarioFiles:
     gap = sorted((_u(rng, k.event_gap_m), _u(rng, k.event_gap_m)))
     event = CutIn(at_s=_u(rng, k.event_at_s), min_gap_m=gap[0], max_gap_m=max(gap[1], gap[0] + 3.0),
                   speed_delta_mps=_u(rng, k.event_speed_mps), hold_s=_u(rng, k.event_hold_s))
-    return ScenarioFiles(
-        name="cut_in", seed=seed, net_file=net_file, route_files=(d / "ego.rou.xml",), additional_files=(add,),
-        ego_route=tuple(main), ego_depart_lane=int(rng.integers(0, lanes)), ego_depart_pos_m=float(rng.uniform(20, 60)),
-        events=(event,), warmup_s=k.warmup_s,
-    )
+    return _main_line_files("cut_in", seed, net_file, d, add, main, lanes, rng, k, event)
 
 
 @register_scenario("unprotected_left")
@@ -431,11 +440,7 @@ def chain_braking(seed: int, workdir: Path) -> ScenarioFiles:
     main, lanes = _main_line_flow(net, d, rng, k)
     event = BrakeAhead(at_s=_u(rng, k.event_at_s), rank=2, speed_mps=_u(rng, k.event_speed_mps),
                        slow_down_s=_u(rng, k.event_slow_down_s), hold_s=_u(rng, k.event_hold_s), hard=True)
-    return ScenarioFiles(
-        name="chain_braking", seed=seed, net_file=net_file, route_files=(d / "ego.rou.xml",), additional_files=(add,),
-        ego_route=tuple(main), ego_depart_lane=int(rng.integers(0, lanes)), ego_depart_pos_m=float(rng.uniform(20, 60)),
-        events=(event,), warmup_s=k.warmup_s,
-    )
+    return _main_line_files("chain_braking", seed, net_file, d, add, main, lanes, rng, k, event)
 
 
 @register_scenario("dense_urban")

@@ -90,23 +90,23 @@ def test_leader_brake_is_a_brake_ahead_event() -> None:
 
 
 def test_scripted_events_fire_in_sumo(workdir: Path) -> None:
-    """One short episode on the highway: the vehicle two ahead brakes, a neighbour cuts in, a follower
-    closes the gap; each starts once and is counted."""
+    """One short episode on the highway's rightmost lane: the vehicle two ahead brakes, a neighbour cuts
+    in, the follower on the left closes the gap; each starts once and is counted, and a gap closing on
+    the right (no lane there) never starts."""
     pytest.importorskip("libsumo")
     from planner_demo.closed_loop import run_episode
     from planner_demo.config import LoopConfig
     from planner_demo.scenarios import build_scenario
 
     files = dataclasses.replace(
-        build_scenario("chain_braking", 0, workdir), warmup_s=15.0, ego_depart_lane=1,
+        build_scenario("chain_braking", 0, workdir), warmup_s=15.0, ego_depart_lane=0,
         events=(BrakeAhead(at_s=0.0, rank=2, speed_mps=1.0, slow_down_s=1.0, hold_s=1.0, hard=True),
                 CutIn(at_s=0.0, min_gap_m=0.0, max_gap_m=150.0, window_s=3.0),
                 CloseGap(at_s=0.0, side="right", max_gap_m=150.0, window_s=3.0),
                 CloseGap(at_s=0.0, side="left", max_gap_m=150.0, window_s=3.0)),
     )
     m = run_episode(files, 0, "cv", 2, workdir, LoopConfig(duration_s=3.0)).metrics
-    assert m.events_fired.get("brake_ahead") == 1 and m.events_fired.get("cut_in") == 1
-    assert 1 <= m.events_fired.get("close_gap", 0) <= 2
+    assert m.events_fired == {"brake_ahead": 1, "cut_in": 1, "close_gap_left": 1}
     assert m.near_miss is not None and m.metrics_version == 2
 
 
