@@ -438,6 +438,9 @@ def train(
             "interventional_scenes": None if inter is None else inter.num_scenes,
             **prior,
         }
+        # model.pt first: the checkpoint is what --resume continues from, so a kill between the two
+        # files is redone by the rerun (the other order left the final model.pt a checkpoint behind)
+        save_atomic({"config": config.to_dict(), "model": model.state_dict(), "meta": meta}, out / MODEL_NAME)
         save_atomic(
             {
                 "config": config.to_dict(),
@@ -448,7 +451,6 @@ def train(
             },
             ckpt_path,
         )
-        save_atomic({"config": config.to_dict(), "model": model.state_dict(), "meta": meta}, out / MODEL_NAME)
 
     model.train()
     bar = tqdm(total=tc.steps, initial=start, desc="train", disable=not progress or rank != 0, smoothing=0.05)

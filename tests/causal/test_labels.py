@@ -90,7 +90,15 @@ def test_passes_over_a_folder_still_being_written_read_one_index_snapshot(cf_fol
     snapshot = load_index(folder)
     n = sum(r["num_scenes"] for r in snapshot["shards"])
     grown = json.loads((folder / "index.json").read_text())
-    grown["shards"] = grown["shards"] * 2  # the same complete shard listed again: the folder "grew"
+    copies = []
+    for rec in grown["shards"]:  # the same complete shards again under new names: the folder "grew"
+        copy = dict(rec)
+        for key in ("file", "counterfactual_file"):
+            copy[key] = f"grown-{rec[key]}"
+            shutil.copyfile(folder / rec[key], folder / copy[key])
+        copies.append(copy)
+    grown["shards"] += copies
+    grown["summary"]["num_scenes"] = 2 * n
     grown["runs"] = [*grown.get("runs", []), {"scenes": 999, "seconds": 1.0}]
     (folder / "index.json").write_text(json.dumps(grown))
 

@@ -183,11 +183,14 @@ def _rows(run: Path) -> list[dict[str, Any]]:
 
 
 def _same_weights(a: Path, b: Path) -> None:
-    wa = torch.load(a / CHECKPOINT_NAME, weights_only=False)
-    wb = torch.load(b / CHECKPOINT_NAME, weights_only=False)
-    assert wa["step"] == wb["step"]
-    for k in wa["model"]:
-        torch.testing.assert_close(wa["model"][k], wb["model"][k], rtol=0, atol=0)
+    """The same checkpoint and the same exported model.pt (weights exactly, and the step)."""
+    blobs = {name: [torch.load(run / name, weights_only=False) for run in (a, b)]
+             for name in (CHECKPOINT_NAME, "model.pt")}
+    assert blobs[CHECKPOINT_NAME][0]["step"] == blobs[CHECKPOINT_NAME][1]["step"]
+    assert blobs["model.pt"][0]["meta"]["steps"] == blobs["model.pt"][1]["meta"]["steps"]
+    for wa, wb in blobs.values():
+        for k in wa["model"]:
+            torch.testing.assert_close(wa["model"][k], wb["model"][k], rtol=0, atol=0)
 
 
 @pytest.fixture(scope="module")
