@@ -16,10 +16,11 @@ from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
+import numpy.typing as npt
 
-from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
+from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayFloat64, NDArrayInt
 from cbp_prio.config import AgentType, FeatureConfig, TrafficLightState
-from cbp_prio.geometry import resample_polyline, wrap_angle
+from cbp_prio.geometry import NEAR_SEARCH_MIN_PIECES, resample_polyline, wrap_angle
 from cbp_prio.scene import Scene, SceneError
 
 AGENT_FEATURES: Final = 13
@@ -51,11 +52,17 @@ class EgoFrame:
 
     def to_ego(self, xy: NDArrayFloat) -> NDArrayFloat:
         """World positions (..., 2) to ego-frame positions (..., 2)."""
-        return (np.asarray(xy, dtype=np.float64) - self.origin_xy) @ self.world_from_ego
+        rel = np.asarray(xy, dtype=np.float64) - self.origin_xy
+        return _rotate(rel, self.world_from_ego)
 
     def to_world(self, xy: NDArrayFloat) -> NDArrayFloat:
         """Ego-frame positions (..., 2) to world positions (..., 2)."""
-        return np.asarray(xy, dtype=np.float64) @ self.world_from_ego.T + self.origin_xy
+        return _rotate(np.asarray(xy, dtype=np.float64), self.world_from_ego.T) + self.origin_xy
+
+
+def _rotate(xy: NDArrayFloat, rot: NDArrayFloat) -> NDArrayFloat:
+    """``xy @ rot`` for (..., 2) points as one (N, 2) x (2, 2) product (a stack of small products costs 5x more)."""
+    return (xy.reshape(-1, 2) @ rot).reshape(xy.shape)
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,6 +106,20 @@ class SceneFeatures:
         """A, agents kept (ego at index 0)."""
         return int(self.agent_index.shape[0])
 
+    @property
+    def num_lanes(self) -> int:
+        """L, lane pieces kept."""
+        return int(self.lane_points.shape[0])
+
+
+def _ego_frame(scene: Scene) -> EgoFrame:
+    """The ego's current pose: the frame every feature is expressed in."""
+    ego = scene.ego_index
+    return EgoFrame(
+        origin_xy=np.asarray(scene.current_xy[ego], dtype=np.float64),
+        yaw_rad=float(scene.history_heading[ego, -1]),
+    )
+
 
 def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFeatures:
     """Translate, rotate, cap and crop a scene into network inputs.
@@ -121,10 +142,7 @@ def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFe
     if abs(scene.dt_s - config.dt_s) > 1e-6:
         raise SceneError(f"dt_s: scene has {scene.dt_s} s, model needs {config.dt_s} s (resample the source)")
     ego = scene.ego_index
-    frame = EgoFrame(
-        origin_xy=np.asarray(scene.current_xy[ego], dtype=np.float64),
-        yaw_rad=float(scene.history_heading[ego, -1]),
-    )
+    frame = _ego_frame(scene)
 
     current_valid = scene.current_valid
     # invalid entries may hold anything (NaN, inf, 1e300): they are replaced before any arithmetic
@@ -139,7 +157,7 @@ def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFe
     step_valid = hist_valid[..., None]
     xy = frame.to_ego(np.where(step_valid, scene.history_xy[kept, -H:], frame.origin_xy))
     rot = frame.world_from_ego
-    vel = np.where(step_valid, scene.history_velocity[kept, -H:], 0.0).astype(np.float64) @ rot
+    vel = _rotate(np.where(step_valid, scene.history_velocity[kept, -H:], 0.0).astype(np.float64), rot)
     heading = np.where(hist_valid, scene.history_heading[kept, -H:], frame.yaw_rad).astype(np.float64) - frame.yaw_rad
     types = scene.types[kept].astype(np.int64)
     size = np.asarray(scene.size_lw[kept], dtype=np.float64)
@@ -190,27 +208,14 @@ def build_features(scene: Scene, config: FeatureConfig | None = None) -> SceneFe
 def _lane_features(scene: Scene, frame: EgoFrame, config: FeatureConfig) -> tuple[NDArrayFloat32, NDArrayBool]:
     """Lane pieces near the ego as (L, P, LANE_FEATURES) features and (L, P) validity."""
     P = config.lane_points
-    empty = (np.zeros((0, P, LANE_FEATURES), np.float32), np.zeros((0, P), bool))
-    if scene.num_lanes == 0:
-        return empty
-    lanes_ego = frame.to_ego(np.where(scene.lane_valid[..., None], scene.lane_xy, 0.0))
-    near = np.where(scene.lane_valid, np.linalg.norm(lanes_ego, axis=-1), np.inf).min(axis=1)
-    candidates = np.flatnonzero(near <= config.lane_radius_m)
-    pieces: list[NDArrayFloat] = []
-    owner: list[int] = []
-    for lane in candidates:
-        pts = lanes_ego[lane][scene.lane_valid[lane]]
-        for piece in resample_polyline(pts, config.lane_segment_m, P, within_m=config.lane_radius_m):
-            pieces.append(piece)
-            owner.append(int(lane))
-    if not pieces:
-        return empty
-    xy = np.stack(pieces)  # (L', P, 2)
-    piece_dist = np.linalg.norm(xy, axis=-1).min(axis=1)
+    xy, lane_of = lane_pieces(scene, frame, config)
+    if xy.shape[0] == 0:
+        return np.zeros((0, P, LANE_FEATURES), np.float32), np.zeros((0, P), bool)
+    piece_dist = _min_norm(xy)
     keep = np.argsort(piece_dist, kind="stable")[: config.max_lanes]
     keep = keep[piece_dist[keep] <= config.lane_radius_m]
     xy = xy[keep]
-    lane_of = np.asarray(owner, dtype=np.int64)[keep]
+    lane_of = lane_of[keep]
 
     L = xy.shape[0]
     out = np.zeros((L, P, LANE_FEATURES), dtype=np.float32)
@@ -226,6 +231,147 @@ def _lane_features(scene: Scene, frame: EgoFrame, config: FeatureConfig) -> tupl
     if scene.lane_is_intersection is not None:
         out[..., 8] = scene.lane_is_intersection[lane_of].astype(np.float32)[:, None]
     return out, np.ones((L, P), dtype=bool)
+
+
+def lane_pieces(scene: Scene, frame: EgoFrame, config: FeatureConfig) -> tuple[NDArrayFloat, NDArrayInt]:
+    """Every lane piece `build_features` chooses its lanes from, before its radius and ``max_lanes`` caps.
+
+    Each lane with a valid point within ``lane_radius_m`` of the ego is cut and resampled exactly
+    (bit for bit) as ``resample_polyline(valid points, lane_segment_m, lane_points,
+    within_m=lane_radius_m)`` would cut it, for all lanes at once (`_resample_polylines`).
+
+    Args:
+        scene: the scene.
+        frame: its ego frame.
+        config: the feature config.
+
+    Returns:
+        (L', P, 2) float64 ego-frame pieces [m], lane by lane in scene order and each lane's pieces in
+        arc-length order, and (L',) int64 scene lane index of each piece.
+    """
+    P = config.lane_points
+    if scene.num_lanes == 0:
+        return np.zeros((0, P, 2)), np.zeros(0, np.int64)
+    all_valid = bool(scene.lane_valid.all())
+    lanes_ego = frame.to_ego(scene.lane_xy if all_valid else np.where(scene.lane_valid[..., None], scene.lane_xy, 0.0))
+    candidates = np.flatnonzero(_min_norm(lanes_ego, None if all_valid else scene.lane_valid) <= config.lane_radius_m)
+    if candidates.size == 0:
+        return np.zeros((0, P, 2)), np.zeros(0, np.int64)
+    points, valid = lanes_ego[candidates], scene.lane_valid[candidates]
+    count = valid.sum(axis=1)
+    if not valid.all():  # each lane's valid points first, in order, then its last valid point repeated
+        order = np.argsort(~valid, axis=1, kind="stable")
+        points = np.take_along_axis(points, order[..., None], axis=1)
+        last = points[np.arange(candidates.size), count - 1]
+        points = np.where((np.arange(points.shape[1]) < count[:, None])[..., None], points, last[:, None])
+    xy, row = _resample_polylines(points, count, config.lane_segment_m, P, config.lane_radius_m)
+    return xy, candidates[row]
+
+
+def near_lane_pieces(scene: Scene, config: FeatureConfig | None = None) -> int:
+    """How many lane pieces lie within ``lane_radius_m`` of the ego: what `build_features` chooses from.
+
+    Args:
+        scene: the scene.
+        config: the feature config (default `FeatureConfig()`).
+
+    Returns:
+        The number of pieces (before the ``max_lanes`` cap, which keeps the nearest of them).
+    """
+    config = FeatureConfig() if config is None else config
+    xy, _ = lane_pieces(scene, _ego_frame(scene), config)
+    return int((_min_norm(xy) <= config.lane_radius_m).sum())
+
+
+def _min_norm(xy: NDArrayFloat, valid: NDArrayBool | None = None) -> NDArrayFloat:
+    """(L,) distance from the origin of each row's nearest valid point of (L, M, 2) ``xy`` (inf: none valid).
+
+    ``sqrt`` of the smallest squared norm: the same value as the smallest ``np.linalg.norm`` (sqrt is
+    correctly rounded and monotone), without a square root per point.
+    """
+    sq = xy[..., 0] * xy[..., 0] + xy[..., 1] * xy[..., 1]
+    if valid is not None:
+        sq = np.where(valid, sq, np.inf)
+    return np.sqrt(sq.min(axis=1, initial=np.inf))
+
+
+def _resample_polylines(
+    points: NDArrayFloat, count: NDArrayInt, segment_m: float, num_points: int, within_m: float
+) -> tuple[NDArrayFloat, NDArrayInt]:
+    """`resample_polyline` (with ``within_m``) of C polylines at once, with the same float operations.
+
+    The arithmetic is `resample_polyline`'s, batched: per-row arc lengths (a row's cumulative sum is
+    sequential, as for one polyline), the same piece bounds, and np.interp's rule written out (the
+    last knot at or before a target, ``(y1 - y0) / (x1 - x0) * (x - x0) + y0``; the knot's value on a
+    knot or past the last one; x1 > x0 always, so np.interp's NaN fallbacks never apply), so the pieces
+    are identical, not merely close. Polylines of more than
+    `NEAR_SEARCH_MIN_PIECES` pieces (over 480 m at 30 m pieces, rare: sources cut maps into short
+    pieces) go through `resample_polyline` itself, whose search bounds their work to the pieces near
+    the origin.
+
+    Args:
+        points: (C, M, 2) polylines [m]: row c's ``count[c]`` points first, then its last point repeated.
+        count: (C,) points of each polyline (>= 1).
+        segment_m: maximum piece length [m].
+        num_points: P, points per piece.
+        within_m: radius of `resample_polyline`'s search for the pieces near the origin.
+
+    Returns:
+        (N, P, 2) pieces and (N,) int64 row of each: row by row, each row's pieces in arc order.
+    """
+    C = points.shape[0]
+    d = np.diff(points, axis=1)
+    step = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])  # (C, M - 1) as np.linalg.norm; 0 on the padding
+    arc = np.concatenate([np.zeros((C, 1)), np.cumsum(step, axis=1)], axis=1)  # (C, M)
+    total = arc[:, -1]
+    n_pieces = np.maximum(1, np.ceil(total / segment_m - 1e-9).astype(np.int64))
+    piece_m = total / n_pieces
+    long = n_pieces > NEAR_SEARCH_MIN_PIECES
+
+    rows = np.flatnonzero(~long)
+    n = n_pieces[rows]
+    owner = np.repeat(rows, n)  # (N,)
+    index = np.arange(owner.size) - np.repeat(np.cumsum(n) - n, n)
+    lo = index * piece_m[owner]
+    hi = np.where(index + 1 == n_pieces[owner], total[owner], (index + 1) * piece_m[owner])
+    targets = lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, num_points)  # (N, P) arc positions
+
+    knot = np.concatenate([np.ones((C, 1), bool), step > 1e-9], axis=1)  # the points np.interp would see
+    knot_row, knot_arc, knot_xy = np.nonzero(knot)[0], arc[knot], points[knot]  # row-major: sorted by (row, arc)
+    end = np.cumsum(knot.sum(axis=1)) - 1  # (C,) flat index of each row's last knot
+    # the last knot at or before each target: complex numbers compare lexicographically (real part = row)
+    j = np.searchsorted(_row_key(knot_row, knot_arc), _row_key(np.repeat(owner, num_points), targets.ravel()),
+                        side="right").reshape(targets.shape) - 1
+    last = end[owner][:, None]
+    j1 = np.minimum(j + 1, last)
+    x0, x1 = knot_arc[j][..., None], knot_arc[j1][..., None]  # (N, P, 1)
+    y0, y1 = knot_xy[j], knot_xy[j1]  # (N, P, 2)
+    x = targets[..., None]
+    with np.errstate(divide="ignore", invalid="ignore"):  # x1 == x0 only at a row's last knot, replaced below
+        xy = (y1 - y0) / (x1 - x0) * (x - x0) + y0
+    xy = np.where((j == last)[..., None] | (x == x0), y0, xy)
+    point = total[owner] < 1e-6  # a point (or zero-length polyline): one piece of repeated points
+    xy[point] = points[owner[point], :1]
+
+    if long.any():
+        extra = [
+            (piece, int(r))
+            for r in np.flatnonzero(long)
+            for piece in resample_polyline(points[r, : count[r]], segment_m, num_points, within_m=within_m)
+        ]
+        xy = np.concatenate([xy, np.array([p for p, _ in extra], dtype=np.float64).reshape(-1, num_points, 2)])
+        owner = np.concatenate([owner, np.array([r for _, r in extra], dtype=np.int64)])
+        order = np.argsort(owner, kind="stable")
+        xy, owner = xy[order], owner[order]
+    return xy, owner.astype(np.int64)
+
+
+def _row_key(row: NDArrayInt, value: NDArrayFloat64) -> npt.NDArray[np.complex128]:
+    """(K,) complex keys ``row + value j`` (built part by part, exactly) that sort by row, then value."""
+    key = np.empty(row.shape, dtype=np.complex128)
+    key.real = row
+    key.imag = value
+    return key
 
 
 ENCODER_INPUTS: Final = (
@@ -253,8 +399,11 @@ def stack_features(
     Returns:
         Arrays named as `ENCODER_INPUTS` (masks as float32) plus ``agent_speed`` (B, A),
         ``agent_type`` (B, A) int64 and, when every scene has ground truth, ``future_xy``
-        (B, A, F, 2) and ``future_valid`` (B, A, F) float32.
+        (B, A, F, 2) and ``future_valid`` (B, A, F) float32. For one scene without padding the
+        float arrays are views of the features' own arrays (the encoding of a scene copies nothing).
     """
+    if len(batch) == 1 and num_agents in (None, batch[0].num_agents) and num_lanes in (None, batch[0].num_lanes):
+        return _one_scene_inputs(batch[0])
     B = len(batch)
     A = num_agents if num_agents is not None else max(f.num_agents for f in batch)
     L = num_lanes if num_lanes is not None else max(f.lane_points.shape[0] for f in batch)
@@ -293,4 +442,23 @@ def stack_features(
             steps = f.future_xy.shape[1]
             out["future_xy"][b, :a, :steps] = f.future_xy[:a]
             out["future_valid"][b, :a, :steps] = f.future_valid[:a]
+    return out
+
+
+def _one_scene_inputs(f: SceneFeatures) -> dict[str, np.ndarray]:
+    """`stack_features` of one scene at its own A and L: (1, ...) views of its arrays, masks as float32."""
+    out: dict[str, np.ndarray] = {
+        "agent_history": f.agent_history[None],
+        "agent_history_valid": f.agent_history_valid[None].astype(np.float32),
+        "agent_valid": np.ones((1, f.num_agents), np.float32),
+        "agent_xy": f.agent_xy[None],
+        "agent_heading": f.agent_heading[None],
+        "lane_points": f.lane_points[None],
+        "lane_valid": f.lane_valid[None].astype(np.float32),
+        "agent_speed": f.agent_speed_mps[None],
+        "agent_type": f.agent_type[None],
+    }
+    if f.future_xy is not None and f.future_valid is not None:
+        out["future_xy"] = f.future_xy[None]
+        out["future_valid"] = f.future_valid[None].astype(np.float32)
     return out

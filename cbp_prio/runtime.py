@@ -154,6 +154,36 @@ class EncodedScene:
     agent_emb: NDArrayFloat32
     ids: NDArrayInt
 
+    @classmethod
+    def of(
+        cls,
+        scene: Scene,
+        features: SceneFeatures,
+        inputs: Mapping[str, np.ndarray],
+        agent_emb: Any,
+        graph: str = "the encoder",
+    ) -> EncodedScene:
+        """The encoded scene of an encoder output (of `Predictor.encode` or of the fused select graph).
+
+        Args:
+            scene: the source scene.
+            features: its features.
+            inputs: the arrays the graph ran on (`stack_features` of ``features``).
+            agent_emb: (1, A, D) the graph's agent embeddings.
+            graph: the graph that produced them, for the message.
+
+        Returns:
+            The encoded scene; ``ids`` are the scene ids of the kept agents.
+
+        Raises:
+            SceneError: the embeddings are not finite (inputs beyond what float32 holds).
+        """
+        emb = np.asarray(agent_emb)
+        if not np.isfinite(emb).all():
+            raise SceneError(f"scene: {graph} produced non-finite embeddings (inputs beyond what float32 holds)")
+        ids = scene.ids[features.agent_index].astype(np.int64)
+        return cls(scene=scene, features=features, inputs=inputs, agent_emb=emb, ids=ids)
+
     @property
     def num_agents(self) -> int:
         """A, agents kept (ego included)."""
@@ -573,11 +603,7 @@ class Predictor:
         feats = self.features(scene) if features is None else features
         inputs = stack_features([feats])
         (emb,) = self._encoder.run(list(ENCODER_OUTPUTS), {k: inputs[k] for k in ENCODER_INPUTS})
-        agent_emb = np.asarray(emb)
-        if not np.isfinite(agent_emb).all():
-            raise SceneError("scene: the encoder produced non-finite embeddings (inputs beyond what float32 holds)")
-        ids = scene.ids[feats.agent_index].astype(np.int64)
-        return EncodedScene(scene=scene, features=feats, inputs=inputs, agent_emb=agent_emb, ids=ids)
+        return EncodedScene.of(scene, feats, inputs, emb)
 
     def predict_ego_frame(
         self,

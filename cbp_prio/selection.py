@@ -62,10 +62,16 @@ from cbp_prio.interactivity import (
 from cbp_prio.runtime import EncodedScene, Predictor, check_trajectories
 from cbp_prio.scene import Scene, SceneError
 
-TIMING_KEYS: Final = ("encode", "fused", "ego_marginal", "conditionals", "mi", "final", "context", "total")
-"""Keys of `Selection.timings_ms` (stages a call does not run are 0; ``fused`` is the one run of the fused graph)."""
+TIMING_KEYS: Final = (
+    "features", "encode", "fused", "ego_marginal", "conditionals", "mi", "final", "context", "total"
+)
+"""Keys of `Selection.timings_ms`: ``features`` the numpy features (`Predictor.features`), ``encode`` the
+encoder graph and its inputs (with the fused graph: only its inputs), ``fused`` the one run of the fused
+graph; stages a call does not run are 0."""
 ROW_KEYS: Final = ("ego_marginal", "conditionals", "final", "context")
 """Keys of `Selection.query_rows` (``context``: the extra call of `SelectionConfig.context_marginals`)."""
+DEFAULT_STRATEGY: Final = "mi"
+"""The strategy `select` uses unless told otherwise."""
 FUSED_STRATEGIES: Final = ("mi", "hybrid")
 """Strategies the fused select graph serves (`SelectionConfig.fast`)."""
 
@@ -362,7 +368,7 @@ def select(
     scene: Scene,
     budget: int,
     *,
-    strategy: str = "mi",
+    strategy: str = DEFAULT_STRATEGY,
     predictor: Predictor | None = None,
     seed: int = 0,
     config: SelectionConfig = SelectionConfig(),
@@ -396,7 +402,7 @@ def select(
     timings = dict.fromkeys(TIMING_KEYS, 0.0)
     t0 = time.perf_counter()
     feats = pred.features(scene)
-    kept_ids = scene.ids[feats.agent_index].astype(np.int64)
+    timings["features"] = _ms(t0)
     common: dict[str, Any] = {
         "invalid_ids": feats.invalid_ids.astype(np.int64),
         "dropped_ids": feats.dropped_ids.astype(np.int64),
@@ -407,7 +413,6 @@ def select(
         "model_version": pred.model_version,
     }
     if feats.num_agents <= 1:  # ego alone: nothing to score, no graph runs
-        timings["encode"] = _ms(t0)
         timings["total"] = _ms(t_start)
         return Selection(
             selected_ids=np.zeros(0, np.int64),
@@ -419,6 +424,7 @@ def select(
             query_rows=dict.fromkeys(ROW_KEYS, 0),
             **common,
         )
+    t0 = time.perf_counter()
     fused = _fused_run(pred, scene, feats, strategy, config, n_budget, timings)
     if fused is None:
         encoded = pred.encode(scene, feats)
@@ -428,6 +434,7 @@ def select(
         encoded, res = fused
         timings["encode"] = _ms(t0) - timings["fused"]
         ctx = _Context(pred, encoded, config, int(seed), timings, marginal=res.marginal, mi=res.scores)
+    kept_ids = encoded.ids
     order, scores = strategy_fn(ctx)
     if not np.all(np.isfinite(scores)):
         raise FloatingPointError(f"strategy {strategy!r} produced non-finite scores")
@@ -495,11 +502,11 @@ def _fused_run(
     t0 = time.perf_counter()
     res = graph.run(inputs, max(1, min(budget, feats.num_agents - 1)))
     timings["fused"] = _ms(t0)
-    for name, value in (("agent_emb", res.agent_emb), ("marginal", res.marginal.means), ("final", res.final.means)):
+    encoded = EncodedScene.of(scene, feats, inputs, res.agent_emb, "the fused select graph")
+    for name, value in (("marginal", res.marginal.means), ("final", res.final.means)):
         if not np.isfinite(value).all():
             raise SceneError(f"scene: the fused select graph produced non-finite {name} (inputs beyond float32)")
-    ids = scene.ids[feats.agent_index].astype(np.int64)
-    return EncodedScene(scene=scene, features=feats, inputs=inputs, agent_emb=res.agent_emb, ids=ids), res
+    return encoded, res
 
 
 def _fused_final_rows(graph_chosen: NDArrayInt, chosen: NDArrayInt) -> NDArrayInt | None:

@@ -1,9 +1,9 @@
-"""Ego-frame features: transform, invariance, agent cap, lane cropping, future."""
+"""Ego-frame features: transform, invariance, agent cap, lane cropping, vectorised lane pieces, future."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 import pytest
@@ -17,7 +17,11 @@ from cbp_prio.features import (
     EgoFrame,
     SceneFeatures,
     build_features,
+    lane_pieces,
+    near_lane_pieces,
+    stack_features,
 )
+from cbp_prio.geometry import NEAR_SEARCH_MIN_PIECES, resample_polyline
 from cbp_prio.scene import Scene, SceneError
 
 pytestmark = pytest.mark.runtime  # numpy + onnxruntime + hypothesis only: also runs in `make test-runtime`
@@ -333,7 +337,7 @@ def test_all_agent_types_one_hot() -> None:
 
 
 def test_a_lane_of_20000_km_is_cropped_cheaply() -> None:
-    # issue 12 defect 4: one 2-point lane 2e7 m long (the position cap) took seconds and GBs (6.7e5 pieces built)
+    # one 2-point lane 2e7 m long (the position cap) must not build 6.7e5 pieces (seconds and GBs)
     import time
 
     long_lane = np.array([[-5.0, 0.0], [2e7, 0.0]])
@@ -370,3 +374,129 @@ def test_junk_under_false_masks_is_never_read(scene_kwargs: dict[str, Any], junk
     np.testing.assert_array_equal(f.agent_history, reference.agent_history)
     assert f.future_xy is not None and reference.future_xy is not None
     np.testing.assert_array_equal(f.future_xy, reference.future_xy)
+
+
+# ---------------------------------------------------------------- vectorised lane pieces
+
+
+_PIECE_TOL: Final = {"rtol": 1e-14, "atol": 1e-9}
+"""Vectorised vs lane-by-lane pieces [m]."""
+
+
+def _reference_lane_pieces(scene: Scene, config: FeatureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The pieces lane by lane with `resample_polyline`, the way the feature code cut them one lane at a time."""
+    frame = build_features(scene, config).frame
+    lanes_ego = frame.to_ego(np.where(scene.lane_valid[..., None], scene.lane_xy, 0.0))
+    near = np.where(scene.lane_valid, np.linalg.norm(lanes_ego, axis=-1), np.inf).min(axis=1)
+    pieces, owner = [], []
+    for lane in np.flatnonzero(near <= config.lane_radius_m):
+        pts = lanes_ego[lane][scene.lane_valid[lane]]
+        for piece in resample_polyline(pts, config.lane_segment_m, config.lane_points, within_m=config.lane_radius_m):
+            pieces.append(piece)
+            owner.append(lane)
+    P = config.lane_points
+    return (np.stack(pieces) if pieces else np.zeros((0, P, 2))), np.asarray(owner, dtype=np.int64)
+
+
+def _random_lanes(rng: np.random.Generator, num_lanes: int, num_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """(L, M, 2) lanes mixing ordinary, repeated, nearly repeated and long steps, some lanes a single point.
+
+    Each lane has its own step scale (3e-8 m: a lane shorter than 1e-6 m whose points are still distinct;
+    1e-10 m: points closer than resample_polyline's 1e-9 m duplicate threshold), and some steps are 0.
+    """
+    start = rng.uniform(-90.0, 90.0, (num_lanes, 1, 2))
+    scale = rng.choice([1e-10, 3e-8, 3.0, 20.0, 60.0], (num_lanes, 1, 1))
+    step = rng.normal(0.0, 1.0, (num_lanes, num_points, 2)) * scale * (rng.random((num_lanes, num_points, 1)) < 0.8)
+    step[:, 0] = 0.0
+    lanes = start + np.cumsum(step, axis=1)
+    lanes[rng.random(num_lanes) < 0.1] = start[:1]  # a lane that is one point
+    valid = rng.random((num_lanes, num_points)) < 0.8
+    return np.where(valid[..., None], lanes, np.nan), valid
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    num_lanes=st.integers(1, 12),
+    num_points=st.integers(1, 12),
+    segment_m=st.sampled_from([2.0, 7.5, 30.0]),
+    lane_points=st.sampled_from([2, 5, 16]),
+    radius_m=st.sampled_from([25.0, 80.0]),
+    yaw=st.floats(-np.pi, np.pi),
+)
+def test_lane_pieces_are_resample_polyline_of_each_lane(
+    seed: int, num_lanes: int, num_points: int, segment_m: float, lane_points: int, radius_m: float, yaw: float
+) -> None:
+    """All lanes at once give the same pieces, in the same order, as `resample_polyline` lane by lane.
+
+    Equal bit for bit on x86-64; `_PIECE_TOL` leaves room for a platform whose np.interp fuses a
+    multiply-add.
+
+    Covers invalid points between valid ones, repeated and nearly repeated points, one-point lanes,
+    lanes cut into more than `NEAR_SEARCH_MIN_PIECES` pieces (2 m pieces) and far lanes.
+    """
+    rng = np.random.default_rng(seed)
+    lane_xy, lane_valid = _random_lanes(rng, num_lanes, num_points)
+    base = _lane_scene([np.zeros((1, 2))])
+    kwargs = base.to_arrays()
+    kwargs.update(lane_xy=lane_xy, lane_valid=lane_valid, lane_tl_state=None, lane_is_intersection=None,
+                  history_heading=np.full_like(base.history_heading, yaw))
+    scene = Scene(**kwargs)
+    cfg = FeatureConfig(lane_segment_m=segment_m, lane_points=lane_points, lane_radius_m=radius_m)
+    xy, lane_of = lane_pieces(scene, build_features(scene, cfg).frame, cfg)
+    ref_xy, ref_lane = _reference_lane_pieces(scene, cfg)
+    np.testing.assert_array_equal(lane_of, ref_lane)
+    np.testing.assert_allclose(xy, ref_xy, **_PIECE_TOL)
+
+
+def test_lane_pieces_of_a_lane_longer_than_the_near_search_threshold() -> None:
+    # 0.5 km in 2 m pieces (250 > NEAR_SEARCH_MIN_PIECES) beside a short lane: the long one goes through
+    # resample_polyline's near search, the order stays lane by lane
+    lanes = [_straight(-250.0, 250.0, 1.0, n=11), _straight(-5.0, 5.0, 2.0), _straight(-40.0, 40.0, 3.0, n=3)]
+    scene = _lane_scene(lanes)
+    cfg = FeatureConfig(lane_segment_m=2.0)
+    assert np.ceil(500.0 / cfg.lane_segment_m) > NEAR_SEARCH_MIN_PIECES
+    xy, lane_of = lane_pieces(scene, build_features(scene, cfg).frame, cfg)
+    ref_xy, ref_lane = _reference_lane_pieces(scene, cfg)
+    np.testing.assert_array_equal(lane_of, ref_lane)
+    np.testing.assert_allclose(xy, ref_xy, **_PIECE_TOL)
+    assert np.all(np.diff(lane_of) >= 0) and set(lane_of.tolist()) == {0, 1, 2}
+
+
+def test_near_lane_pieces_counts_what_the_lane_cap_chooses_from() -> None:
+    lane = _straight(0.0, 300.0, 0.0, n=31)  # ten 30 m pieces, three within 80 m of the ego at x=0
+    far = _straight(-10.0, 10.0, 200.0)
+    scene = _lane_scene([lane, far])
+    cfg = FeatureConfig(max_lanes=2)
+    assert near_lane_pieces(scene, cfg) == 3
+    assert build_features(scene, cfg).lane_points.shape[0] == 2  # the cap keeps the nearest two of them
+    assert near_lane_pieces(_line_agents([(0.0, 0.0)])) == 0
+
+
+def test_one_scene_inputs_are_views_equal_to_the_padded_layout(small_scene: Scene) -> None:
+    f = build_features(small_scene)
+    one = stack_features([f])
+    padded = stack_features([f], num_agents=f.num_agents + 2, num_lanes=f.lane_points.shape[0] + 1)
+    assert one.keys() == padded.keys()
+    A, L = f.num_agents, f.lane_points.shape[0]
+    for key, value in one.items():
+        assert value.dtype == padded[key].dtype and value.shape[0] == 1, key
+        crop = padded[key][:, :L] if key.startswith("lane") else padded[key][:, :A]
+        np.testing.assert_array_equal(value, crop, err_msg=key)
+    assert np.shares_memory(one["agent_history"], f.agent_history)
+    assert np.shares_memory(one["lane_points"], f.lane_points)
+
+
+def test_lane_pieces_follow_np_interp_where_the_arc_length_stops_growing() -> None:
+    # 1.7e7 m along x, then a 1.5e-9 m step along y: a point resample_polyline keeps (> 1e-9 m) whose arc
+    # length rounds to the previous one (float64 spacing 3.7e-9 m there): two knots at the same arc, of
+    # which np.interp interpolates from the later
+    lane = np.array([[-1.0, 0.0], [1.7e7, 0.0], [1.7e7, 1.5e-9], [1.7e7, 5.0]])
+    arc = np.cumsum(np.linalg.norm(np.diff(lane, axis=0), axis=1))
+    assert arc[1] == arc[0]
+    scene = _lane_scene([lane])
+    cfg = FeatureConfig(lane_segment_m=1.1e6, lane_radius_m=80.0)  # 16 pieces: the batched path
+    xy, lane_of = lane_pieces(scene, build_features(scene, cfg).frame, cfg)
+    ref_xy, ref_lane = _reference_lane_pieces(scene, cfg)
+    np.testing.assert_array_equal(lane_of, ref_lane)
+    np.testing.assert_allclose(xy, ref_xy, **_PIECE_TOL)

@@ -6,7 +6,12 @@ the printed ratios hold even on a busy machine where absolute times drift:
 - ``select`` p50/p99 at A = 16, 64, 128 agents and budget 4, 8, 16, onnxruntime and torch eager;
 - the stage breakdown of ``select`` (encode, ego marginal, conditionals, MI, final) on onnxruntime;
 - ``predict_conditional`` with 32 candidate plans vs one plan;
-- ``--memory``: RSS after 100 and after 10,000 ``select`` calls.
+- ``--memory``: RSS after 100 and after 10,000 ``select`` calls;
+- ``--lanes N``: instead, ``select`` on realistic maps (`bench_cases`): a synthetic city grid with at
+  least N lane pieces within the model's lane radius at each ``--agents``
+  (`cbp_prio.sources.synthetic.urban_scene`) and the AV2 fixture scene when found
+  (`find_av2_fixture`), every strategy of ``--strategies`` beside the default one, with the stage split
+  (features, graph, final) and the load average of each case.
 
 The torch-eager side is a hook: ``--torch-adapter MODULE`` names a module with
 ``torch_predictor(checkpoint, reference, threads) -> Predictor`` (the reference is the onnxruntime
@@ -73,7 +78,7 @@ def bench_scene(num_agents: int) -> Scene:
 
 
 MODEL_STAGES = ("encode", "fused", "ego_marginal", "conditionals", "final")
-"""Stages of `Selection.timings_ms` that run graphs (``encode`` also builds the numpy features)."""
+"""Stages of `Selection.timings_ms` that run graphs (the numpy features are ``features``, not counted)."""
 
 
 def bench_select(
@@ -233,6 +238,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--memory", action="store_true", help="only the RSS check (--calls select calls)")
     parser.add_argument("--calls", type=int, default=10_000, help="select calls of --memory")
     parser.add_argument("--json", dest="json_out", default=None, help="also write the results here")
+    parser.add_argument("--lanes", type=int, default=None, metavar="N",
+                        help="time realistic maps instead: a synthetic city grid with >= N lane pieces within the "
+                        "model's lane radius at each --agents, and the AV2 fixture scene when found")
+    parser.add_argument("--strategies", default=None, metavar="S1,S2",
+                        help="with --lanes: strategies timed side by side (the default strategy always is)")
+    parser.add_argument("--av2", default=None, metavar="DIR",
+                        help=f"with --lanes: the AV2 scenario folder (default: {AV2_FIXTURE} under the working "
+                        "folder or the repository, skipped when absent)")
 
 
 def _table(rows: Sequence[Mapping[str, Any]], names: Sequence[str]) -> str:
@@ -322,6 +335,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"note: torch-eager columns skipped: {skipped}; onnxruntime only", file=sys.stderr)
             else:
                 predictors["torch"] = torch_predictor(ckpt, ort_pred, threads=args.threads)
+        if args.lanes is not None:
+            return _run_map_cases(args, predictors, result)
         rows = bench_select(predictors, args.agents, args.budgets, args.repeats, strategy=args.strategy)
         result["select"] = rows
         print(
@@ -409,3 +424,189 @@ def latency_json(result: Mapping[str, Any], plans: int) -> dict[str, Any]:
         "threads": result.get("threads"),
         "machine": result.get("machine"),
     }
+
+
+# ---------------------------------------------------------------------- cases on realistic maps
+AV2_FIXTURE = Path("..") / "shared" / "fixtures" / "av2" / "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+"""The Argoverse 2 fixture scenario, relative to the repository root or the working folder (beside the repo)."""
+GRAPH_STAGES = ("encode", "fused", "ego_marginal", "conditionals")
+"""Stages of `Selection.timings_ms` summed into a map case's ``stages_ms["graph"]`` (the graph runs before
+the final marginal)."""
+
+
+def find_av2_fixture(given: str | os.PathLike[str] | None = None) -> Path | None:
+    """The AV2 scenario folder of the map cases.
+
+    Args:
+        given: a folder named on the command line (``--av2``), used as is.
+
+    Returns:
+        ``given``, else `AV2_FIXTURE` under the working folder or the repository root (the folder above
+        the ``cbp_prio`` package) where it holds a scenario, else None.
+    """
+    if given is not None:
+        return Path(given)
+    repo = Path(__file__).resolve().parents[2]
+    for base in (Path.cwd(), repo):
+        folder = base / AV2_FIXTURE
+        if any(folder.glob("scenario_*.parquet")):
+            return folder
+    return None
+
+
+def map_scenes(
+    agents: Sequence[int], lanes: int, config: Any, av2_dir: Path | None = None
+) -> tuple[dict[str, Scene], list[str]]:
+    """The scenes of the map cases: the synthetic city grid at each A, and the AV2 scenario when given.
+
+    Args:
+        agents: scene sizes A of the city-grid scenes.
+        lanes: lane pieces each city-grid scene has within the model's lane radius, at least.
+        config: the model's `cbp_prio.config.FeatureConfig`.
+        av2_dir: an AV2 scenario folder (`find_av2_fixture`), or None.
+
+    Returns:
+        Scenes by name (``urban-A<A>``, ``av2``) and notes on scenes that could not be loaded.
+    """
+    from cbp_prio.sources.synthetic import urban_scene
+
+    scenes = {f"urban-A{A}": urban_scene(A, min_lane_pieces=lanes, seed=2000 + A, config=config) for A in agents}
+    notes = []
+    if av2_dir is not None:
+        try:
+            from cbp_prio.sources.av2 import load_scenario
+
+            scenes["av2"] = load_scenario(av2_dir, config)
+        except (ImportError, OSError, ValueError) as e:
+            notes.append(f"AV2 scenario {av2_dir} skipped: {e}")
+    return scenes, notes
+
+
+def _prefix(backend: str) -> str:
+    return "ort" if backend == "onnxruntime" else backend
+
+
+def bench_cases(
+    predictors: Mapping[str, Any],
+    scenes: Mapping[str, Scene],
+    budgets: Sequence[int],
+    strategies: Sequence[str],
+    repeats: int,
+    warmup: int = 3,
+) -> list[dict[str, Any]]:
+    """``select`` latency per (scene, budget, strategy), strategies and backends interleaved call by call.
+
+    Args:
+        predictors: backend name -> predictor (``onnxruntime`` first: its stages are the case's).
+        scenes: scenes by name (`map_scenes`).
+        budgets: budgets.
+        strategies: strategies timed side by side.
+        repeats: timed calls per backend, strategy and case.
+        warmup: untimed calls of each.
+
+    Returns:
+        One case per (scene, budget, strategy): ``scene``, ``agents`` (A of the scene), ``agents_kept``,
+        ``lanes`` (lane pieces within the lane radius, `cbp_prio.features.near_lane_pieces`),
+        ``lanes_kept``, ``budget``, ``strategy``, ``<backend>_p50_ms`` / ``_p99_ms`` (``ort`` for
+        onnxruntime), ``stages_ms`` (onnxruntime medians: ``features``, ``graph`` = `GRAPH_STAGES`,
+        ``final``, ``total``), ``timings_ms`` (median of every `Selection.timings_ms` key) and
+        ``loadavg`` (`load_average` when the case ended).
+    """
+    from cbp_prio.features import near_lane_pieces
+    from cbp_prio.selection import select
+
+    first = next(iter(predictors.values()))
+    cases = []
+    for name, scene in scenes.items():
+        feats = first.features(scene)
+        shape = {
+            "scene": name,
+            "agents": scene.num_agents,
+            "agents_kept": feats.num_agents,
+            "lanes": near_lane_pieces(scene, first.feature_config),
+            "lanes_kept": int(feats.lane_points.shape[0]),
+        }
+        for budget in budgets:
+            runs = [(s, b, p) for s in strategies for b, p in predictors.items()]
+            times: dict[tuple[str, str], list[float]] = {(s, b): [] for s, b, _ in runs}
+            stages: dict[str, list[Mapping[str, float]]] = {s: [] for s in strategies}
+            for i in range(warmup + repeats):
+                for strategy, backend, p in runs:
+                    t0 = time.perf_counter()
+                    sel = select(scene, budget, strategy=strategy, predictor=p)
+                    elapsed = time.perf_counter() - t0
+                    if i >= warmup:
+                        times[(strategy, backend)].append(elapsed)
+                        if p is first:
+                            stages[strategy].append(sel.timings_ms)
+            for strategy in strategies:
+                st = stages[strategy]
+                case: dict[str, Any] = {**shape, "budget": budget, "strategy": strategy}
+                for backend in predictors:
+                    p50, p99 = percentiles_ms(times[(strategy, backend)])
+                    case[f"{_prefix(backend)}_p50_ms"], case[f"{_prefix(backend)}_p99_ms"] = p50, p99
+                case["stages_ms"] = {
+                    "features": float(np.median([s["features"] for s in st])),
+                    "graph": float(np.median([sum(s[k] for k in GRAPH_STAGES) for s in st])),
+                    "final": float(np.median([s["final"] for s in st])),
+                    "total": float(np.median([s["total"] for s in st])),
+                }
+                case["timings_ms"] = {k: float(np.median([s[k] for s in st])) for k in st[0]}
+                case["loadavg"] = load_average()
+                cases.append(case)
+    return cases
+
+
+def _strategies(args: argparse.Namespace) -> list[str]:
+    """The default strategy, ``--strategy`` and ``--strategies`` (comma-separated), each once, in that order."""
+    from cbp_prio.selection import DEFAULT_STRATEGY, STRATEGIES
+
+    named = [s.strip() for s in (args.strategies or "").split(",") if s.strip()]
+    out = list(dict.fromkeys([DEFAULT_STRATEGY, args.strategy, *named]))
+    unknown = [s for s in out if s not in STRATEGIES]
+    if unknown:
+        raise SystemExit(f"bench-select: unknown strategies {unknown}; known: {sorted(STRATEGIES)}")
+    return out
+
+
+def _run_map_cases(args: argparse.Namespace, predictors: Mapping[str, Any], result: dict[str, Any]) -> int:
+    """`run` with ``--lanes``: the map cases, printed as a table and written as ``{"cases": [...], ...}``."""
+    from cbp_prio.io_utils import write_json_atomic
+
+    first = next(iter(predictors.values()))
+    strategies = _strategies(args)
+    av2 = find_av2_fixture(args.av2)
+    scenes, notes = map_scenes(args.agents, args.lanes, first.feature_config, av2)
+    if av2 is None:
+        notes.append(f"no AV2 scenario (looked for {AV2_FIXTURE} under the working folder and the repo; pass --av2)")
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+    cases = bench_cases(predictors, scenes, args.budgets, strategies, args.repeats)
+    base = {(c["scene"], c["budget"]): c["ort_p50_ms"] for c in cases if c["strategy"] == strategies[0]}
+    print(
+        f"select on realistic maps, {args.threads} thread(s), {args.repeats} calls per cell, strategies and backends "
+        f"interleaved, model {first.model_version}; ratio: p50 / {strategies[0]!r} p50 in the same run"
+    )
+    cols = ["scene", "agents", "lanes", "kept", "budget", "strategy", "ort p50 ms", "ort p99 ms", "ratio",
+            "features ms", "graph ms", "final ms"] + [f"{_prefix(b)} p50 ms" for b in list(predictors)[1:]]
+    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
+    for c in cases:
+        st = c["stages_ms"]
+        cells = [c["scene"], str(c["agents"]), str(c["lanes"]), f"{c['agents_kept']} / {c['lanes_kept']}",
+                 str(c["budget"]), c["strategy"], f"{c['ort_p50_ms']:.2f}", f"{c['ort_p99_ms']:.2f}",
+                 f"{c['ort_p50_ms'] / base[(c['scene'], c['budget'])]:.2f}x", f"{st['features']:.2f}",
+                 f"{st['graph']:.2f}", f"{st['final']:.2f}"]
+        cells += [f"{c[f'{_prefix(b)}_p50_ms']:.2f}" for b in list(predictors)[1:]]
+        print("| " + " | ".join(cells) + " |")
+    result["machine"]["loadavg_after"] = load_average()
+    print(f"load average {result['machine']['loadavg_before']} before, {result['machine']['loadavg_after']} after")
+    if args.json_out:
+        doc = {
+            "cases": cases,
+            "strategies": strategies,
+            "repeats": args.repeats,
+            "notes": notes,
+            **{k: result.get(k) for k in ("model_version", "threads", "machine")},
+        }
+        write_json_atomic(args.json_out, doc)
+    return 0
