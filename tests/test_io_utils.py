@@ -31,6 +31,7 @@ from cbp_prio.io_utils import (
     write_json_atomic,
     write_text_atomic,
 )
+from tests.sources.processes import held_lock
 
 pytestmark = pytest.mark.runtime  # numpy only: also runs in `make test-runtime`
 
@@ -106,22 +107,12 @@ def test_sha256_helpers_match_hashlib_and_agree(tmp_path: Path) -> None:
 
 
 def test_a_held_folder_lock_refuses_a_second_holder_naming_the_first(tmp_path: Path) -> None:
-    code = ("import sys\nfrom cbp_prio.io_utils import folder_lock\n"
-            "with folder_lock(sys.argv[1], 'cbp-prio convert'):\n print('held', flush=True)\n sys.stdin.readline()\n")
-    holder = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdin=subprocess.PIPE,
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+    with held_lock(tmp_path, "cbp-prio convert") as pid:
         fields = lock_holder(tmp_path)
-        assert fields is not None and fields["pid"] == holder.pid and fields["command"] == "cbp-prio convert"
-        message = rf"in use by pid {holder.pid} \(cbp-prio convert on host .*since "
+        assert fields is not None and fields["pid"] == pid and fields["command"] == "cbp-prio convert"
+        message = rf"in use by pid {pid} \(cbp-prio convert on host .*since "
         with pytest.raises(FolderLockedError, match=message), folder_lock(tmp_path, "cbp-prio convert"):
             pass
-    finally:
-        assert holder.stdin is not None
-        holder.stdin.write("\n")
-        holder.stdin.close()
-        holder.wait()
     assert lock_holder(tmp_path) is None and not (tmp_path / LOCK_NAME).exists()  # released: file removed
 
 

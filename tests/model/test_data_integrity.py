@@ -11,9 +11,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
-import subprocess
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -29,10 +26,10 @@ from cbp_prio.io_utils import LOCK_NAME, FolderLockedError, folder_lock
 from cbp_prio.model.data import CACHE_MANIFEST, FeatureArrays, FeatureCacheError
 from cbp_prio.model.train import CHECKPOINT_NAME, METRICS_NAME, train
 from cbp_prio.sources.shards import DataFolderError, shard_name, write_index, write_shard
+from tests.sources.processes import held_lock, kill_at_random_point
 
 SCENES = 8
 FEATURES = tiny_config().features
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def write_data(root: Path, seed: int = 0, shards: int = 2) -> Path:
@@ -243,19 +240,11 @@ def test_resume_without_a_checkpoint_is_one_line(tmp_path: Path, capsys: pytest.
 
 def test_a_second_run_on_the_same_folder_refuses_naming_the_first(data: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom cbp_prio.io_utils import folder_lock\n"
-         "with folder_lock(sys.argv[1], 'cbp-prio train'):\n print('held', flush=True)\n time.sleep(60)\n", str(run)],
-        stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
-    )
-    try:
-        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
-        with pytest.raises(FolderLockedError, match=rf"run: in use by pid {holder.pid} \(cbp-prio train"):
+    with held_lock(run, "cbp-prio train") as pid:
+        with pytest.raises(FolderLockedError, match=rf"run: in use by pid {pid} \(cbp-prio train"):
             train(data, run, _cfg(steps=1), progress=False)
-    finally:
-        holder.kill()
-        holder.wait()
-    train(data, run, _cfg(steps=1, checkpoint_every=1), progress=False)  # the dead holder's lock is taken over
+        assert not (run / CHECKPOINT_NAME).exists()
+    train(data, run, _cfg(steps=1, checkpoint_every=1), progress=False)  # free again
     assert not (run / LOCK_NAME).exists()
 
 
@@ -277,16 +266,8 @@ def test_train_killed_at_a_random_point_resumes_identically(
     shutil.copytree(pristine, data)  # no feature cache yet: the kill may land in its build
     run = tmp_path / "killed"
     cfg = _cfg()
-    rng = np.random.default_rng(33)
-    proc = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(data), str(run), json.dumps(cfg.to_dict())],
-                            cwd=REPO_ROOT, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.monotonic() + 60
-    while not (run / LOCK_NAME).exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.01)  # torch imported, the run started
-    time.sleep(float(rng.uniform(0.0, 0.8 * seconds)))  # anywhere in the feature build or the steps
-    assert proc.poll() is None, "the run ended before the kill"
-    os.killpg(proc.pid, signal.SIGKILL)  # the command and the tools it runs, as a terminal or a scheduler kills a job
-    proc.wait()
+    kill_at_random_point(_KILLED_RUN, [str(data), str(run), json.dumps(cfg.to_dict())], run, seconds, seed=33,
+                         log=tmp_path / "killed-run.log")  # in the feature build or the steps
     with folder_lock(run, "test"):  # the dead run's lock is free
         pass
     train(data, run, cfg, resume=(run / CHECKPOINT_NAME).exists(), progress=False)

@@ -10,11 +10,7 @@ run that was never interrupted.
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -30,10 +26,10 @@ from cbp_prio.cli import main  # noqa: E402
 from cbp_prio.io_utils import LOCK_NAME, FolderLockedError  # noqa: E402
 from cbp_prio.sources.sumo import demand  # noqa: E402
 from cbp_prio.sources.sumo.generate import NETWORK_DIR, GenerateConfig, generate  # noqa: E402
+from tests.sources.processes import held_lock, kill_at_random_point  # noqa: E402
 
 # seed 2008: unit 0 is a roundabout (small and fast); one simulation fills the three shards
 CFG = GenerateConfig(scenes=3, seed=2008, shard_size=1, shards_per_unit=3, warmup_s=20.0, cut_every_s=1.0)
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -115,24 +111,14 @@ def test_a_second_run_on_a_folder_in_use_refuses_naming_the_first(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "data"
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom cbp_prio.io_utils import folder_lock\n"
-         "with folder_lock(sys.argv[1], 'cbp-prio generate'):\n print('held', flush=True)\n time.sleep(60)\n",
-         str(out)],
-        stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT,
-    )
-    try:
-        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
-        with pytest.raises(FolderLockedError, match=rf"data: in use by pid {holder.pid} \(cbp-prio generate on host"):
+    with held_lock(out, "cbp-prio generate") as pid:
+        with pytest.raises(FolderLockedError, match=rf"data: in use by pid {pid} \(cbp-prio generate on host"):
             generate(out, CFG, progress=False)
         rc = main(["generate", "--out", str(out), "--scenes", "3", "--seed", "2008", "--workers", "1",
                    "--no-progress"])
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and err[0].startswith("cbp-prio generate: error: "), err
-        assert str(holder.pid) in err[0]
-    finally:
-        holder.kill()
-        holder.wait()
+        assert str(pid) in err[0]
     assert not (out / "index.json").exists()  # the refused runs wrote nothing
 
 
@@ -150,16 +136,8 @@ generate(Path(sys.argv[1]), GenerateConfig(**args), progress=False)
 def test_generate_killed_at_a_random_point_resumes_identically(reference: tuple[Path, float], tmp_path: Path) -> None:
     ref, seconds = reference
     out = tmp_path / "data"
-    rng = np.random.default_rng(33)
-    proc = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(out), json.dumps(CFG.to_json())], cwd=REPO_ROOT,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.monotonic() + 60
-    while not (out / LOCK_NAME).exists() and proc.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.01)  # imported, the run started
-    time.sleep(float(rng.uniform(0.0, 0.8 * seconds)))  # network build, demand, simulation or writing
-    assert proc.poll() is None, "the run ended before the kill"
-    os.killpg(proc.pid, signal.SIGKILL)  # the command and the tools it runs, as a terminal or a scheduler kills a job
-    proc.wait()
+    kill_at_random_point(_KILLED_RUN, [str(out), json.dumps(CFG.to_json())], out, seconds, seed=33,
+                         log=tmp_path / "killed-run.log")  # in network build, demand, simulation or writing
     assert generate(out, CFG, progress=False)["complete"]
     assert_same_data(out, ref)
 
