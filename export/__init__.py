@@ -1,7 +1,8 @@
 """Deployment export: a checkpoint -> ``cbp_encoder.onnx``, ``cbp_query_head.onnx``, ``manifest.json``.
 
-Run ``python -m export --checkpoint RUN/model.pt --out cbp_prio/shipped_model`` from the repository root
-(``export`` is a repo-level tool, not part of the installed wheel). Needs torch, onnx and onnxscript
+Run ``python -m export --checkpoint RUN/model.pt`` from the repository root: it writes ``models/``, the folder
+for your own models (``--out DIR`` for another; ``--out cbp_prio/shipped_model`` replaces the shipped model).
+``export`` is a repo-level tool, not part of the installed wheel. Needs torch, onnx and onnxscript
 (the ``train`` extra); the runtime that reads the result (`cbp_prio.runtime`) needs neither.
 """
 

@@ -1,4 +1,4 @@
-"""``python -m export --checkpoint CKPT --out DIR``: export, verify, write the manifest."""
+"""``python -m export --checkpoint CKPT [--out DIR]``: export, verify, write the manifest (default folder models/)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,9 @@ def build_parser() -> argparse.ArgumentParser:
     """
     p = argparse.ArgumentParser(prog="python -m export", description=__doc__.splitlines()[0])
     p.add_argument("--checkpoint", required=True, help="model.pt (or a folder holding it)")
-    p.add_argument("--out", required=True, help="models folder to write (graphs, manifest, checkpoint copy)")
+    p.add_argument(
+        "--out", default="models", help="models folder to write (graphs, manifest, checkpoint copy; default: models/)"
+    )
     p.add_argument("--eval-json", default=None, help="output of `cbp-prio evaluate --json` for the manifest")
     p.add_argument("--av2", default=str(_DEFAULT_AV2), help="AV2 scenario folder used in the verification")
     p.add_argument("--data", default=None, help="generated data folder; its first scenes join the verification")

@@ -214,7 +214,8 @@ def test_export_command_copies_checkpoint_and_fails_with_nonzero_exit(
     monkeypatch.setattr(ox, "_export_one", reuse)  # the real export runs in the session fixture
     ckpt = tiny_models / CHECKPOINT_FILE
     out = tmp_path / "models"
-    assert main(["--checkpoint", str(ckpt), "--out", str(out), "--no-verify", "--av2", str(tmp_path / "none")]) == 0
+    monkeypatch.chdir(tmp_path)  # without --out the export writes models/ of the working folder
+    assert main(["--checkpoint", str(ckpt), "--no-verify", "--av2", str(tmp_path / "none")]) == 0
     assert (out / CHECKPOINT_FILE).read_bytes() == ckpt.read_bytes()
     assert json.loads((out / MANIFEST_FILE).read_text())["verification"]["cases"] == []
 
