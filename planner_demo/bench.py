@@ -5,7 +5,7 @@ both see the same machine load; printed: cycle p50/p99 of each, their ratio, the
 per cycle and the rows saved by A against B, and the load average at the start and the end (timings
 on a shared machine are only comparable within one run).
 
-Example (issue 11's target: budget 8 against ``all`` with the candidates of ``merge``)::
+Example (budget 8 against ``all`` with the candidates of ``merge``)::
 
     python -m planner_demo.bench --scenario merge --episodes 3 --a mi:8 --b all:all --json out/bench.json
 """

@@ -213,7 +213,7 @@ class LoopConfig:
         ego_start_speed_mps: speed the ego is inserted with.
         metric_radius_m: vehicles within this distance enter the gap, TTC and collision records.
         accounting_radius_m: every vehicle within this distance must be covered by a prediction tier
-            (issue 11's ``unaccounted_agents``).
+            (an uncovered one counts in ``unaccounted_agents``).
     """
 
     duration_s: float = 30.0

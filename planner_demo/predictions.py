@@ -1,7 +1,7 @@
 """Prediction providers: one small protocol in front of every way the planner gets agent futures.
 
 A provider takes the current `Scene`, a budget and the candidate ego plans and returns
-`TieredPredictions`, two tiers that together cover every agent observed now (issue 11):
+`TieredPredictions`, two tiers that together cover every agent observed now (none is left unpredicted):
 
 - the **top tier** (`TieredPredictions.top`): the N agents chosen for full prediction, per
   candidate plan (``predict_conditional``: one batched call for all P plans) or one set shared by all

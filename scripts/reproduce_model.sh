@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce the shipped model (cbp-3cc24fd14e07) and Table I from scratch on this CPU, into runs/repro/
 # (the committed runs in training/ and reports/table1_runs/ are not touched until the final export):
-#   data -> the four Table I fusion variants (pre-issue-15 recipe) -> the issue-15 recipe on observational
+#   data -> the four Table I fusion variants (the earlier recipe, --legacy-recipe) -> the current recipe on observational
 #   scenes (training/cbp_v2: a 23,440-step schedule stopped at step 5,800) -> fine-tune on counterfactual
 #   ego-plan branches (training/cbp_v3: 2,500 steps) -> the same mix to the 1.5 M scene-sample budget
 #   (training/cbp_v4: 15,140 steps) -> evaluation, Table I, export into cbp_prio/shipped_model.
@@ -30,7 +30,7 @@ for fusion in early none late early_late; do
 done
 wait
 
-# issue-15 recipe on observational scenes: the schedule of training/cbp_v2, stopped where that run was stopped
+# the current recipe on observational scenes: the schedule of training/cbp_v2, stopped where that run was stopped
 "${TORCHRUN[@]}" --data data/train --out "$OUT/v2" --steps 23440 --warmup-steps 500 --batch-size 32 --threads 1 \
   --checkpoint-every 100 --log-every 20 "${CONTROLS[@]}" --stop-at-step 5800 --no-progress $(resume_flag "$OUT/v2")
 

@@ -151,7 +151,7 @@ def test_resample_polyline_within_keeps_every_near_piece(
 
 
 def test_resample_polyline_within_bounds_the_work_of_a_very_long_polyline() -> None:
-    # issue 12 defect 4: 4e7 m would be 1.3e6 pieces; only those near the origin are built
+    # 4e7 m would be 1.3e6 pieces; only those near the origin are built
     pts = np.array([[10.0, 0.0], [4e7, 0.0]])
     pieces = resample_polyline(pts, 30.0, 16, within_m=80.0)
     assert 1 <= len(pieces) <= 6

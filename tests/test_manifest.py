@@ -1,6 +1,6 @@
 """The typed manifest: parsing, format-1 upgrade, checks against graphs and runtime constants, path confinement.
 
-Every refusal is a `ModelFileError` naming the manifest field (defect 7 of issue 12). Torch-free.
+Every refusal is a `ModelFileError` naming the manifest field. Torch-free.
 """
 
 from __future__ import annotations

@@ -326,7 +326,7 @@ def test_task_calls_reject_bad_arguments(predictor: Predictor) -> None:
         predictor.marginal(enc, [])
 
 
-# ---------------------------------------------------------------------- defect 1: huge finite inputs
+# ---------------------------------------------------------------------- huge finite inputs
 def test_huge_velocities_are_a_scene_error_naming_the_field() -> None:
     kwargs = synthetic_scene(5, seed=23).to_arrays()
     kwargs["history_velocity"] = np.asarray(kwargs["history_velocity"]) * 1e30
@@ -382,7 +382,7 @@ def test_mode_queries_beyond_the_bound_name_the_scene() -> None:
         ModeQueries.of(far, 3)
 
 
-# ---------------------------------------------------------------------- defect 5: ids vs the MARGINAL marker
+# ---------------------------------------------------------------------- ids vs the MARGINAL marker
 def test_uint64_ids_beyond_int64_are_refused() -> None:
     kwargs = synthetic_scene(3, seed=26).to_arrays()
     kwargs["ids"] = np.array([2**64 - 1, 2**63, 5], dtype=np.uint64)

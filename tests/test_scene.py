@@ -409,7 +409,7 @@ def test_loading_a_corrupt_scene_file_validates(tmp_path: Path, small_scene: Sce
         load_scene(tmp_path / "bad.npz")
 
 
-# --- issue 12 input hardening -------------------------------------------------------------------------------
+# --- input hardening: malformed arrays and files are refused with the field named ---------------------------
 
 
 def _lane(length_m: float) -> Mutation:
@@ -443,7 +443,7 @@ def _masked(name: str) -> Mutation:
     return apply
 
 
-# (id, mutation, message pattern): defects 1 (scene side), 2, 3, 4 and 5 of issue 12
+# (id, mutation, message pattern): inputs a caller can get wrong, each refused naming the field
 HARDENING_CASES: list[tuple[str, Mutation, str]] = [
     ("lane-zero-points", _lanes_shape(1, 0), r"^lane_xy: 1 lanes of 0 points"),
     ("nan-under-numpy-ma-mask", _masked("history_xy"), r"^history_xy: masked arrays are not accepted"),
@@ -516,7 +516,7 @@ def test_scene_owns_read_only_copies_of_its_arrays(scene_kwargs: dict[str, Any])
     kw = scene_kwargs
     before = kw["history_xy"][1, -1].copy()
     scene = Scene(**kw)
-    # defect 3: the caller mutating its arrays after construction must not change the scene
+    # the caller mutating its arrays after construction must not change the scene
     kw["history_valid"][0, -1] = False
     kw["history_xy"][1, -1] = [1e9, 1e9]
     assert scene.history_valid[0, -1]
@@ -570,7 +570,7 @@ def _recompressed(compression: int) -> Callable[[bytes], bytes]:
     return edit
 
 
-# defect 8: (id, edit of the file bytes, message pattern after the file name)
+# damaged scene files: (id, edit of the file bytes, message pattern after the file name)
 BAD_FILE_CASES: list[tuple[str, Callable[[bytes], bytes], str]] = [
     ("empty", lambda data: b"", r"unreadable \(BadZipFile"),
     ("truncated-half", _truncate(0.5), r"unreadable \(BadZipFile"),
@@ -658,7 +658,7 @@ def test_damaged_scene_files_give_a_scene_or_a_scene_error(
 def test_mutating_the_callers_arrays_after_construction_does_not_change_select(
     scene_kwargs: dict[str, Any], tiny_model_dir: Path
 ) -> None:
-    # issue 12 defect 3: `kw["history_valid"][0, -1] = False` after Scene(**kw) made select put agent 1 in the ego slot
+    # `kw["history_valid"][0, -1] = False` after Scene(**kw) must not make select put agent 1 in the ego slot
     from cbp_prio.runtime import Predictor
     from cbp_prio.selection import select
 

@@ -1,6 +1,6 @@
 """The built wheel in a clean venv holding only numpy + onnxruntime: `select` on the AV2 fixture with the shipped model.
 
-Defect 10 of issue 12: a normal (non-editable) install must find its model as package data and must not
+A normal (non-editable) install must find its model as package data and must not
 put `export` / `planner_demo` at the top of site-packages. The wheel is built offline from a copy of the
 sources (`pip wheel --no-deps --no-build-isolation --no-index`); the clean venv is made with
 ``--without-pip`` and gets the already-installed numpy and onnxruntime linked in, so the test needs no

@@ -1,5 +1,5 @@
 #!/bin/bash
-# The data folders every training run of issue 15 needs on a fresh machine (data/ is not in git); sourced
+# The data folders every training run of the current recipe needs on a fresh machine (data/ is not in git); sourced
 # by training/cbp_v2/prepare.sh and training/cbp_v3/prepare.sh. On the idle 2-core machine: data/test ~1 min,
 # data/train ~6 min, data/cf-head ~6 min. Each generator resumes from its index, so re-running this after an
 # interruption redoes nothing. Leaves $CBP set to the cbp-prio command.

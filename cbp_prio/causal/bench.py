@@ -178,9 +178,10 @@ def _strategy_orders(
 
     ``mi`` and ``mi_mixture`` are ``select``'s ``mi`` with ``SelectionConfig(mi_reference="marginal")`` and
     ``"query_mixture"`` over the whole horizon (``kl_stride=1``: the MI values are the full-horizon MI that
-    issue 15's 0.1-nat floor is about; the deployed stride ranks within 0.004 AUROC of it, docs/interactivity.md),
-    all other knobs the default's; ``distance`` and ``hybrid`` run the default config. The MI is NaN for a
-    labelled agent that ``select`` did not score (beyond the model's agent cap).
+    the 0.1-nat floor for agents that neither react nor matter is about; the deployed stride ranks within
+    0.004 AUROC of it, docs/interactivity.md), all other knobs the default's; ``distance`` and ``hybrid`` run
+    the default config. The MI is NaN for a labelled agent that ``select`` did not score (beyond the model's
+    agent cap).
     """
     ids = scene.ids[lab_idx]
     orders: dict[str, NDArrayInt] = {}
@@ -210,7 +211,7 @@ def _mi_by_label(mi: list[float], label_rows: list[tuple[bool, bool]]) -> dict[s
     """Median and quartiles of the MI [nats] of the labelled agents, split by their causal label.
 
     ``neither`` (no ego plan moves the agent and removing it does not move the ego) is where MI should be
-    near 0 (issue 15: median below 0.1 nats).
+    near 0 (the bar: median below 0.1 nats).
     """
     v = np.asarray(mi, dtype=np.float64)
     rows = np.asarray(label_rows, dtype=bool).reshape(-1, 2)

@@ -1,8 +1,9 @@
 """The report's targets and its Markdown page, both computed from the results dict alone.
 
-`evaluate_targets` states each target of issue 7 as met or not with its numbers; `render_page`
-turns the results (the content of ``results.json``) into ``README.md``, so the page can be
-regenerated from the JSON without rerunning the model.
+`evaluate_targets` states each of the report's four targets (early fusion beats the non-conditional model,
+Spearman(MI, ΔwADE) > 0.3, and two pruning targets) as met or not with its numbers; `render_page` turns
+the results (the content of ``results.json``) into ``README.md``, so the page can be regenerated from the
+JSON without rerunning the model.
 """
 
 from __future__ import annotations
@@ -141,7 +142,7 @@ def table1_markdown(table: Mapping[str, Any]) -> str:
     Returns:
         One row per run (its prediction given the query's ground truth; for the non-conditional
         model that is its marginal) and a constant-velocity row, ± standard errors; where the
-        summary has them, the controls of issue 15: the gain over the run's own marginal with the
+        summary has them, the evaluation's controls: the gain over the run's own marginal with the
         true query and with the wrong-query control (``conditional_shuffled``: another agent's true
         future) and the gain on leader/follower + crossing pairs.
     """

@@ -464,7 +464,7 @@ def test_plot_scene_accepts_a_batched_trajectory_gmm(av2_scene: Scene) -> None:
     np.testing.assert_allclose(probs, gmm.mode_probs()[0], rtol=1e-12)
 
 
-# ---------------------------------------------------------------- issue 12 defects 4 and 9: hostile files
+# ---------------------------------------------------------------- hostile files: huge geometry, bad content
 
 ROAD = {"1": _segment([(0.0, 1.0), (40.0, 1.0)], [(0.0, -1.0), (40.0, -1.0)], False)}
 

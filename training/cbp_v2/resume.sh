@@ -1,5 +1,5 @@
 #!/bin/bash
-# Continue the issue-15 long run exactly from training/cbp_v2/checkpoint.pt (1.5 M scene-samples budget:
+# Continue the long run of the current recipe exactly from training/cbp_v2/checkpoint.pt (1.5 M scene-samples budget:
 # 23,440 steps x 32 scenes x 2 processes; cosine schedule over the whole budget). Needs data/train
 # (`cbp-prio generate --out data/train --scenes 60000 --seed 1`), data/test (3000 scenes, seed 1000) and, for
 # the checkpoint controls (they read its first 20 scenes), data/cf-head

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Issue 15, interventional fine-tune: the cbp_v2 long run's step-5,800 checkpoint trained further on a mix of
+# Interventional fine-tune: the cbp_v2 long run's step-5,800 checkpoint trained further on a mix of
 # ordinary scenes (data/train) and counterfactual ego-plan branches (data/cf-train-scenes), half of every batch
 # each. On the branch scenes only rows that query the ego are trained (p(others | do(ego plan)); see
 # cbp_prio.model.train._batch). Fresh optimiser, its own cosine schedule over --steps.

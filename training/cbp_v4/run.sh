@@ -1,7 +1,7 @@
 #!/bin/bash
-# Issue 15, the long run toward the 1.5 M scene-sample budget: the cbp_v3 fine-tune (531,200 scene-samples
-# in all: cbp_v2 371,200 + cbp_v3 160,000; the shipped model) trained further with the same recipe and data
-# mix (half of every batch ordinary scenes of data/train, half counterfactual ego-plan branches of
+# The long run toward the 1.5 M scene-sample budget that gave the shipped model: the cbp_v3 fine-tune (531,200
+# scene-samples in all: cbp_v2 371,200 + cbp_v3 160,000; the model shipped before it) trained further with
+# the same recipe and data mix (half of every batch ordinary scenes of data/train, half counterfactual ego-plan branches of
 # data/cf-train-scenes) for the rest of the budget: 15,140 steps x 32 scenes x 2 processes = 968,960
 # scene-samples (1,500,160 in all), fresh AdamW, one cosine over all of it (peak 4e-4: a warm restart
 # below v3's 5e-4, whose schedule had annealed), seed 4. Spans several sessions:
