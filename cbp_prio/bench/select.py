@@ -482,6 +482,23 @@ def map_scenes(
     return scenes, notes
 
 
+def busy_note(machine: Mapping[str, Any]) -> str | None:
+    """A warning when other work competed for the CPUs during a run (1-min load >= half the logical CPUs).
+
+    Args:
+        machine: `machine_summary` with ``loadavg_after`` added.
+
+    Returns:
+        The note, or None on a quiet machine (or where the platform has no load average).
+    """
+    cpus = machine.get("logical_cpus") or 1
+    load = max(machine.get("loadavg_before", [0.0])[0], machine.get("loadavg_after", [0.0])[0])
+    if not load >= 0.5 * cpus:  # NaN where there is no load average: no note
+        return None
+    return (f"measured on a busy machine (1-min load average up to {load:.2f} on {cpus} logical CPUs): absolute "
+            "times are inflated and noisy; compare the ratios of one run")
+
+
 def _prefix(backend: str) -> str:
     return "ort" if backend == "onnxruntime" else backend
 
@@ -600,6 +617,10 @@ def _run_map_cases(args: argparse.Namespace, predictors: Mapping[str, Any], resu
         print("| " + " | ".join(cells) + " |")
     result["machine"]["loadavg_after"] = load_average()
     print(f"load average {result['machine']['loadavg_before']} before, {result['machine']['loadavg_after']} after")
+    busy = busy_note(result["machine"])
+    if busy is not None:
+        notes.append(busy)
+        print(f"note: {busy}")
     if args.json_out:
         doc = {
             "cases": cases,

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbp_prio.bench.select import bench_cases, find_av2_fixture
+from cbp_prio.bench.select import bench_cases, busy_note, find_av2_fixture
 from cbp_prio.cli import main
 from cbp_prio.config import FeatureConfig, TrafficLightState
 from cbp_prio.features import LANE_FEATURES, build_features, near_lane_pieces
@@ -107,3 +107,16 @@ def test_bench_select_lanes_refuses_an_unknown_strategy(tiny_model_dir: Path) ->
     with pytest.raises(SystemExit, match="unknown strategies"):
         main(["bench-select", "--models", str(tiny_model_dir), "--no-torch", "--agents", "6", "--lanes", "40",
               "--strategies", "no-such", "--budgets", "2", "--repeats", "1"])
+
+
+@pytest.mark.parametrize(
+    ("before", "after", "busy"),
+    [([0.1, 0.1, 0.1], [0.4, 0.2, 0.1], False), ([0.3, 0.1, 0.1], [2.5, 1.0, 0.5], True),
+     ([float("nan")] * 3, [float("nan")] * 3, False)],
+    ids=["quiet", "busy-after", "no-load-average"],
+)
+def test_busy_note_flags_a_run_that_shared_the_cpus(before: list[float], after: list[float], busy: bool) -> None:
+    note = busy_note({"logical_cpus": 2, "loadavg_before": before, "loadavg_after": after})
+    assert (note is not None) == busy
+    if note is not None:
+        assert "2.50 on 2 logical CPUs" in note and "ratios" in note
