@@ -27,6 +27,7 @@ import io
 import json
 import os
 import re
+import threading
 import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -87,13 +88,33 @@ def listed_record(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str] | 
         ShardError: the folder's index is corrupt.
     """
     p = Path(path)
-    if not (p.parent / INDEX_NAME).is_file():
+    index_path = p.parent / INDEX_NAME
+    try:
+        data = index_path.read_bytes()
+    except FileNotFoundError:
         return None
-    for rec in load_index(p.parent)["shards"]:
-        for prefix, name, _ in record_files(rec):
-            if name == p.name:
-                return rec, prefix
-    return None
+    return _files_of_index(str(index_path), data, sha256_bytes(data)).get(p.name)
+
+
+_INDEX_FILES: dict[str, dict[str, tuple[dict[str, Any], str]]] = {}
+"""sha256 of an index's bytes -> its `_files_of_index`, for the last few indexes read: a reader that opens
+every shard of a large folder by path hashes its index per shard instead of parsing it (the index of
+2000 shards, 1M scenes, is 8.9 MB: 12 ms to hash, 0.43 s to parse, against 1.3 s to read one shard)."""
+_INDEX_FILES_LOCK: Final = threading.Lock()
+
+
+def _files_of_index(path: str, data: bytes, digest: str) -> dict[str, tuple[dict[str, Any], str]]:
+    """File name -> (record, key prefix) of every file an index lists (records shared: read them only)."""
+    with _INDEX_FILES_LOCK:
+        files = _INDEX_FILES.get(digest)
+    if files is None:
+        index = _parse_index(Path(path), data)
+        files = {name: (rec, prefix) for rec in index["shards"] for prefix, name, _ in record_files(rec)}
+        with _INDEX_FILES_LOCK:
+            while len(_INDEX_FILES) >= 4:
+                _INDEX_FILES.pop(next(iter(_INDEX_FILES)))
+            _INDEX_FILES[digest] = files
+    return files
 
 
 def verify_file(path: str | os.PathLike[str], record: Mapping[str, Any], prefix: str = "") -> None:
@@ -321,9 +342,16 @@ def load_index(data_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """
     path = Path(data_dir) / INDEX_NAME
     try:
-        index = json.loads(path.read_text())
+        data = path.read_bytes()
     except FileNotFoundError as e:
         raise ShardError(f"{path}: index is missing (not a generated data folder?)") from e
+    return _parse_index(path, data)
+
+
+def _parse_index(path: Path, data: bytes) -> dict[str, Any]:
+    """`load_index` of the bytes of ``path``."""
+    try:
+        index = json.loads(data.decode("utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ShardError(f"{path}: corrupt index ({e})") from e
     if not isinstance(index, dict) or not isinstance(index.get("shards"), list):
