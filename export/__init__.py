@@ -14,6 +14,10 @@ __all__ = ["ExportVerificationError", "export_model", "verify_export"]
 
 
 def __getattr__(name: str) -> Any:
+    if name == "ExportVerificationError":
+        from export import onnx_graph
+
+        return onnx_graph.ExportVerificationError
     if name in __all__:
         from export import onnx_export
 

@@ -41,7 +41,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         Exit code: 0 on success, 1 when verification fails.
     """
     args = build_parser().parse_args(argv)
-    from export.onnx_export import ExportVerificationError, export_model
+    from export.onnx_export import export_model
+    from export.onnx_graph import ExportVerificationError
 
     av2 = Path(args.av2) if args.av2 and Path(args.av2).is_dir() else None
     if av2 is None:
