@@ -23,8 +23,11 @@ lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m mypy cbp_prio export planner_demo
 
+# Both cores (pytest-xdist, one test file per worker so module fixtures are built once); one thread per
+# worker so torch and onnxruntime do not oversubscribe them; the 15 slowest tests are printed at the end.
+TEST_WORKERS ?= 2
 pytest: $(STAMP)
-	$(PY) -m pytest
+	OMP_NUM_THREADS=1 $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 # Torch-free job: its own venv with only the runtime dependencies (numpy, onnxruntime) + pytest + hypothesis;
 # the package is installed NON-editable and the `runtime`-marked tests run from a copy of tests/ (so the

@@ -369,11 +369,16 @@ class SelectGraph(nn.Module):
 
 
 # ---------------------------------------------------------------------- export + verification
-def _example_inputs(features: FeatureConfig) -> dict[str, Tensor]:
-    try:
-        from cbp_prio.sources.synthetic import synthetic_scene
-    except ImportError:  # before helper C's move of synthetic_scene
-        from cbp_prio.sources.synthetic import synthetic_scene
+def example_inputs(features: FeatureConfig) -> dict[str, Tensor]:
+    """The fused graph's inputs on a small synthetic scene (`EXAMPLE_SIZES`): what the export traces with.
+
+    Args:
+        features: the model's feature config.
+
+    Returns:
+        ``(*ENCODER_INPUTS, *SELECT_EXTRA_INPUTS)`` name -> tensor (batch 1).
+    """
+    from cbp_prio.sources.synthetic import synthetic_scene
 
     A, L, S = EXAMPLE_SIZES["A"], EXAMPLE_SIZES["L"], EXAMPLE_SIZES["S"]
     feats = build_features(synthetic_scene(A, num_lanes=L, seed=1, config=features), features)
@@ -413,7 +418,7 @@ def build_select_proto(
         The ONNX model, inputs ``(*ENCODER_INPUTS, *SELECT_EXTRA_INPUTS)``, outputs `SELECT_OUTPUTS`.
     """
     module = SelectGraph(model, top_modes, kl_stride, mi_reference).eval()
-    inputs = _example_inputs(model.features)
+    inputs = example_inputs(model.features)
     axes = _dynamic_axes(list(inputs))
     Dim = torch.export.Dim
     dims = {"A": Dim("A", min=2, max=MAX_DIM), "L": Dim("L", min=0, max=MAX_DIM), "S": Dim("S", min=1, max=MAX_DIM)}

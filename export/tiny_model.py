@@ -5,6 +5,10 @@ Writes, reproducibly (fixed torch seed, fixed scenes):
 - ``<out>/tiny_model/``: a random (untrained) CBP model, hidden `TINY_HIDDEN`, early fusion, agent
   cap `TINY_MAX_AGENTS`, exported and verified against torch like the shipped model (encoder and
   query-head graphs + manifest; no fused select graph, no checkpoint: the folder stays ~0.2 MB);
+- ``<out>/tiny_variants/<name>/`` (`TINY_VARIANTS`): the same random model with other query fusions and
+  fused select graphs of other options, each with its checkpoint, so that the torch tests need not export
+  them (an export costs tens of CPU seconds); ``tests/export/test_tiny_variants.py`` checks every
+  variant against what the current network code computes, so a stale one fails;
 - ``<out>/golden/scene_<i>.npz`` (`cbp_prio.save_scene`) and ``<out>/golden/outputs.npz``: per scene
   the encoder output, the marginals of the first `GOLDEN_AGENTS` agents, their conditionals given
   the ego's top-6 modes, and the ``select`` ids and scores of every candidate, computed with
@@ -21,12 +25,13 @@ import json
 import shutil
 import tempfile
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
 import numpy as np
 
-from cbp_prio.config import FeatureConfig
+from cbp_prio.config import FAST_KL_STRIDE, MI_REFERENCE, TOP_MODES, FeatureConfig
 from cbp_prio.interactivity import DEFAULT_ESTIMATOR, DEFAULT_NUM_SAMPLES, mutual_information
 from cbp_prio.io_utils import atomic_path
 from cbp_prio.manifest import CHECKPOINT_FILE
@@ -51,6 +56,36 @@ GOLDEN_ATOL: Final = 1e-4
 GOLDEN_MI_RTOL: Final = 1e-3
 """Relative tolerance of MI scores against the goldens (seeded estimator; float32 inputs)."""
 GOLDEN_MI_ATOL: Final = 1e-6
+
+
+@dataclass(frozen=True)
+class SelectGraphOptions:
+    """The fused select graph's build options (`export.select_graph.add_to_models_dir`)."""
+
+    top_modes: int = TOP_MODES
+    kl_stride: int = FAST_KL_STRIDE
+    mi_reference: str = MI_REFERENCE
+
+    @property
+    def tag(self) -> str:
+        """A folder-name tag of the options."""
+        return f"select-m{self.top_modes}-s{self.kl_stride}-{self.mi_reference}"
+
+
+def variant_name(fusion: str, select: SelectGraphOptions | None) -> str:
+    """The folder name of a tiny model variant: ``<fusion>-base`` or ``<fusion>-<select tag>``."""
+    return f"{fusion}-{select.tag}" if select is not None else f"{fusion}-base"
+
+
+TINY_VARIANTS: Final = (
+    ("none", None),
+    ("late", SelectGraphOptions()),
+    ("late", SelectGraphOptions(top_modes=3, kl_stride=8)),
+    ("early", SelectGraphOptions(kl_stride=2, mi_reference="query_mixture")),
+)
+"""(fusion, select options) of the committed variants under ``tests/data/tiny_variants`` (the early-fusion
+model without and with the default select graph is exported by every test run instead)."""
+TINY_VARIANTS_DIR: Final = "tiny_variants"
 
 
 def tiny_config(fusion: str = "early") -> object:
@@ -194,6 +229,32 @@ def write_golden(out: Path, models_dir: Path) -> Path:
     return out
 
 
+def write_tiny_variant(out: Path, fusion: str, select: SelectGraphOptions | None, base: Path | None = None) -> Path:
+    """Export one tiny model variant with its checkpoint (and fused select graph), verified.
+
+    Args:
+        out: the models folder to write (replaced).
+        fusion: the query fusion.
+        select: the fused select graph's options (None: no select graph).
+        base: an already written `write_tiny_model` folder of the same fusion with its checkpoint, copied
+            instead of exported again (None: export).
+
+    Returns:
+        ``out``.
+    """
+    if out.exists():
+        shutil.rmtree(out)
+    if base is not None:
+        shutil.copytree(base, out)
+    else:
+        write_tiny_model(out, fusion, keep_checkpoint=True, verify=True)
+    if select is not None:
+        from export.select_graph import add_to_models_dir
+
+        add_to_models_dir(out, top_modes=select.top_modes, kl_stride=select.kl_stride, mi_reference=select.mi_reference)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Write the tiny models and goldens.
 
@@ -204,11 +265,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         Exit code 0.
     """
     parser = argparse.ArgumentParser(prog="python -m export.tiny_model", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="tests/data", help="folder receiving tiny_model/ and golden/")
+    parser.add_argument("--out", default="tests/data", help="folder receiving tiny_model/, golden/ and tiny_variants/")
+    parser.add_argument("--variants-only", action="store_true", help="rewrite only tiny_variants/")
     args = parser.parse_args(argv)
     root = Path(args.out)
-    tiny = write_tiny_model(root / "tiny_model", "early")
-    write_golden(root / "golden", tiny)
+    if not args.variants_only:
+        tiny = write_tiny_model(root / "tiny_model", "early")
+        write_golden(root / "golden", tiny)
+    with tempfile.TemporaryDirectory() as tmp:
+        bases: dict[str, Path] = {}
+        for fusion, select in TINY_VARIANTS:
+            if fusion not in bases:
+                bases[fusion] = write_tiny_model(Path(tmp) / fusion, fusion, keep_checkpoint=True, verify=True)
+            write_tiny_variant(root / TINY_VARIANTS_DIR / variant_name(fusion, select), fusion, select, bases[fusion])
     total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
     print(f"wrote {root}: {total / 1e3:.0f} kB")
     return 0

@@ -42,6 +42,22 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError(f"CBP_PRIO_RUNTIME_ONLY=1 but cbp_prio comes from {cbp_prio.__file__}, not an install")
 
 
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Fail the run when a test changed a shared tiny model of `export.testing` (they are read-only)."""
+    import sys
+
+    testing = sys.modules.get("export.testing")
+    if testing is None:
+        return
+    try:
+        testing.verify_handed_out()
+    except RuntimeError as exc:
+        reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+        if reporter is not None:
+            reporter.write_line(f"ERROR: {exc}", red=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
 def make_scene_kwargs() -> dict[str, Any]:
     """Keyword arrays of a small valid scene with every optional field.
 

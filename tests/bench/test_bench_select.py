@@ -20,11 +20,11 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="session")
-def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny untrained model exported once per session (the folder the runtime tests share)."""
-    from export.testing import tiny_models_dir
+def tiny_models() -> Path:
+    """A tiny untrained model with its checkpoint (the shared read-only export)."""
+    from export.testing import cached_tiny_models
 
-    return tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_model")
+    return cached_tiny_models("early")
 
 
 def test_bench_select_onnxruntime_vs_torch_eager(tiny_models: Path) -> None:

@@ -26,10 +26,10 @@ from cbp_prio.runtime import (  # noqa: E402
 
 @pytest.fixture(scope="session")
 def tiny_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny untrained model exported once per session (shared with the runtime tests)."""
-    from export.testing import tiny_models_dir
+    """A tiny untrained model (exported once per code version; read-only, shared with the other torch tests)."""
+    from export.testing import cached_tiny_models
 
-    return tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_model")
+    return cached_tiny_models("early")
 
 
 @pytest.fixture(scope="session")
@@ -74,12 +74,15 @@ def test_manifest_contract(tiny_models: Path) -> None:
 
 
 def test_committed_tiny_model_is_reproducible(tiny_models: Path, tiny_model_dir: Path) -> None:
-    """`python -m export.tiny_model` rebuilds the committed test model: same seed, same checkpoint bytes."""
+    """`python -m export.tiny_model` rebuilds the committed test model: same seed, same checkpoint bytes, and
+    the export of the current code gives the committed graphs byte for byte (else regenerate them)."""
     import onnx
 
     fresh = json.loads((tiny_models / MANIFEST_FILE).read_text())
     committed = json.loads((tiny_model_dir / MANIFEST_FILE).read_text())
     assert fresh["checkpoint"]["sha256"] == committed["checkpoint"]["sha256"]
+    for graph in ("encoder", "query_head"):
+        assert fresh["graphs"][graph]["sha256"] == committed["graphs"][graph]["sha256"], graph
     assert fresh["graphs"]["encoder"]["inputs"] == committed["graphs"]["encoder"]["inputs"]
     assert not (tiny_model_dir / CHECKPOINT_FILE).exists()  # the committed copy has no checkpoint
     graph = onnx.load(str(tiny_models / QUERY_HEAD_FILE))
@@ -92,9 +95,9 @@ def test_query_blind_model_scores_zero(tmp_path_factory: pytest.TempPathFactory)
     import cbp_prio
     from cbp_prio.runtime import Predictor
     from cbp_prio.sources.synthetic import synthetic_scene
-    from export.testing import tiny_models_dir
+    from export.testing import cached_tiny_models
 
-    blind = Predictor.load(tiny_models_dir(tmp_path_factory.getbasetemp() / "cbp_tiny_blind", fusion="none"))
+    blind = Predictor.load(cached_tiny_models("none"))
     scene = synthetic_scene(12, seed=15)
     sel = cbp_prio.select(scene, 3, predictor=blind)
     assert max(abs(v) for v in sel.scores.values()) < 1e-2
@@ -200,18 +203,40 @@ def test_verification_fails_loudly_on_mismatch(tiny_models: Path, torch_model) -
         verify_export(other, tiny_models, cases)
 
 
-def test_export_command_copies_checkpoint_and_fails_with_nonzero_exit(
-    tmp_path: Path, tiny_models: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def _reuse_exported_graphs(monkeypatch: pytest.MonkeyPatch, tiny_models: Path) -> None:
+    """Make ``python -m export`` reuse the shared tiny model's graphs instead of tracing them again.
+
+    The graph tracing itself runs once per test run in `export.testing.cached_tiny_models`; the command's
+    tests check what it does around it (staging, checkpoint copy, verification, manifest).
+    """
     import onnx
 
     import export.onnx_export as ox
-    from export.__main__ import main
+    import export.select_graph as sg
+    from cbp_prio.fast_select import METADATA_MODEL_VERSION, SELECT_FILE
+    from export.testing import SelectGraphOptions, cached_tiny_models
 
     def reuse(module: object, inputs: dict[str, object], dynamic: object, output_names: object) -> onnx.ModelProto:
         return onnx.load(str(tiny_models / (ENCODER_FILE if "agent_history" in inputs else QUERY_HEAD_FILE)))
 
-    monkeypatch.setattr(ox, "_export_one", reuse)  # the real export runs in the session fixture
+    def reuse_select(model: object, model_version: str, *args: object, **kwargs: object) -> onnx.ModelProto:
+        proto = onnx.load(str(cached_tiny_models("early", SelectGraphOptions()) / SELECT_FILE))
+        for entry in proto.metadata_props:
+            if entry.key == METADATA_MODEL_VERSION:
+                entry.value = model_version
+        return proto
+
+    monkeypatch.setattr(ox, "_export_one", reuse)
+    monkeypatch.setattr(sg, "build_select_proto", reuse_select)
+
+
+def test_export_command_copies_checkpoint_and_fails_with_nonzero_exit(
+    tmp_path: Path, tiny_models: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import export.onnx_export as ox
+    from export.__main__ import main
+
+    _reuse_exported_graphs(monkeypatch, tiny_models)
     ckpt = tiny_models / CHECKPOINT_FILE
     out = tmp_path / "models"
     monkeypatch.chdir(tmp_path)  # without --out the export writes models/ of the working folder
@@ -232,18 +257,13 @@ def test_failed_export_leaves_the_models_folder_as_it_was(
     tmp_path: Path, tiny_models: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Everything is staged beside the folder and moved in only after the verification passed."""
-    import onnx
-
     import export.onnx_export as ox
     from export.__main__ import main
-
-    def reuse(module: object, inputs: dict[str, object], dynamic: object, output_names: object) -> onnx.ModelProto:
-        return onnx.load(str(tiny_models / (ENCODER_FILE if "agent_history" in inputs else QUERY_HEAD_FILE)))
 
     def broken(*args: object, **kwargs: object) -> list[object]:
         raise ox.ExportVerificationError("case x: max |means onnxruntime - torch| = 1 m")
 
-    monkeypatch.setattr(ox, "_export_one", reuse)
+    _reuse_exported_graphs(monkeypatch, tiny_models)
     out = tmp_path / "models"
     assert main(["--checkpoint", str(tiny_models / CHECKPOINT_FILE), "--out", str(out), "--no-verify",
                  "--av2", str(tmp_path / "none")]) == 0

@@ -16,12 +16,9 @@ def test_profile_sums_the_kernels_of_the_counted_runs_by_op_type(tmp_path: Path)
     sum to 1, the kernels take part of the wall time, MatMul is among the types, and the CLI writes the JSON;
     zero runs are refused."""
     from export.profile_select import main, profile_graph
-    from export.select_graph import add_to_models_dir
-    from export.tiny_model import write_tiny_model
+    from export.testing import SelectGraphOptions, cached_tiny_models
 
-    models = tmp_path / "models"
-    write_tiny_model(models, "early", keep_checkpoint=True, verify=False)
-    add_to_models_dir(models)
+    models = cached_tiny_models("early", SelectGraphOptions())
     out = tmp_path / "profile.json"
     assert main(["--models", str(models), "--agents", "6", "12", "--runs", "3", "--json", str(out)]) == 0
     res = json.loads(out.read_text())

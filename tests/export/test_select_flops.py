@@ -2,24 +2,22 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
 
 
-def test_decoder_flops_match_the_rows_the_fused_graph_decodes(tmp_path: Path) -> None:
+def test_decoder_flops_match_the_rows_the_fused_graph_decodes() -> None:
     """The decoders' count equals the hand count: two decoders, each a (D -> 2D -> out) MLP, over the rows of
     the three query-head calls (all-agent marginal A, conditionals top_modes x (A - 1), final S); groups sum to
     the total and the floor is the total at the best rate measured."""
     from cbp_prio.model.checkpoint import load_model
     from export.select_flops import select_flops
     from export.select_graph import SelectGraph
-    from export.testing import tiny_models_dir
+    from export.testing import cached_tiny_models
 
-    models = tiny_models_dir(tmp_path / "tiny")
+    models = cached_tiny_models("early")
     model, config, _ = load_model(models)
     a, s = 6, 2
     res = select_flops(models, agents=[a], budget=s)

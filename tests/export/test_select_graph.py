@@ -26,16 +26,15 @@ from cbp_prio.interactivity import kl_matrix, kl_step_indices, mutual_informatio
 from cbp_prio.runtime import Predictor  # noqa: E402
 from cbp_prio.selection import SelectionConfig  # noqa: E402
 from cbp_prio.sources.synthetic import synthetic_scene  # noqa: E402
-from export.select_graph import add_to_models_dir, variational_kl, variational_kl_to_mixture  # noqa: E402
-from export.tiny_model import TINY_MAX_AGENTS, write_tiny_model  # noqa: E402
+from export.select_graph import variational_kl, variational_kl_to_mixture  # noqa: E402
+from export.testing import SelectGraphOptions, cached_tiny_models  # noqa: E402
+from export.tiny_model import TINY_MAX_AGENTS  # noqa: E402
 
 
 @pytest.fixture(scope="module", params=["late", "early"])
-def fused_models(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp(f"fused_{request.param}") / "models"
-    write_tiny_model(out, request.param, keep_checkpoint=True, verify=False)
-    add_to_models_dir(out)
-    return out
+def fused_models(request: pytest.FixtureRequest) -> Path:
+    """A tiny model per fusion with its fused graph (default options, verified when built; read-only)."""
+    return cached_tiny_models(request.param, SelectGraphOptions())
 
 
 @pytest.fixture(scope="module")
@@ -47,12 +46,9 @@ STRIDED = SelectionConfig(top_modes=3, kl_stride=8)
 
 
 @pytest.fixture(scope="module")
-def strided_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny late-fusion folder whose fused graph uses 3 ego modes and every 8th step in the KL."""
-    out = tmp_path_factory.mktemp("fused_strided") / "models"
-    write_tiny_model(out, "late", keep_checkpoint=True, verify=False)
-    add_to_models_dir(out, top_modes=STRIDED.top_modes, kl_stride=STRIDED.kl_stride)
-    return out
+def strided_models() -> Path:
+    """A tiny late-fusion folder whose fused graph uses 3 ego modes and every 8th step in the KL (read-only)."""
+    return cached_tiny_models("late", SelectGraphOptions(top_modes=STRIDED.top_modes, kl_stride=STRIDED.kl_stride))
 
 
 SCENES = {
@@ -255,12 +251,10 @@ MIXTURE = SelectionConfig(mi_reference="query_mixture", kl_stride=2)
 
 
 @pytest.fixture(scope="module")
-def mixture_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def mixture_models() -> Path:
     """A tiny early-fusion folder whose fused graph compares the conditionals with their query mixture."""
-    out = tmp_path_factory.mktemp("fused_mixture") / "models"
-    write_tiny_model(out, "early", keep_checkpoint=True, verify=False)
-    add_to_models_dir(out, top_modes=MIXTURE.top_modes, kl_stride=MIXTURE.kl_stride, mi_reference="query_mixture")
-    return out
+    options = SelectGraphOptions(top_modes=MIXTURE.top_modes, kl_stride=MIXTURE.kl_stride, mi_reference="query_mixture")
+    return cached_tiny_models("early", options)
 
 
 def _without_graph(folder: Path, out: Path) -> Predictor:
