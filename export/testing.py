@@ -210,6 +210,8 @@ def _exported(fusion: str, select: SelectGraphOptions | None) -> Path:
             if folder.exists():
                 shutil.rmtree(folder)
             folder.parent.mkdir(parents=True, exist_ok=True)
+            for leftover in folder.parent.glob(f".build-{folder.name}-*"):  # of a killed build (we hold its lock)
+                shutil.rmtree(leftover, ignore_errors=True)
             _build(folder, fusion, select)
             _prune_old_keys(root)
     _RECORDED[folder] = json.loads((folder / FILES_RECORD).read_text())
@@ -257,3 +259,18 @@ def tiny_models_dir(root: Path, fusion: str = "early") -> Path:
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     return copy_tiny_models(out, fusion)
+
+
+def main() -> int:
+    """``python -m export.testing``: export what the test run needs (`cached_tiny_models` of the early model
+    with its default select graph) into the cache; the test session starts it in the background.
+
+    Returns:
+        Exit code 0.
+    """
+    print(cached_tiny_models("early", SelectGraphOptions()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -7,6 +7,7 @@ it); tests that need it are skipped with a message when it is absent.
 from __future__ import annotations
 
 import os
+import subprocess
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,47 @@ def pytest_configure(config: pytest.Config) -> None:
         raise pytest.UsageError("CBP_PRIO_RUNTIME_ONLY=1 but torch is importable: this job must run without torch")
     if "site-packages" not in Path(cbp_prio.__file__).parts:
         raise pytest.UsageError(f"CBP_PRIO_RUNTIME_ONLY=1 but cbp_prio comes from {cbp_prio.__file__}, not an install")
+
+
+EXPORTED_MODEL_USERS = ("tests/export/", "tests/bench/test_bench_select.py")
+"""Test files that take the tiny model exported in this run (`export.testing.cached_tiny_models`)."""
+
+
+def _uses_exported_model(item: pytest.Item) -> bool:
+    rel = Path(str(item.path)).resolve().relative_to(REPO_ROOT).as_posix()
+    return rel.startswith(EXPORTED_MODEL_USERS)
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Run the tests that need this run's tiny export last, and start that export in the background.
+
+    The export (`python -m export.testing`, tens of CPU seconds) then overlaps the rest of the suite
+    instead of stalling a worker; the tests wait for it through the cache's file lock. Started by one
+    process only: the plain run, or xdist's first worker.
+    """
+    items.sort(key=_uses_exported_model)  # stable: the order within each part is kept
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker not in (None, "gw0") or not any(_uses_exported_model(item) for item in items):
+        return
+    import importlib.util
+    import sys
+
+    if importlib.util.find_spec("torch") is None or not (REPO_ROOT / "export" / "testing.py").is_file():
+        return
+    config.stash[_WARMUP] = subprocess.Popen(
+        [sys.executable, "-m", "export.testing"], cwd=REPO_ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+
+
+_WARMUP = pytest.StashKey[subprocess.Popen[bytes]]()
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Stop the background export if the run ends before a test waited for it."""
+    warmup = config.stash.get(_WARMUP, None)
+    if warmup is not None and warmup.poll() is None:
+        warmup.terminate()
+        warmup.wait()
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
