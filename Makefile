@@ -51,7 +51,10 @@ test-runtime: $(RSTAMP)
 	cp -r tests pyproject.toml $(RUNTIME_WORK)/
 	cd $(RUNTIME_WORK) && CBP_PRIO_RUNTIME_ONLY=1 OMP_NUM_THREADS=1 $(RPY) -m pytest -p no:cacheprovider -m runtime $(RUNTIME_TESTS)
 
-test: lint pytest test-runtime
+# The three jobs run side by side (pytest's export leaves CPU idle that lint and the torch-free job use);
+# each job's output is printed whole when it ends.
+test:
+	$(MAKE) --no-print-directory -j3 --output-sync=target lint pytest test-runtime
 
 clean-venv:
 	rm -rf $(VENV) $(RVENV)

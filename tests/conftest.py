@@ -48,8 +48,8 @@ EXPORTED_MODEL_USERS = ("tests/export/", "tests/bench/test_bench_select.py")
 
 
 def _uses_exported_model(item: pytest.Item) -> bool:
-    rel = Path(str(item.path)).resolve().relative_to(REPO_ROOT).as_posix()
-    return rel.startswith(EXPORTED_MODEL_USERS)
+    path = Path(str(item.path)).resolve()
+    return path.is_relative_to(REPO_ROOT) and path.relative_to(REPO_ROOT).as_posix().startswith(EXPORTED_MODEL_USERS)
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
