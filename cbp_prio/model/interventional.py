@@ -72,7 +72,7 @@ def materialise(
     """
     from tqdm import tqdm
 
-    from cbp_prio.sources.shards import load_index, read_shard, write_index, write_shard
+    from cbp_prio.sources.shards import file_sha256, load_index, read_shard, write_index, write_shard
     from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, read_records, record_branches
 
     sources = [Path(cf_dir)] if isinstance(cf_dir, str | os.PathLike) else [Path(d) for d in cf_dir]
@@ -101,14 +101,16 @@ def materialise(
                     made.extend(branch_scenes(scene, branches))
                     for b in branches:
                         kinds[b.kind.name] = kinds.get(b.kind.name, 0) + 1
-                write_shard(target, made)
+                sha256 = write_shard(target, made)
                 n = len(made)
             else:
+                sha256 = file_sha256(target)
                 n = len(read_shard(target))
             records.append(
                 {
                     "file": name,
                     "num_scenes": n,
+                    "sha256": sha256,
                     "network_kind": rec.get("network_kind", "all"),
                     "source": str(src / rec["file"]),
                     "branch_kinds": kinds or None,

@@ -160,3 +160,22 @@ def test_causal_bench_refuses_a_replaced_record_file_in_one_line(
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and err.startswith("cbp-prio causal-bench: error: ") and "cf-00000.npz: sha256" in err
+
+
+def test_a_materialised_branch_folder_is_verified_like_any_shard_folder(tmp_path: Path) -> None:
+    """materialise records each branch shard's sha256, so a shard replaced afterwards is refused by name."""
+    root = write_cf_folder(tmp_path / "cf")
+    out = tmp_path / "branches"
+    materialise(root, out, progress=False)
+    shards = json.loads((out / "index.json").read_text())["shards"]
+    assert all(len(rec["sha256"]) == 64 for rec in shards)
+    assert len(read_shard(out / shards[0]["file"])) == shards[0]["num_scenes"]
+    scenes = read_shard(out / shards[0]["file"])
+    write_shard(out / shards[0]["file"], scenes[:1])  # a valid shard, but not the one the index lists
+    with pytest.raises(DataFolderError, match="sha256"):
+        read_shard(out / shards[0]["file"])
+    again = tmp_path / "again"
+    materialise(root, again, progress=False)
+    (again / "index.json").unlink()
+    materialise(root, again, progress=False)  # a rerun over the shards already written records them too
+    assert json.loads((again / "index.json").read_text())["shards"][0]["sha256"] == shards[0]["sha256"]
