@@ -1,16 +1,17 @@
 """Tiny untrained models for the torch-side tests, exported once per code version and shared.
 
 An ONNX export of even a tiny model costs tens of CPU seconds (the dynamo exporter and onnxscript's
-rewriter), so the tests never export the same model twice: `cached_tiny_models` exports each variant
-(query fusion, optional fused select graph) once into a cache folder keyed by the sha256 of every
-source file of ``cbp_prio/`` and ``export/`` and the versions of torch, onnx, onnxscript and
-onnxruntime. Any change of the code gives a new key, so a cached model is always what the current code
-exports. Concurrent test processes (``pytest -n 2``) share it through a file lock.
+rewriter), so the tests never export the same model twice: `cached_tiny_models` exports the early-fusion
+model (and its default fused select graph) once into a cache folder keyed by the sha256 of every source
+file of ``cbp_prio/`` and ``export/`` and the versions of torch, onnx, onnxscript and onnxruntime. Any
+change of the code gives a new key, so a cached model is always what the current code exports.
+Concurrent test processes (``pytest -n 2``) share it through a file lock. The other fusions and select
+options are the committed `export.tiny_model.TINY_VARIANTS`.
 
 The cached folders are read-only by contract: every file's sha256 is recorded when the variant is
 written and checked each time it is handed out, and a test that changed one fails naming the file
 (root ignores file modes, so the check cannot be left to ``chmod``). A test that needs to change a
-folder copies it first (`copy_tiny_models`).
+folder copies it first.
 
 The torch-free tests use the committed copies under ``tests/data`` instead (`export.tiny_model`,
 same weights and sizes).
@@ -19,6 +20,7 @@ same weights and sizes).
 from __future__ import annotations
 
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -30,6 +32,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Final
 
+from cbp_prio.io_utils import sha256_file
 from export.tiny_model import (
     TINY_EVAL,
     TINY_MAX_AGENTS,
@@ -38,6 +41,7 @@ from export.tiny_model import (
     SelectGraphOptions,
     variant_name,
     write_tiny_model,
+    write_tiny_variant,
 )
 
 __all__ = [
@@ -46,8 +50,6 @@ __all__ = [
     "TINY_MAX_AGENTS",
     "SelectGraphOptions",
     "cached_tiny_models",
-    "copy_tiny_models",
-    "tiny_models_dir",
     "verify_handed_out",
 ]
 
@@ -61,15 +63,17 @@ KEPT_KEYS: Final = 6
 """Code keys kept in the cache (the newest by modification time); older ones are removed."""
 FILES_RECORD: Final = ".files.json"
 COMMITTED_VARIANTS: Final = REPO_ROOT / "tests" / "data" / TINY_VARIANTS_DIR
-_HANDED_OUT: set[Path] = set()
-"""The folders this process handed out (checked again by `verify_handed_out`)."""
 _RECORDED: dict[Path, dict[str, str]] = {}
-"""sha256 of every file of each handed-out folder, as recorded when it was written or first handed out."""
+"""sha256 of every file of each folder this process handed out, as recorded when it was written or first
+handed out (checked again by `verify_handed_out`)."""
 """sha256 of every file of a cached variant, written last (its presence marks the variant complete)."""
 
 
+@functools.cache
 def code_key() -> str:
     """The cache key of the current code: sha256 of the sources and the exporter's library versions.
+
+    Computed once per process: a process runs the code it imported.
 
     Returns:
         16 hex digits.
@@ -105,7 +109,7 @@ def _locked(lock_file: Path) -> Iterator[None]:
 
 def _file_hashes(folder: Path) -> dict[str, str]:
     return {
-        path.relative_to(folder).as_posix(): hashlib.sha256(path.read_bytes()).hexdigest()
+        path.relative_to(folder).as_posix(): sha256_file(path)
         for path in sorted(folder.rglob("*"))
         if path.is_file() and path.name != FILES_RECORD
     }
@@ -118,7 +122,7 @@ def _check_unchanged(folder: Path) -> None:
         changed = sorted(name for name in set(now) | set(recorded) if now.get(name) != recorded.get(name))
         raise RuntimeError(
             f"the shared tiny test model {folder} was changed by a test ({', '.join(changed)}): a test that "
-            "changes a model folder must work on export.testing.copy_tiny_models(...)"
+            "changes a model folder must work on a copy of it"
         )
 
 
@@ -129,15 +133,9 @@ def _build(folder: Path, fusion: str, select: SelectGraphOptions | None) -> None
         out = tmp / "models"
         if select is None:
             write_tiny_model(out, fusion, keep_checkpoint=True, verify=False)
-        else:
-            from export.select_graph import add_to_models_dir
-
-            shutil.copytree(cached_tiny_models(fusion), out)
+        else:  # the select graph is verified against the two-graph path, as an export does
+            write_tiny_variant(out, cached_tiny_models(fusion), select)
             (out / FILES_RECORD).unlink()
-            # verified against the two-graph path as an export is (the check is part of what the tests cover)
-            add_to_models_dir(
-                out, top_modes=select.top_modes, kl_stride=select.kl_stride, mi_reference=select.mi_reference
-            )
         (out / FILES_RECORD).write_text(json.dumps(_file_hashes(out), indent=1, sort_keys=True))
         os.replace(out, folder)
     finally:
@@ -178,7 +176,7 @@ def cached_tiny_models(fusion: str = "early", select: SelectGraphOptions | None 
         select: also the fused select graph, built with these options (None: no select graph).
 
     Returns:
-        The shared, read-only models folder (copy it with `copy_tiny_models` before changing anything).
+        The shared, read-only models folder (copy it before changing anything).
 
     Raises:
         ValueError: the variant is neither exported per run nor committed.
@@ -186,8 +184,9 @@ def cached_tiny_models(fusion: str = "early", select: SelectGraphOptions | None 
     """
     committed = committed_variant(fusion, select)
     if committed is not None:
-        if committed not in _HANDED_OUT:
+        if committed not in _RECORDED:
             _RECORDED[committed] = _file_hashes(committed)
+            return committed
         folder = committed
     elif fusion == "early" and select in (None, SelectGraphOptions()):
         folder = _exported(fusion, select)
@@ -197,7 +196,6 @@ def cached_tiny_models(fusion: str = "early", select: SelectGraphOptions | None 
             "add it to export.tiny_model.TINY_VARIANTS and run python -m export.tiny_model --variants-only"
         )
     _check_unchanged(folder)
-    _HANDED_OUT.add(folder)
     return folder
 
 
@@ -224,41 +222,9 @@ def verify_handed_out() -> None:
     Raises:
         RuntimeError: a folder changed (named with its files).
     """
-    for folder in sorted(_HANDED_OUT):
+    for folder in sorted(_RECORDED):
         if folder.is_dir():
             _check_unchanged(folder)
-
-
-def copy_tiny_models(dest: Path, fusion: str = "early", select: SelectGraphOptions | None = None) -> Path:
-    """A private, writable copy of `cached_tiny_models` (without the cache's hash record).
-
-    Args:
-        dest: the folder to create (must not exist).
-        fusion: as in `cached_tiny_models`.
-        select: as in `cached_tiny_models`.
-
-    Returns:
-        ``dest``.
-    """
-    shutil.copytree(cached_tiny_models(fusion, select), dest, ignore=shutil.ignore_patterns(FILES_RECORD))
-    return dest
-
-
-def tiny_models_dir(root: Path, fusion: str = "early") -> Path:
-    """A writable tiny model under ``root/models`` (a copy of the cached export; reused when present).
-
-    Args:
-        root: a scratch folder (e.g. pytest's session base temp).
-        fusion: the model's query fusion.
-
-    Returns:
-        The models folder (graphs, manifest with `TINY_EVAL`, ``model.pt``).
-    """
-    out = root / "models"
-    if (out / "manifest.json").is_file():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return copy_tiny_models(out, fusion)
 
 
 def main() -> int:

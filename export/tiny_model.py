@@ -229,25 +229,20 @@ def write_golden(out: Path, models_dir: Path) -> Path:
     return out
 
 
-def write_tiny_variant(out: Path, fusion: str, select: SelectGraphOptions | None, base: Path | None = None) -> Path:
-    """Export one tiny model variant with its checkpoint (and fused select graph), verified.
+def write_tiny_variant(out: Path, base: Path, select: SelectGraphOptions | None) -> Path:
+    """One tiny model variant: a copy of a `write_tiny_model` folder plus its fused select graph, verified.
 
     Args:
         out: the models folder to write (replaced).
-        fusion: the query fusion.
-        select: the fused select graph's options (None: no select graph).
-        base: an already written `write_tiny_model` folder of the same fusion with its checkpoint, copied
-            instead of exported again (None: export).
+        base: a `write_tiny_model` folder of the variant's fusion, with its checkpoint.
+        select: the fused select graph's options (None: the copy alone).
 
     Returns:
         ``out``.
     """
     if out.exists():
         shutil.rmtree(out)
-    if base is not None:
-        shutil.copytree(base, out)
-    else:
-        write_tiny_model(out, fusion, keep_checkpoint=True, verify=True)
+    shutil.copytree(base, out)
     if select is not None:
         from export.select_graph import add_to_models_dir
 
@@ -277,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for fusion, select in TINY_VARIANTS:
             if fusion not in bases:
                 bases[fusion] = write_tiny_model(Path(tmp) / fusion, fusion, keep_checkpoint=True, verify=True)
-            write_tiny_variant(root / TINY_VARIANTS_DIR / variant_name(fusion, select), fusion, select, bases[fusion])
+            write_tiny_variant(root / TINY_VARIANTS_DIR / variant_name(fusion, select), bases[fusion], select)
     total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
     print(f"wrote {root}: {total / 1e3:.0f} kB")
     return 0
