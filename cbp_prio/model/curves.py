@@ -14,18 +14,25 @@ import json
 from pathlib import Path
 from typing import Any
 
+from cbp_prio.io_utils import read_jsonl
+
 
 def read_metrics(run: str | Path) -> list[dict[str, Any]]:
-    """Rows of a run's ``metrics.jsonl``.
+    """Rows of a run's ``metrics.jsonl`` (`cbp_prio.io_utils.read_jsonl`: a torn last line is dropped).
 
     Args:
         run: run folder.
 
     Returns:
         One dict per logged step.
+
+    Raises:
+        FileNotFoundError: the run has no ``metrics.jsonl``.
     """
     path = Path(run) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no metrics log")
+    return read_jsonl(path)
 
 
 def _samples_per_step(run: Path) -> int:
