@@ -327,6 +327,7 @@ def run_bench(
     max_scenes: int | None = None,
     seed: int = 0,
     progress: bool = True,
+    ceiling: Mapping[str, Any] | None = None,
 ) -> BenchResult:
     """Run the benchmark.
 
@@ -337,6 +338,9 @@ def run_bench(
         max_scenes: use at most this many scenes (index order).
         seed: seed of the MI/KL estimates and of the random removals.
         progress: show a progress bar.
+        ceiling: the ceiling of the labels (`cbp_prio.causal.ceiling.label_ceiling` of ``data_dir``
+            against a relabelled folder), reported as ``label_stats.ceiling`` and, by label,
+            ``label_stats.ceiling_auroc``; None reports none.
 
     Returns:
         The result.
@@ -399,6 +403,10 @@ def run_bench(
         "model_version": predictor.model_version,
         "thresholds": {"reacts_m": thresholds.reacts_m, "affects_m": thresholds.affects_m},
     }
+    if ceiling is not None:
+        stats = summary["label_stats"]
+        assert isinstance(stats, dict)
+        stats["ceiling_auroc"], stats["ceiling"] = dict(ceiling["ceiling_auroc"]), dict(ceiling)
     roc = {s: {name: (np.asarray(acc[s][name].pooled_scores), np.asarray(acc[s][name].pooled_labels, dtype=bool))
                for name in LABELS} for s in STRATEGIES}
     shifts = np.asarray([[p.predicted_shift_m, p.simulated_shift_m] for p in pairs]).reshape(-1, 2)
@@ -530,6 +538,19 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
         f"of {ls['sanity']['placebo_cases']} labelled agents by more than the threshold (the labels' noise floor). "
         f"Labelling rate of the run that made the folder: {_f(ls['rate_scenes_per_min'], 1)} scenes/min.",
         "",
+    ]
+    if "ceiling" in ls:
+        c = ls["ceiling"]
+        lines += [
+            f"Ceiling of the labels (`cbp_prio/causal/ceiling.py`; {c['scenes']} scenes, {c['pairs']} pairs relabelled "
+            f"in `{c['second_dir']}`): per-scene AUROC of this folder's displacements against the labels drawn again "
+            "under perturbed random streams, the AUROC to read the strategies' against (optimistic: the perturbation "
+            "reaches only the streams of the far probes): " + ", ".join(
+                f"{name} {_f(c['ceiling_auroc'][name])} ± {_f(c['ceiling_auroc_se'][name])} "
+                f"(kappa {_f(c['kappa'][name])})" for name in c["ceiling_auroc"]) + ".",
+            "",
+        ]
+    lines += [
         "## Ranking (per scene, mean ± s.e.)",
         "",
         "| strategy | label | AUROC | AP | P@1 | P@4 | R@4 | R@8 |",

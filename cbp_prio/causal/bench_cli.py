@@ -29,6 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="markdown page with tables and figures (default: the JSON path with .md)")
     parser.add_argument("--max-scenes", type=int, default=None, help="use at most this many scenes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the MI/KL estimates and random removals")
+    parser.add_argument("--relabelled", type=Path, default=None,
+                        help="the first scenes of --data labelled again under perturbed random streams "
+                             "(cbp-prio counterfactuals --reseed-streams, same --seed): report the ceiling of the "
+                             "labels (label_stats.ceiling)")
     add_threshold_arguments(parser)
     parser.add_argument("--no-figures", action="store_true", help="skip the figures (no matplotlib needed)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -44,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
         Exit code.
     """
     from cbp_prio.causal.bench import markdown_page, run_bench, write_figures
+    from cbp_prio.causal.ceiling import label_ceiling
     from cbp_prio.causal.labels import format_label_stats, thresholds_from_args
     from cbp_prio.io_utils import write_json_atomic, write_text_atomic
     from cbp_prio.runtime import Predictor, default_models_dir
@@ -51,8 +56,13 @@ def run(args: argparse.Namespace) -> int:
     if args.max_scenes is not None and args.max_scenes <= 0:
         raise SystemExit("--max-scenes must be positive")
     predictor = Predictor.load(args.model if args.model is not None else default_models_dir())
-    result = run_bench(args.data, predictor, thresholds_from_args(args), max_scenes=args.max_scenes,
-                       seed=args.seed, progress=not args.no_progress)
+    thresholds = thresholds_from_args(args)
+    try:  # before the benchmark: folders of other scenes fail in seconds
+        ceiling = None if args.relabelled is None else label_ceiling(args.data, args.relabelled, thresholds)
+    except ValueError as e:
+        raise SystemExit(f"--relabelled {args.relabelled}: {e}") from e
+    result = run_bench(args.data, predictor, thresholds, max_scenes=args.max_scenes,
+                       seed=args.seed, progress=not args.no_progress, ceiling=ceiling)
     summary = json_safe(result.summary)
     write_json_atomic(args.json, summary)
     md = args.markdown if args.markdown is not None else args.json.with_suffix(".md")

@@ -28,6 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--egos-per-cut", type=int, default=4, help="egos cut at one time step of a simulation")
     parser.add_argument("--removals", type=int, default=20, help="REMOVE branches: the agents nearest the ego")
     parser.add_argument("--no-ego-plans", action="store_true", help="skip the ego plans (brake, accelerate, ...)")
+    parser.add_argument("--reseed-streams", action="store_true",
+                        help="relabel the same scenes under other random draws (every branch first removes the far "
+                             "probe vehicles, which perturbs SUMO's shared random streams; no placebo, no bit-for-bit "
+                             "check of branch 0): the second folder of `causal-bench --relabelled`, for the ceiling of "
+                             "the labels; use the --seed and --shard-size of the folder to compare with")
     add_threshold_arguments(parser)
     add_executor_arguments(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -59,9 +64,11 @@ def run(args: argparse.Namespace) -> int:
     base = GenerateConfig(scenes=args.scenes, seed=args.seed, shard_size=args.shard_size,
                           cut=CutConfig(egos_per_cut=args.egos_per_cut))
     cfg = CounterfactualConfig(base=base, interventions=replace(
-        InterventionConfig(), max_removals=args.removals, ego_plans=not args.no_ego_plans))
+        InterventionConfig(), max_removals=args.removals, ego_plans=not args.no_ego_plans,
+        reseed_streams=args.reseed_streams))
+    mode = ", random streams perturbed (relabelling)" if args.reseed_streams else ""
     print(f"counterfactual {role} scenes: {args.scenes} into {args.out} (seed {args.seed}, "
-          f"{args.workers} workers, executor {args.executor})")
+          f"{args.workers} workers, executor {args.executor}{mode})")
     index = generate_counterfactuals(args.out, cfg, workers=args.workers, progress=not args.no_progress,
                                      executor=args.executor, ray_address=args.ray_address)
     summary = index["summary"]

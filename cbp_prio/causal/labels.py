@@ -1,10 +1,13 @@
 """Causal labels from counterfactual branches, defined once here.
 
-For a scene with factual futures and counterfactual branches (`counterfactual.CounterfactualRecord`):
+For a scene and its counterfactual branches (`counterfactual.CounterfactualRecord`):
 
-- **displacement** of agent i in a branch: the maximum over future steps valid in both the factual
-  and the branch future of ``|xy_factual - xy_branch|`` [m]; NaN when no step is valid in both
-  (`max_displacement_m`).
+- **displacement** of agent i in a branch: the maximum over future steps valid in both the reference
+  and the branch future of ``|xy_reference - xy_branch|`` [m]; NaN when no step is valid in both
+  (`max_displacement_m`). The reference is branch 0, the no-intervention re-run: in an ordinary
+  folder it equals the recorded factual future on every valid step (checked bit for bit when the
+  folder is made), in a folder relabelled with ``--reseed-streams`` it is the perturbed factual, the
+  run that the other branches of that folder differ from only by their intervention.
 - agent j **reacts to the ego** if any ego intervention (brake, accelerate, lane change / stop before
   junction) displaces j by more than ``reacts_m`` (default 1 m).
 - agent j **affects the ego** if removing j displaces the ego by more than ``affects_m`` (default 1 m).
@@ -15,7 +18,9 @@ ego excluded): the *labelled pairs* (ego, j). Both thresholds are CLI options
 (`add_threshold_arguments`). Sanity statistics use the ego's in-lane follower within 30 m under the
 hard brake (should react in >= 90% of cases) and the probes (vehicles > 150 m away on diverging
 routes; should almost never react to any ego plan), and the noise floor is the fraction of labelled
-agents that the placebo control (removing a far probe) moves by more than ``reacts_m``.
+agents that the placebo control (removing a far probe) moves by more than ``reacts_m``. The ceiling
+of the labels (how well one labelling predicts another drawn under other random streams) is
+`cbp_prio.causal.ceiling`.
 """
 
 from __future__ import annotations
@@ -140,24 +145,23 @@ class SceneLabels:
 
 def scene_labels(scene: Scene, record: CounterfactualRecord,
                  thresholds: LabelThresholds = LabelThresholds()) -> SceneLabels:  # noqa: B008 - frozen
-    """Compute the labels of a scene from its branches.
+    """Compute the labels of a scene from its branches (displacements against branch 0).
 
     Args:
-        scene: the scene with its factual future.
+        scene: the scene (its current positions give the distances; its future is not used).
         record: its counterfactual record.
         thresholds: label thresholds.
 
     Returns:
         The labels.
     """
-    if scene.future_xy is None or scene.future_valid is None:
-        raise ValueError("scene has no factual future")
     a = scene.num_agents
     if record.future_xy.shape[1] != a:
         raise ValueError(f"record has {record.future_xy.shape[1]} agents, scene {a}")
     kinds = record.kind
     plan = np.flatnonzero(np.isin(kinds, [int(k) for k in EGO_PLANS]))
-    disp = max_displacement_m(scene.future_xy, scene.future_valid, record.future_xy, record.future_valid)  # (B, A)
+    disp = max_displacement_m(record.future_xy[0], record.future_valid[0], record.future_xy,
+                              record.future_valid)  # (B, A)
     plan_disp = disp[plan]
     with np.errstate(all="ignore"):
         reacts_disp = np.nanmax(np.where(np.isnan(plan_disp), -np.inf, plan_disp), axis=0) if plan.size else \
@@ -234,7 +238,8 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
         JSON-ready dict: ``scenes``, ``pairs``, ``reacts_to_ego_fraction``, ``affects_ego_fraction``,
         ``either_fraction``, ``by_distance_band``, ``by_network_kind``, ``by_ego_plan`` (fraction of
         labelled agents each plan moves), ``sanity`` (``follower_brake_react_fraction``,
-        ``far_probe_react_fraction``, ``placebo_moved_fraction``, each with its count),
+        ``far_probe_react_fraction`` (over the probes present in branch 0: none in a folder made
+        with ``--reseed-streams``, which removes them), ``placebo_moved_fraction``, each with its count),
         ``thresholds``, ``rate_scenes_per_min``.
     """
     from cbp_prio.sources.shards import load_index
@@ -249,7 +254,7 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
     scenes = 0
     edges = np.asarray(DISTANCE_BANDS_M)
     index = load_index(data_dir) if index is None else index
-    for _, _, lab in iter_labels(data_dir, thresholds, index):
+    for _, record, lab in iter_labels(data_dir, thresholds, index):
         if max_scenes is not None and scenes >= max_scenes:
             break
         scenes += 1
@@ -279,8 +284,9 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
         pl = lab.placebo_displacement_m[m]
         placebo[0] += int(np.isfinite(pl).sum())
         placebo[1] += int((np.nan_to_num(pl, nan=0.0) > thresholds.reacts_m).sum())
-        probes[0] += int(lab.probe_reacts.shape[0])
-        probes[1] += int(lab.probe_reacts.sum())
+        present = record.probe_valid[0].any(axis=-1)
+        probes[0] += int(present.sum())
+        probes[1] += int(lab.probe_reacts[present].sum())
 
     def table(group: dict[str, list[int]]) -> dict[str, dict[str, float]]:
         return {k: {"pairs": c[0], "reacts_to_ego": _frac(c[1], c[0]), "affects_ego": _frac(c[2], c[0]),
@@ -341,12 +347,18 @@ def format_label_stats(stats: dict[str, Any]) -> str:
         lines.append("  agents moved per ego plan: " + ", ".join(
             f"{k} {v['moved_fraction']:.3f}" for k, v in stats["by_ego_plan"].items()))
     s = stats["sanity"]
+    probes = (f"react in {s['far_probe_react_fraction']:.3f} of {s['far_probe_cases']} (want ~0)"
+              if s["far_probe_cases"] else "are not in branch 0 (a --reseed-streams folder removes them)")
     lines.append(f"  sanity: in-lane follower within 30 m reacts to a hard brake in "
                  f"{s['follower_brake_react_fraction']:.3f} of {s['follower_cases']} cases (want >= 0.9); "
-                 "far probes (> 150 m, diverging route) react in "
-                 f"{s['far_probe_react_fraction']:.3f} of {s['far_probe_cases']} (want ~0)")
+                 f"far probes (> 150 m, diverging route) {probes}")
     if s["placebo_cases"]:
         lines.append(f"  noise floor: removing a far probe (placebo) moves {s['placebo_moved_fraction']:.3f} of "
                      f"{s['placebo_cases']} labelled agents by more than the reacts threshold")
+    ceiling = stats.get("ceiling")
+    if ceiling is not None:
+        auc, se = ceiling["ceiling_auroc"], ceiling["ceiling_auroc_se"]
+        lines.append(f"  ceiling (AUROC of these displacements against the labels of {ceiling['second_dir']}, "
+                     f"{ceiling['scenes']} scenes): " + ", ".join(f"{k} {auc[k]:.3f} ± {se[k]:.3f}" for k in auc))
     lines.append(f"  labelling rate of the run that made the folder: {stats['rate_scenes_per_min']:.1f} scenes/min")
     return "\n".join(lines)

@@ -10,11 +10,23 @@ import numpy as np
 import pytest
 
 from cbp_prio.scene import Scene
-from cbp_prio.sources.sumo.counterfactual import CounterfactualRecord, InterventionConfig, branch_unit_scenes
+from cbp_prio.sources.sumo.counterfactual import (
+    CounterfactualConfig,
+    CounterfactualRecord,
+    InterventionConfig,
+    branch_unit_scenes,
+)
+from cbp_prio.sources.sumo.generate import GenerateConfig
 from cbp_prio.sources.sumo.network_map import load_network_map
 from cbp_prio.sources.sumo.networks import sumo_binary
 from cbp_prio.sources.sumo.scenes import CutConfig, SceneStats, cut_scenes
 from cbp_prio.sources.sumo.simulate import simulate_windows, sumo_command
+
+CF_FOLDER_CONFIG = CounterfactualConfig(
+    base=GenerateConfig(scenes=4, seed=2008, shard_size=4, warmup_s=30.0, cut=CutConfig(egos_per_cut=2)),
+    interventions=InterventionConfig(max_removals=3),
+)
+"""The arguments of `cf_folder` (seed 2008: a roundabout; 4 scenes, 3 removals each)."""
 
 # a hand-built scenario: ego with an in-lane follower on a 2-lane road, a car on a separate road
 # 60 m away (in the scene, causally unrelated), and a probe 400 m away; drivers without dawdling
@@ -69,13 +81,21 @@ def scenario(tmp_path_factory: pytest.TempPathFactory) -> dict[int, tuple[Scene,
 def cf_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small counterfactual folder (seed 2008: a roundabout; 4 scenes, 3 removals each)."""
     pytest.importorskip("libsumo")
-    from cbp_prio.sources.sumo.counterfactual import CounterfactualConfig, generate_counterfactuals
-    from cbp_prio.sources.sumo.generate import GenerateConfig
+    from cbp_prio.sources.sumo.counterfactual import generate_counterfactuals
 
-    cfg = CounterfactualConfig(
-        base=GenerateConfig(scenes=4, seed=2008, shard_size=4, warmup_s=30.0, cut=CutConfig(egos_per_cut=2)),
-        interventions=InterventionConfig(max_removals=3),
-    )
     out = tmp_path_factory.mktemp("cf-bench") / "data"
+    assert generate_counterfactuals(out, CF_FOLDER_CONFIG, workers=1, progress=False)["complete"]
+    return out
+
+
+@pytest.fixture(scope="session")
+def cf_folder_reseeded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The scenes of `cf_folder` labelled again with SUMO's random streams perturbed (``reseed_streams``)."""
+    pytest.importorskip("libsumo")
+    from cbp_prio.sources.sumo.counterfactual import CounterfactualConfig, generate_counterfactuals
+
+    cfg = CounterfactualConfig(base=CF_FOLDER_CONFIG.base,
+                               interventions=replace(CF_FOLDER_CONFIG.interventions, reseed_streams=True))
+    out = tmp_path_factory.mktemp("cf-bench-reseeded") / "data"
     assert generate_counterfactuals(out, cfg, workers=1, progress=False)["complete"]
     return out

@@ -38,7 +38,7 @@ def test_average_precision() -> None:
     assert math.isnan(average_precision(np.asarray([0, 1]), np.asarray([False, False])))
 
 
-def test_causal_bench_on_the_tiny_model(cf_folder: Path, tmp_path: Path) -> None:
+def test_causal_bench_on_the_tiny_model(cf_folder: Path, cf_folder_reseeded: Path, tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     from cbp_prio.causal import bench_cli
 
@@ -46,7 +46,7 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, tmp_path: Path) -> None
     parser = argparse.ArgumentParser()
     bench_cli.add_arguments(parser)
     args = parser.parse_args(["--data", str(cf_folder), "--model", str(TINY_MODEL), "--json", str(out),
-                              "--no-progress"])
+                              "--no-progress", "--relabelled", str(cf_folder_reseeded)])
     assert bench_cli.run(args) == 0
     res = json.loads(out.read_text())
     assert set(res) >= {"ranking", "interventional", "non_causal_invariance", "pairs", "scenes", "label_stats",
@@ -74,9 +74,12 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, tmp_path: Path) -> None
     ls = res["label_stats"]
     assert 0.0 <= ls["reacts_to_ego_fraction"] <= 1.0 and 0.0 <= ls["affects_ego_fraction"] <= 1.0
     assert ls["rate_scenes_per_min"] > 0
+    assert set(ls["ceiling_auroc"]) == {"reacts_to_ego", "affects_ego", "either"}
+    assert ls["ceiling"]["second_reseeded"] and ls["ceiling"]["ceiling_auroc"] == ls["ceiling_auroc"]
     assert res["model_version"]
     page = out.with_suffix(".md").read_text()
     assert "| mi | reacts_to_ego |" in page and "| mi_mixture | reacts_to_ego |" in page
     assert "reference: the query mixture" in page
+    assert "Ceiling of the labels" in page
     assert (tmp_path / "bench_roc.png").stat().st_size > 1000
     assert (tmp_path / "bench_endpoint_shift.png").stat().st_size > 1000

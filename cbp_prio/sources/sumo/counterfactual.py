@@ -40,6 +40,24 @@ than ``probe_min_distance_m`` from the ego, whose remaining route shares no edge
 (a diverging route), with their futures in every branch (the label sanity check "a far agent almost
 never reacts").
 
+Relabelling under other random draws (``InterventionConfig.reseed_streams``, ``cbp-prio
+counterfactuals --reseed-streams``), to measure the ceiling of the labels (`cbp_prio.causal.ceiling`):
+the same scenes with the same interventions, re-run under other random draws, labelled again; how
+well one labelling predicts the other bounds what any score can reach against them. SUMO has no
+TraCI call to re-seed its random-number generators in a running simulation, so the streams are
+perturbed instead: every branch, branch 0 included, first removes every probe at the branch point,
+then applies its own intervention. The probes are far away on diverging routes, so their removal
+cannot act on the scene physically within 8 s, but the draws they would have taken from the shared
+streams now go to other vehicles. In this mode branch 0 is the *perturbed factual* (no intervention,
+probes removed): it does not reproduce the recorded future, so the bit-for-bit check is skipped (the
+labels measure every branch against branch 0, which is the right reference in both modes); the
+``PLACEBO_REMOVE`` branch is not run (every branch already removes the probes); the probes are still
+listed (``probe_ids``: the vehicles removed) with futures invalid throughout. A scene without probes
+is not perturbed (its labels are those of an ordinary run); it is recorded all the same, and the
+ceiling skips and counts it. The perturbation reaches only the streams the probes drew from, not
+every driver's, so the labellings agree more than two independent draws would: the ceiling measured
+this way is an optimistic upper bound on label agreement.
+
 Storage: a counterfactual folder is an ordinary shard folder (``shard-XXXXX.npz`` scenes, readable
 by everything that reads shards) plus, per shard, ``cf-XXXXX.npz`` holding one `CounterfactualRecord`
 per scene under the scene's key prefix ``s{i:04d}/``; the index record of the shard lists it as
@@ -134,6 +152,8 @@ class InterventionConfig:
         lane_change_hold_s: the ego is held on the target lane this long, then SUMO's own lane
             choice resumes (it may change back when its route needs another lane) [s].
         placebo: add the ``PLACEBO_REMOVE`` control branch (removes the farthest probe).
+        reseed_streams: relabel under other random draws: every branch first removes all probes
+            (module docstring); no placebo branch, no bit-for-bit check of branch 0.
     """
 
     max_removals: int = 20
@@ -146,6 +166,7 @@ class InterventionConfig:
     max_probes: int = 8
     lane_change_hold_s: float = 3.0
     placebo: bool = True
+    reseed_streams: bool = False
 
 
 def _default_base() -> GenerateConfig:
@@ -168,10 +189,17 @@ class CounterfactualConfig:
     def to_json(self) -> dict[str, Any]:
         """Arguments as a JSON object (stored in the index).
 
+        ``interventions.reseed_streams`` is written only when set: folders written before the field
+        existed keep arguments equal to an ordinary run's, so that they can still be resumed (a resume
+        compares the stored arguments).
+
         Returns:
             The dict.
         """
-        return asdict(self)
+        out = asdict(self)
+        if not self.interventions.reseed_streams:
+            del out["interventions"]["reseed_streams"]
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -179,7 +207,8 @@ class CounterfactualRecord:
     """The branches of one scene. B branches, A scene agents, F future steps, P probes.
 
     Attributes:
-        kind: (B,) int64 `Intervention`; branch 0 is ``NONE`` (the factual future, re-simulated).
+        kind: (B,) int64 `Intervention`; branch 0 is ``NONE`` (the factual future, re-simulated; in a
+            ``reseed_streams`` folder the perturbed factual: no intervention, the probes removed).
         agent: (B,) int64 scene agent intervened on (0 = ego for ego plans, j for ``REMOVE``, -1
             for ``NONE`` and ``PLACEBO_REMOVE``).
         future_xy: (B, A, F, 2) float32 every agent's future centre in the branch [m] (0 where invalid).
@@ -194,7 +223,7 @@ class CounterfactualRecord:
         probe_ids: (P,) int64 SUMO ids of the probe vehicles (outside the scene, diverging routes).
         probe_distance_m: (P,) float32 their distance from the ego at the current time [m].
         probe_xy: (B, P, F, 2) float32 their futures per branch (0 where invalid).
-        probe_valid: (B, P, F) bool.
+        probe_valid: (B, P, F) bool (all False in a ``reseed_streams`` folder: the probes are removed).
         network_kind: the kind of network the scene comes from (`networks.NETWORK_KINDS`).
     """
 
@@ -332,9 +361,12 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
     variables = [tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_LANE_INDEX]
     removed = {Intervention.REMOVE: vids[plan.agent] if plan.agent >= 0 else None,
                Intervention.PLACEBO_REMOVE: probes[-1] if probes else None}.get(plan.kind)
+    perturb = probes if cfg.reseed_streams else []
     for v in tracked:
-        if v != removed:  # a subscription to a removed vehicle fails the next step
+        if v != removed and v not in perturb:  # a subscription to a removed vehicle fails the next step
             traci.vehicle.subscribe(v, variables)
+    for v in perturb:  # before the plan: the streams these vehicles drew from go to others
+        traci.vehicle.remove(v)
     ego = vids[0]
     if plan.kind == Intervention.BRAKE:
         traci.vehicle.setDecel(ego, cfg.brake_decel_mps2)
@@ -489,7 +521,8 @@ def branch_scene(traci: Any, scene: Scene, cfg: InterventionConfig, network_kind
         The scene's record.
 
     Raises:
-        BranchPointError: the no-intervention branch differs from ``scene.future_xy``.
+        BranchPointError: the no-intervention branch differs from ``scene.future_xy`` (not checked
+            with ``cfg.reseed_streams``: branch 0 is then the perturbed factual).
         RuntimeError: a scene agent is not in the simulation, or a branch failed.
     """
     assert scene.future_xy is not None and scene.future_valid is not None
@@ -512,7 +545,7 @@ def branch_scene(traci: Any, scene: Scene, cfg: InterventionConfig, network_kind
         if third is not None:
             plans.append(_Plan(third, 0))
     plans += [_Plan(Intervention.REMOVE, j) for j in range(1, min(len(vids), cfg.max_removals + 1))]
-    if probes and cfg.placebo:
+    if probes and cfg.placebo and not cfg.reseed_streams:
         plans.append(_Plan(Intervention.PLACEBO_REMOVE, -1))
     results = [_fork_branch(traci, p, vids, lengths, probes, probe_lengths, cfg, f) for p in plans]
     plans = [p for p, r in zip(plans, results, strict=True) if r["applied"]]  # infeasible plans are dropped
@@ -520,7 +553,7 @@ def branch_scene(traci: Any, scene: Scene, cfg: InterventionConfig, network_kind
     a = len(vids)
     xy = np.stack([r["xy"] for r in results])
     valid = np.stack([r["valid"] for r in results])
-    if not (np.array_equal(valid[0, :a], scene.future_valid)
+    if not cfg.reseed_streams and not (np.array_equal(valid[0, :a], scene.future_valid)
             and np.array_equal(xy[0, :a], np.where(scene.future_valid[..., None], scene.future_xy, 0.0))):
         err = float(np.abs(xy[0, :a] - scene.future_xy).max())
         raise BranchPointError(f"no-intervention branch differs from the factual future (max {err:.3g} m)")
