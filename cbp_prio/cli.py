@@ -26,6 +26,7 @@ COMMANDS: Final[dict[str, str]] = {
     "generate": "cbp_prio.sources.sumo.cli",
     "counterfactuals": "cbp_prio.causal.counterfactuals_cli",
     "causal-bench": "cbp_prio.causal.bench_cli",
+    "fit-combiner": "cbp_prio.causal.fit_combiner",
     "show": "cbp_prio.viz.cli",
     "train": "cbp_prio.model.train_cli",
     "evaluate": "cbp_prio.model.evaluate_cli",

@@ -45,12 +45,13 @@ from typing import Any, Final, Protocol
 import numpy as np
 
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDArrayInt
+from cbp_prio.combiner import COMBINER_KEY, Combiner
 from cbp_prio.config import TOP_MODES, FeatureConfig
 from cbp_prio.errors import ModelFileError
 from cbp_prio.fast_select import SELECT_KEY, FusedSelect, load_select_graph, session_options
 from cbp_prio.features import ENCODER_INPUTS, EgoFrame, SceneFeatures, build_features, stack_features
 from cbp_prio.gmm import RHO_LIMIT, TrajectoryGMM
-from cbp_prio.io_utils import sha256_bytes
+from cbp_prio.io_utils import resolve_inside, sha256_bytes
 from cbp_prio.manifest import (
     CHECKPOINT_FILE,
     ENCODER_FILE,
@@ -442,6 +443,8 @@ class Predictor:
         hidden: D.
         source: the folder loaded, or None for sessions passed in directly.
         fused: the folder's fused select graph (``graphs.select``, `cbp_prio.fast_select`), or None.
+        combiner: the folder's learned combiner (``graphs.combiner``, `cbp_prio.combiner`), or None: what
+            `cbp_prio.select`'s default strategy ranks by.
     """
 
     def __init__(
@@ -451,6 +454,7 @@ class Predictor:
         query_head: GraphSession,
         source: Path | None = None,
         fused: FusedSelect | None = None,
+        combiner: Combiner | None = None,
     ) -> None:
         """Wrap two graph sessions (normally via `load`; tests and benchmarks pass their own).
 
@@ -460,6 +464,7 @@ class Predictor:
             query_head: runs the query-head graph.
             source: where they came from, for messages.
             fused: the optional fused select graph (`cbp_prio.fast_select`), None when absent.
+            combiner: the optional learned combiner of the pair scores (`cbp_prio.combiner`).
 
         Raises:
             ModelFileError: a malformed manifest, or one that disagrees with the runtime's constants.
@@ -472,6 +477,7 @@ class Predictor:
         self._encoder = encoder
         self._query_head = query_head
         self.fused = fused
+        self.combiner = combiner
         self.feature_config: FeatureConfig = parsed.feature_config
         self.num_modes = parsed.num_modes
         self.hidden = parsed.hidden
@@ -536,7 +542,10 @@ class Predictor:
             raise ModelFileError(
                 f"{fused.where}: model version {fused.model_version!r} is not the manifest's {manifest.model_version!r}"
             )
-        predictor = cls(manifest, sessions["encoder"], sessions["query_head"], source=root, fused=fused)
+        combiner_entry = manifest.extra_graphs.get(COMBINER_KEY)
+        combiner = None if combiner_entry is None else _load_combiner(root, combiner_entry, where)
+        predictor = cls(manifest, sessions["encoder"], sessions["query_head"], source=root, fused=fused,
+                        combiner=combiner)
         if warm_up:
             predictor._warm_up()
         return predictor
@@ -604,6 +613,53 @@ class Predictor:
         inputs = stack_features([feats])
         (emb,) = self._encoder.run(list(ENCODER_OUTPUTS), {k: inputs[k] for k in ENCODER_INPUTS})
         return EncodedScene.of(scene, feats, inputs, emb)
+
+    def ego_marginal_without(self, encoded: EncodedScene, remove_index: NDArrayInt | Sequence[int]) -> TrajectoryGMM:
+        """The ego's marginal with one agent removed from the scene, for each agent asked (the removal effect).
+
+        Removing agent j deletes its row from every agent-axis input (the other agents' features are
+        ego-frame and do not depend on it), runs the encoder again and predicts the ego alone; the
+        reference is `marginal` of the ego alone on the full scene (``predict_index=[0]``), so that
+        the predicted set is the same on both sides.
+
+        Args:
+            encoded: from `encode`.
+            remove_index: (R,) agent-axis indices in [1, A) (the ego cannot be removed).
+
+        Returns:
+            Ego-frame mixtures of batch (R,), the ego's marginal without each agent (float32).
+
+        Raises:
+            SceneError: an index outside [1, A), or R = 0.
+        """
+        rows = np.asarray(remove_index, dtype=np.int64).reshape(-1)
+        if rows.size == 0 or rows.min() < 1 or rows.max() >= encoded.num_agents:
+            raise SceneError(f"remove_index: needs R >= 1 indices in [1, {encoded.num_agents}), got {rows.tolist()}")
+        agent_axis = ("agent_history", "agent_history_valid", "agent_valid", "agent_xy", "agent_heading",
+                      "agent_speed")
+        zeros = np.zeros((1, 1, self.future_steps, 2), np.float32)
+        out = []
+        for j in rows.tolist():
+            keep = np.delete(np.arange(encoded.num_agents), j)
+            inputs = {k: (np.ascontiguousarray(v[:, keep]) if k in agent_axis else v)
+                      for k, v in encoded.inputs.items() if k in (*ENCODER_INPUTS, "agent_speed")}
+            (emb,) = self._encoder.run(list(ENCODER_OUTPUTS), {k: inputs[k] for k in ENCODER_INPUTS})
+            feeds = {
+                "agent_emb": np.asarray(emb),
+                "agent_xy": inputs["agent_xy"],
+                "agent_heading": inputs["agent_heading"],
+                "agent_speed": inputs["agent_speed"],
+                "query_xy": zeros,
+                "query_agent": np.array([[MARGINAL]], np.int64),
+                "predict_index": np.zeros((1, 1), np.int64),
+                "predict_valid": np.ones((1, 1), np.float32),
+            }
+            out.append(self._query_head.run(list(QUERY_HEAD_OUTPUTS), feeds))
+        logits, means, log_sigmas, rho = (np.concatenate([o[i][0, 0] for o in out]) for i in range(4))
+        try:
+            return TrajectoryGMM(logits, means, log_sigmas, rho)
+        except ValueError as e:
+            raise SceneError(f"scene: the query head produced an invalid mixture ({e})") from e
 
     def predict_ego_frame(
         self,
@@ -834,6 +890,29 @@ class Predictor:
 
     def __repr__(self) -> str:
         return f"Predictor(model_version={self.model_version!r}, source={str(self.source)!r})"
+
+
+def _load_combiner(root: Path, entry: Mapping[str, Any], where: str) -> Combiner:
+    """The combiner a manifest lists (``graphs.combiner``: file and sha256), checked."""
+    import json
+
+    file, sha = entry.get("file"), entry.get("sha256")
+    if not isinstance(file, str) or not isinstance(sha, str) or resolve_inside(root, file) is None:
+        raise ModelFileError(f"{where}: graphs.{COMBINER_KEY} needs a sha256 and a file name inside {root}, "
+                             f"got file={file!r}, sha256={sha!r}")
+    path = root / file
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise ModelFileError(f"{path}: cannot read the combiner (graphs.{COMBINER_KEY}.file in {where}): {e}") from e
+    if sha256_bytes(data) != sha:
+        raise ModelFileError(f"{path}: sha256 does not match graphs.{COMBINER_KEY}.sha256 in {where} "
+                             "(corrupt or mismatched combiner; fit it again)")
+    try:
+        parsed = json.loads(data)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ModelFileError(f"{path}: the combiner is not JSON ({e})") from e
+    return Combiner.from_json(parsed, str(path))
 
 
 def rotate_translate(gmm: TrajectoryGMM, yaw_rad: float, origin_xy: NDArrayFloat) -> TrajectoryGMM:

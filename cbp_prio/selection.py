@@ -23,9 +23,15 @@ approximation over all F steps, and when the models folder has the fused select 
 (``stratified_cv``, 16 samples) on the staged calls. Their agreement is measured in docs/runtime.md.
 
 Strategies live in a registry (`STRATEGIES`, `register_strategy`): ``mi``, ``distance`` (the
-nearest agents now, the usual heuristic) and ``hybrid`` (agents that come within
+nearest agents now, the usual heuristic), ``hybrid`` (agents that come within
 ``SelectionConfig.hybrid_radius_m`` of the ego's most likely marginal mode at the same time step,
-closest first, then the rest by MI).
+closest first, then the rest by MI), and the two directions of influence of `cbp_prio.pair_scores`:
+``reacts`` (the largest KL of an agent's prediction given one of the ego's maneuvers, or of the
+planner's own ``plans``, from its marginal) and ``affects`` (how far removing the agent moves the ego's
+marginal, for the ``SelectionConfig.pair.removal_limit`` nearest). ``combined`` ranks by the models
+folder's learned combiner (`cbp_prio.combiner`: P(the agent reacts to or affects the ego) from ``mi``,
+both directions and the pair geometry, fitted on training-network counterfactual labels); it is the
+default (`default_strategy`) when the folder has a combiner, else ``mi`` is.
 
 Agents not valid at the current step are never selected (``invalid_ids``); agents beyond the model's
 agent cap are never seen (``dropped_ids``). An ego-only scene returns an empty selection without
@@ -59,20 +65,25 @@ from cbp_prio.interactivity import (
     mutual_information,
     query_mixture,
 )
+from cbp_prio.pair_scores import PairScoreConfig, PairSignals, pair_signals
 from cbp_prio.runtime import EncodedScene, Predictor, check_trajectories
 from cbp_prio.scene import Scene, SceneError
 
 TIMING_KEYS: Final = (
-    "features", "encode", "fused", "ego_marginal", "conditionals", "mi", "final", "context", "total"
+    "features", "encode", "fused", "ego_marginal", "conditionals", "mi", "signals", "final", "context", "total"
 )
 """Keys of `Selection.timings_ms`: ``features`` the numpy features (`Predictor.features`), ``encode`` the
 encoder graph and its inputs (with the fused graph: only its inputs), ``fused`` the one run of the fused
-graph; stages a call does not run are 0."""
-ROW_KEYS: Final = ("ego_marginal", "conditionals", "final", "context")
-"""Keys of `Selection.query_rows` (``context``: the extra call of `SelectionConfig.context_marginals`)."""
-DEFAULT_STRATEGY: Final = "mi"
-"""The strategy `select` uses unless told otherwise."""
-FUSED_STRATEGIES: Final = ("mi", "hybrid")
+graph, ``signals`` the pair scores of `cbp_prio.pair_scores` (plan KLs and removals); stages a call does not
+run are 0."""
+ROW_KEYS: Final = ("ego_marginal", "conditionals", "plans", "removals", "final", "context")
+"""Keys of `Selection.query_rows` (``plans``: the plan-conditional rows of the pair scores, ``removals``: one
+encoder run and one ego row per removed agent; ``context``: the extra call of
+`SelectionConfig.context_marginals`)."""
+DEFAULT_STRATEGY: Final = "combined"
+"""The strategy `select` uses unless told otherwise, when the models folder has a combiner (else ``"mi"``:
+`default_strategy`)."""
+FUSED_STRATEGIES: Final = ("mi", "hybrid", "combined")
 """Strategies the fused select graph serves (`SelectionConfig.fast`)."""
 
 
@@ -107,6 +118,14 @@ class SelectionConfig:
             1: all F steps). A KL over a subset of the steps is the KL of the step marginals, a lower
             bound of the full one, and ranks alike (measured: docs/runtime.md); the fused graph serves
             the stride its metadata records. The reference ignores it (all steps).
+        pair: the knobs of the pair scores behind ``reacts``, ``affects`` and ``combined``
+            (`cbp_prio.pair_scores.PairScoreConfig`: maneuvers, KL stride, how many nearest agents are
+            removed).
+        combined_removals: ``combined`` also computes the removal effect (``pair.removal_limit`` encoder
+            runs). Off by default: in the combiner's cross-validation on training networks the removal
+            inputs added nothing (``reports/causal/combiner_fit.json``, ablation ``without_removal``), and
+            the combiner is fitted with them at 0 (`cbp_prio.causal.fit_combiner`). The ``affects``
+            strategy always computes it.
 
     Raises:
         ValueError: an unknown ``estimator`` or ``mi_reference``, or counts below 1.
@@ -120,6 +139,8 @@ class SelectionConfig:
     context_marginals: bool = False
     mi_reference: str = MI_REFERENCE
     kl_stride: int = FAST_KL_STRIDE
+    pair: PairScoreConfig = field(default_factory=PairScoreConfig)
+    combined_removals: bool = False
 
     def __post_init__(self) -> None:
         if self.estimator not in ESTIMATORS:
@@ -234,7 +255,11 @@ class _Context:
         timings: dict[str, float],
         marginal: TrajectoryGMM | None = None,
         mi: NDArrayFloat | None = None,
+        plans_xy_ego: NDArrayFloat | None = None,
     ) -> None:
+        self.plans_xy_ego = plans_xy_ego  # the planner's own ego plans (ego frame), None: the maneuvers
+        self._signals: PairSignals | None = None
+        self._with_removal = False
         self.predictor = predictor
         self.encoded = encoded
         self.config = config
@@ -266,6 +291,22 @@ class _Context:
             self.timings["ego_marginal"] += _ms(t0)
             self.rows["ego_marginal"] += self.encoded.num_agents
         return self._marginal
+
+    def signals(self, with_removal: bool = True) -> PairSignals:
+        """Both directions of influence and the pair geometry of every candidate (`cbp_prio.pair_scores`).
+
+        Args:
+            with_removal: the removal effect is needed (else it is 0 and no extra encoder runs).
+        """
+        if self._signals is None or (with_removal and not self._with_removal):
+            t0 = time.perf_counter()
+            sig = pair_signals(self.predictor, self.encoded, self.config.pair, self.plans_xy_ego, with_removal)
+            self.timings["signals"] += _ms(t0)
+            self.rows["plans"] += (1 + len(sig.plan_names)) * len(self.candidates)
+            if with_removal:
+                self.rows["removals"] += min(self.config.pair.removal_limit, len(self.candidates))
+            self._signals, self._with_removal = sig, with_removal
+        return self._signals
 
     def mutual_information(self) -> NDArrayFloat:
         """(C,) MI between the ego's and each candidate's future [nats]."""
@@ -326,6 +367,46 @@ def _mi_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
     return _rank(mi, ctx.distance_m()), mi
 
 
+@register_strategy("reacts")
+def _reacts_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
+    score = ctx.signals(with_removal=False).reacts
+    return _rank(score, ctx.distance_m()), score
+
+
+@register_strategy("affects")
+def _affects_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
+    score = ctx.signals().affects
+    return _rank(score, ctx.distance_m()), score
+
+
+@register_strategy("combined")
+def _combined_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
+    combiner = ctx.predictor.combiner
+    if combiner is None:
+        raise ValueError("strategy 'combined' needs a models folder with a combiner (graphs.combiner; "
+                         "`cbp-prio fit-combiner`); this one has none: use 'mi'")
+    sig = ctx.signals(with_removal=ctx.config.combined_removals)
+    score = combiner.logit(combined_inputs(ctx.mutual_information(), sig))
+    return _rank(score, ctx.distance_m()), score
+
+
+def combined_inputs(mi: NDArrayFloat, sig: PairSignals) -> dict[str, NDArrayFloat]:
+    """The combiner's per-candidate inputs (`cbp_prio.combiner.design_matrix`) from the MI and the pair scores.
+
+    Args:
+        mi: (C,) ``mi`` scores [nats].
+        sig: the pair scores of the same candidates.
+
+    Returns:
+        Name -> (C,) arrays.
+    """
+    out: dict[str, NDArrayFloat] = {"mi": mi, "reacts": sig.reacts, "affects": sig.affects,
+                                    "affects_shift_m": sig.affects_shift_m, **sig.geometry}
+    for k, name in enumerate(sig.plan_names):
+        out[f"kl_{name}"] = sig.plan_kl[k]
+    return out
+
+
 @register_strategy("distance")
 def _distance_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
     d = ctx.distance_m()
@@ -368,20 +449,26 @@ def select(
     scene: Scene,
     budget: int,
     *,
-    strategy: str = DEFAULT_STRATEGY,
+    strategy: str | None = None,
     predictor: Predictor | None = None,
     seed: int = 0,
     config: SelectionConfig = SelectionConfig(),
+    plans: NDArrayFloat | None = None,
 ) -> Selection:
     """Choose at most ``budget`` agents for full prediction and predict their marginals.
 
     Args:
         scene: a validated scene (ego at ``scene.ego_index``).
         budget: agents to predict at most (>= 0; the ego is never counted).
-        strategy: a key of `STRATEGIES` (``"mi"``, ``"distance"``, ``"hybrid"``).
+        strategy: a key of `STRATEGIES` (``"combined"``, ``"mi"``, ``"reacts"``, ``"affects"``,
+            ``"distance"``, ``"hybrid"``); None: `default_strategy` of the predictor (``"combined"`` when
+            its folder has a combiner, else ``"mi"``).
         predictor: the model; None uses the shipped one (`Predictor.default`, cached).
         seed: seed of the MI estimate (same scene, model and seed -> same selection).
         config: selection knobs.
+        plans: (P, F, 2) the planner's own candidate ego plans, world frame, at the model's dt: ``reacts``
+            (and with it ``combined``) then scores how much *these* plans move each agent instead of
+            the ego maneuvers; the other strategies ignore them.
 
     Returns:
         The selection; ``marginals`` is world-frame of batch (N,), aligned with ``selected_ids``.
@@ -394,11 +481,14 @@ def select(
     if not isinstance(scene, Scene):
         raise SceneError(f"scene: expected a cbp_prio.Scene, got {type(scene).__name__}")
     n_budget = _check_budget(budget)
+    pred = _predictor(predictor)
+    strategy = default_strategy(pred) if strategy is None else strategy
     try:
         strategy_fn = STRATEGIES[strategy]
     except (KeyError, TypeError):
         raise ValueError(f"unknown strategy {strategy!r}; known: {sorted(STRATEGIES)}") from None
-    pred = _predictor(predictor)
+    plans_world = None if plans is None else check_trajectories(
+        "plans", plans, pred.future_steps, origin_xy=_ego_now(scene))
     timings = dict.fromkeys(TIMING_KEYS, 0.0)
     t0 = time.perf_counter()
     feats = pred.features(scene)
@@ -434,6 +524,8 @@ def select(
         encoded, res = fused
         timings["encode"] = _ms(t0) - timings["fused"]
         ctx = _Context(pred, encoded, config, int(seed), timings, marginal=res.marginal, mi=res.scores)
+    if plans_world is not None:
+        ctx.plans_xy_ego = encoded.frame.to_ego(plans_world)
     kept_ids = encoded.ids
     order, scores = strategy_fn(ctx)
     if not np.all(np.isfinite(scores)):
@@ -463,6 +555,18 @@ def select(
         query_rows=dict(ctx.rows),
         **common,
     )
+
+
+def default_strategy(predictor: Predictor | None = None) -> str:
+    """What `select` ranks by without a ``strategy``: ``"combined"`` when the models folder has a combiner.
+
+    Args:
+        predictor: the model; None: the shipped one.
+
+    Returns:
+        `DEFAULT_STRATEGY` (``"combined"``) or ``"mi"`` for a folder without a combiner.
+    """
+    return DEFAULT_STRATEGY if _predictor(predictor).combiner is not None else "mi"
 
 
 def _context_marginals(ctx: _Context, context: NDArrayInt) -> TrajectoryGMM | None:

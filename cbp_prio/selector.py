@@ -77,7 +77,8 @@ class Selector:
     """`select` with hysteresis (the module docstring).
 
     Args:
-        strategy: the strategy passed to `select` (``"mi"``, ``"distance"``, ``"hybrid"``).
+        strategy: the strategy passed to `select` (a `cbp_prio.selection.STRATEGIES` key; None: the
+            predictor's default, `cbp_prio.selection.default_strategy`).
         predictor: the model; None uses the shipped one.
         seed: seed of the MI estimate.
         config: the `select` knobs.
@@ -86,7 +87,7 @@ class Selector:
 
     def __init__(
         self,
-        strategy: str = "mi",
+        strategy: str | None = None,
         *,
         predictor: Predictor | None = None,
         seed: int = 0,

@@ -34,6 +34,21 @@ def predictor(tiny_models: Path) -> Predictor:
     return Predictor.load(tiny_models)
 
 
+@pytest.fixture(scope="session")
+def combined_predictor(tiny_models: Path) -> Predictor:
+    """The tiny model with a combiner fitted on synthetic pair scores (the tiny folder ships none)."""
+    from cbp_prio.combiner import Combiner, design_matrix, fit_combiner
+    from cbp_prio.pair_scores import GEOMETRY_FEATURES
+
+    rng = np.random.default_rng(0)
+    n = 400
+    scores = {k: rng.normal(size=n) ** 2 for k in ("mi", "reacts", "affects", "affects_shift_m", *GEOMETRY_FEATURES)}
+    labels = scores["reacts"] + scores["affects"] > 2.0
+    pred = Predictor.load(tiny_models)
+    pred.combiner = Combiner({"either": fit_combiner(design_matrix(scores), labels, hidden=0, steps=100)})
+    return pred
+
+
 class _RaisingSession:
     def run(self, output_names: Sequence[str] | None, input_feed: Mapping[str, Any]) -> list[Any]:
         raise AssertionError("a graph was run")
@@ -57,7 +72,11 @@ def _ego_only(scene: Scene) -> Scene:
 
 # ---------------------------------------------------------------------- basics
 @pytest.mark.parametrize("strategy", sorted(STRATEGIES))
-def test_select_contract(predictor: Predictor, strategy: str) -> None:
+def test_select_contract(predictor: Predictor, combined_predictor: Predictor, strategy: str) -> None:
+    if strategy == "combined":
+        with pytest.raises(ValueError, match="needs a models folder with a combiner"):
+            cbp_prio.select(synthetic_scene(6, seed=1), 2, strategy=strategy, predictor=predictor)
+        predictor = combined_predictor
     scene = synthetic_scene(14, seed=1, num_invalid=2)
     sel = cbp_prio.select(scene, 4, strategy=strategy, predictor=predictor)
     assert isinstance(sel, Selection) and sel.strategy == strategy and sel.budget == 4
@@ -98,15 +117,19 @@ def test_distance_strategy_picks_nearest(predictor: Predictor) -> None:
 
 
 @pytest.mark.parametrize("strategy", sorted(STRATEGIES))
-def test_context_marginals_and_query_rows(predictor: Predictor, strategy: str) -> None:
-    """Context marginals come from the all-agents marginal select already made (free for mi/hybrid), world frame."""
+def test_context_marginals_and_query_rows(combined_predictor: Predictor, strategy: str) -> None:
+    """Context marginals come from the all-agents marginal select already made (free for mi/hybrid/combined),
+    world frame."""
+    predictor = combined_predictor
     scene = synthetic_scene(12, seed=31)
     sel = cbp_prio.select(scene, 3, strategy=strategy, predictor=predictor)
     enc = sel.encoded
     assert enc is not None and set(sel.query_rows) == set(ROW_KEYS)
     A, C = enc.num_agents, enc.num_agents - 1
     assert sel.query_rows["final"] == 3
-    if strategy == "distance":
+    if strategy in ("reacts", "affects"):
+        assert sel.query_rows["plans"] > 0 and sel.query_rows["conditionals"] == 0
+    if strategy in ("distance", "reacts", "affects"):
         assert sel.context_marginals is None and sel.query_rows["ego_marginal"] == 0
         forced = cbp_prio.select(
             scene, 3, strategy=strategy, predictor=predictor, config=SelectionConfig(context_marginals=True)
@@ -205,10 +228,10 @@ def test_ego_only_scene_runs_no_graph(predictor: Predictor) -> None:
     assert kl.shape == (2, 0) and ids.size == 0
 
 
-def test_invalid_agents_are_never_selected(predictor: Predictor) -> None:
+def test_invalid_agents_are_never_selected(predictor: Predictor, combined_predictor: Predictor) -> None:
     scene = synthetic_scene(12, seed=8, num_invalid=5)
     for strategy in STRATEGIES:
-        sel = cbp_prio.select(scene, 100, strategy=strategy, predictor=predictor)
+        sel = cbp_prio.select(scene, 100, strategy=strategy, predictor=combined_predictor)
         assert len(sel.invalid_ids) == 5
         assert not set(sel.invalid_ids) & (set(sel.selected_ids) | set(sel.context_ids))
     # everyone but the ego invalid now: empty selection, no graph
@@ -285,9 +308,9 @@ def test_influence_shape_and_ids(predictor: Predictor) -> None:
 
 
 # ---------------------------------------------------------------------- real scene, CLI
-def test_av2_end_to_end(predictor: Predictor, av2_scene: Scene) -> None:
+def test_av2_end_to_end(predictor: Predictor, combined_predictor: Predictor, av2_scene: Scene) -> None:
     for strategy in STRATEGIES:
-        sel = cbp_prio.select(av2_scene, 4, strategy=strategy, predictor=predictor)
+        sel = cbp_prio.select(av2_scene, 4, strategy=strategy, predictor=combined_predictor)
         assert len(sel.selected_ids) == 4 and set(sel.selected_ids) <= set(av2_scene.ids.tolist())
         assert np.isfinite(sel.marginals.means).all()
     plans = np.repeat(sel.marginals.means[:1, 0], 5, axis=0)
@@ -367,11 +390,11 @@ def random_scenes(draw: st.DrawFn) -> dict[str, Any]:
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(case=random_scenes())
-def test_random_scenes_never_crash(predictor: Predictor, case: dict[str, Any]) -> None:
+def test_random_scenes_never_crash(combined_predictor: Predictor, case: dict[str, Any]) -> None:
     budget, strategy = case.pop("budget"), case.pop("strategy")
     try:
         scene = Scene(**case)
-        sel = cbp_prio.select(scene, budget, strategy=strategy, predictor=predictor)
+        sel = cbp_prio.select(scene, budget, strategy=strategy, predictor=combined_predictor)
     except SceneError as e:
         event(f"SceneError {str(e).split(':')[0]}")
         return
@@ -380,3 +403,25 @@ def test_random_scenes_never_crash(predictor: Predictor, case: dict[str, Any]) -
     assert len(sel.selected_ids) <= budget
     assert np.isfinite(sel.marginals.means).all()
     assert not set(sel.selected_ids.tolist()) & set(sel.invalid_ids.tolist())
+
+
+def test_planner_plans_rank_reacts(combined_predictor: Predictor) -> None:
+    """``plans=`` makes ``reacts`` score the planner's own candidates (the max KL over them), world frame in."""
+    from cbp_prio.pair_scores import pair_signals
+
+    pred = combined_predictor
+    scene = synthetic_scene(12, seed=9)
+    origin = scene.history_xy[scene.ego_index, -1]
+    yaw = scene.history_heading[scene.ego_index, -1]
+    t = 0.2 * np.arange(1, 41)
+    fwd = np.array([np.cos(yaw), np.sin(yaw)])
+    plans = np.stack([origin + np.outer(v * t, fwd) for v in (0.0, 6.0, 14.0)])
+    sel = cbp_prio.select(scene, 4, strategy="reacts", predictor=pred, plans=plans)
+    enc = sel.encoded
+    assert enc is not None
+    sig = pair_signals(pred, enc, SelectionConfig().pair, enc.frame.to_ego(plans))
+    np.testing.assert_allclose([sel.scores[int(i)] for i in enc.ids[1:]], sig.plan_kl[-3:].max(axis=0))
+    plain = cbp_prio.select(scene, 4, strategy="reacts", predictor=pred)
+    assert [plain.scores[int(i)] for i in enc.ids[1:]] != [sel.scores[int(i)] for i in enc.ids[1:]]
+    with pytest.raises(SceneError, match="plans"):
+        cbp_prio.select(scene, 4, predictor=pred, plans=plans[:, :10])

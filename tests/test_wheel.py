@@ -95,7 +95,8 @@ def test_wheel_installs_and_selects_without_torch(tmp_path: Path, av2_scene: Sce
         names = z.namelist()
     tops = {n.split("/")[0] for n in names}
     assert tops == {"cbp_prio", wheel.name.split("-")[0] + "-" + wheel.name.split("-")[1] + ".dist-info"}, tops
-    assert {"cbp_prio/shipped_model/manifest.json", "cbp_prio/shipped_model/cbp_encoder.onnx"} <= set(names)
+    assert {"cbp_prio/shipped_model/manifest.json", "cbp_prio/shipped_model/cbp_encoder.onnx",
+            "cbp_prio/shipped_model/combiner.json"} <= set(names)
     assert not any(n.endswith(".pt") for n in names)
 
     python = _clean_venv(tmp_path, wheel)

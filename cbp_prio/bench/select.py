@@ -574,12 +574,13 @@ def bench_cases(
     return cases
 
 
-def _strategies(args: argparse.Namespace) -> list[str]:
-    """The default strategy, ``--strategy`` and ``--strategies`` (comma-separated), each once, in that order."""
-    from cbp_prio.selection import DEFAULT_STRATEGY, STRATEGIES
+def _strategies(args: argparse.Namespace, predictor: Any) -> list[str]:
+    """The predictor's default strategy, ``--strategy`` and ``--strategies`` (comma-separated), each once, in that
+    order."""
+    from cbp_prio.selection import STRATEGIES, default_strategy
 
     named = [s.strip() for s in (args.strategies or "").split(",") if s.strip()]
-    out = list(dict.fromkeys([DEFAULT_STRATEGY, args.strategy, *named]))
+    out = list(dict.fromkeys([default_strategy(predictor), args.strategy, *named]))
     unknown = [s for s in out if s not in STRATEGIES]
     if unknown:
         raise SystemExit(f"bench-select: unknown strategies {unknown}; known: {sorted(STRATEGIES)}")
@@ -591,7 +592,7 @@ def _run_map_cases(args: argparse.Namespace, predictors: Mapping[str, Any], resu
     from cbp_prio.io_utils import write_json_atomic
 
     first = next(iter(predictors.values()))
-    strategies = _strategies(args)
+    strategies = _strategies(args, first)
     av2 = find_av2_fixture(args.av2)
     scenes, notes = map_scenes(args.agents, args.lanes, first.feature_config, av2)
     if av2 is None:

@@ -53,7 +53,11 @@ from cbp_prio.scene import Scene
 from cbp_prio.selection import SelectionConfig, influence, select
 from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, CounterfactualRecord, Intervention
 
-STRATEGIES: Final = ("mi", "mi_mixture", "distance", "hybrid", "influence")
+STRATEGIES: Final = ("default", "combined", "mi", "mi_mixture", "reacts", "affects", "distance", "hybrid",
+                     "influence")
+"""Strategies ranked; ``default`` is whatever ``select(scene, budget)`` ranks by without options (``combined``
+with a models folder that has a combiner: then both entries hold the same ranking), ``combined`` is absent
+without a combiner."""
 LABELS: Final = ("reacts_to_ego", "affects_ego", "either")
 AT_N: Final = (1, 2, 4, 8)
 
@@ -189,12 +193,17 @@ def _strategy_orders(
     default = SelectionConfig()
     paper = replace(default, mi_reference="marginal", kl_stride=1)
     mixture = replace(default, mi_reference="query_mixture", kl_stride=1)
-    for name, strategy, config in (("mi", "mi", paper), ("mi_mixture", "mi", mixture),
-                                   ("distance", "distance", default), ("hybrid", "hybrid", default)):
+    runs: list[tuple[str, str | None, SelectionConfig]] = [
+        ("default", None, default), ("mi", "mi", paper), ("mi_mixture", "mi", mixture),
+        ("reacts", "reacts", default), ("affects", "affects", default), ("distance", "distance", default),
+        ("hybrid", "hybrid", default)]
+    for name, strategy, config in runs:
         sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed, config=config)
         pos = {int(i): k for k, i in enumerate(sel.selected_ids)}
         rank = np.asarray([pos.get(int(i), len(pos)) for i in ids], dtype=np.float64)
         orders[name] = np.lexsort((labels.distance_m[lab_idx], rank)).astype(np.int64)
+        if name == "default" and sel.strategy == "combined":
+            orders["combined"] = orders[name]
         if name.startswith("mi"):
             scores: Mapping[int, float] = sel.scores
             mi[name] = np.asarray([scores.get(int(i), np.nan) for i in ids], dtype=np.float64)
@@ -352,7 +361,7 @@ def run_bench(
     index = load_index(data_dir)  # one snapshot for every pass: a generator may still be adding shards
     total = int(sum(r["num_scenes"] for r in index["shards"]))
     total = min(total, max_scenes) if max_scenes is not None else total
-    acc = {s: {lab: _Acc() for lab in LABELS} for s in STRATEGIES}
+    acc: dict[str, dict[str, _Acc]] = {}
     by_kind: dict[str, dict[str, dict[str, _Acc]]] = {}
     pairs: list[_Pair] = []
     inv: dict[str, list[float]] = {"non_causal": [], "causal": [], "non_causal_matched": []}
@@ -375,11 +384,11 @@ def run_bench(
             for key, values in mi.items():
                 mi_values[key] += values.tolist()
             mi_labels += list(zip(lab.reacts_to_ego[lab_idx].tolist(), lab.affects_ego[lab_idx].tolist(), strict=True))
-            kind_acc = by_kind.setdefault(lab.network_kind, {s: {n: _Acc() for n in LABELS} for s in STRATEGIES})
+            kind_acc = by_kind.setdefault(lab.network_kind, {})
             for s, order in orders.items():
                 for name in LABELS:
-                    acc[s][name].add(order, getattr(lab, name)[lab_idx])
-                    kind_acc[s][name].add(order, getattr(lab, name)[lab_idx])
+                    for a in (acc, kind_acc):
+                        a.setdefault(s, {n: _Acc() for n in LABELS})[name].add(order, getattr(lab, name)[lab_idx])
         pairs += _interventional(scene, enc, predictor, record, lab, thresholds)
         ch = _invariance(scene, enc, predictor, lab, rng)
         if ch is not None:
@@ -388,9 +397,9 @@ def run_bench(
                 inv[k] += v
     bar.close()
     summary = {
-        "ranking": {s: {name: acc[s][name].summary() for name in LABELS} for s in STRATEGIES},
+        "ranking": {s: {name: acc[s][name].summary() for name in LABELS} for s in STRATEGIES if s in acc},
         "ranking_by_network_kind": {
-            kind: {s: {name: a[s][name].summary() for name in LABELS} for s in STRATEGIES}
+            kind: {s: {name: a[s][name].summary() for name in LABELS} for s in STRATEGIES if s in a}
             for kind, a in sorted(by_kind.items())
         },
         "interventional": _interventional_summary(pairs),
@@ -407,8 +416,10 @@ def run_bench(
         stats = summary["label_stats"]
         assert isinstance(stats, dict)
         stats["ceiling_auroc"], stats["ceiling"] = dict(ceiling["ceiling_auroc"]), dict(ceiling)
-    roc = {s: {name: (np.asarray(acc[s][name].pooled_scores), np.asarray(acc[s][name].pooled_labels, dtype=bool))
-               for name in LABELS} for s in STRATEGIES}
+    roc: dict[str, dict[str, tuple[NDArrayFloat, NDArrayBool]]] = {
+        s: {name: (np.asarray(acc[s][name].pooled_scores, dtype=np.float64),
+                   np.asarray(acc[s][name].pooled_labels, dtype=bool)) for name in LABELS}
+        for s in STRATEGIES if s in acc}
     shifts = np.asarray([[p.predicted_shift_m, p.simulated_shift_m] for p in pairs]).reshape(-1, 2)
     return BenchResult(summary=summary, roc=roc, shifts=shifts)
 
@@ -470,7 +481,7 @@ def write_figures(result: BenchResult, out_dir: Path, stem: str) -> list[Path]:
 
     fig, axes = new_figure(12.0, 4.0, ncols=len(LABELS))
     for ax, name in zip(axes, LABELS, strict=True):
-        for s in STRATEGIES:
+        for s in result.roc:
             scores, y = result.roc[s][name]
             fpr, tpr = _roc_curve(scores, y)
             auc = result.summary["ranking"][s][name]["pooled_auroc"]
@@ -562,11 +573,13 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
                 f"| {s} | {name} | {_f(m['auroc'])} ± {_f(m['auroc_se'])} | {_f(m['average_precision'])} ± "
                 f"{_f(m['average_precision_se'])} | {_f(m['precision_at']['1'])} | {_f(m['precision_at']['4'])} | "
                 f"{_f(m['recall_at']['4'])} | {_f(m['recall_at']['8'])} |")
+    shown = [s for s in STRATEGIES if s in summary["ranking"]]
     lines += ["", "AUROC by network kind (per scene, mean ± s.e.; scenes with both classes):", "",
-              "| network | label | " + " | ".join(STRATEGIES) + " |", "|---|---|" + "---|" * len(STRATEGIES)]
+              "| network | label | " + " | ".join(shown) + " |", "|---|---|" + "---|" * len(shown)]
     for kind, per_s in summary.get("ranking_by_network_kind", {}).items():
         for name in LABELS:
-            cells = [f"{_f(per_s[s][name]['auroc'])} ± {_f(per_s[s][name]['auroc_se'])}" for s in STRATEGIES]
+            cells = [f"{_f(per_s[s][name]['auroc'])} ± {_f(per_s[s][name]['auroc_se'])}" if s in per_s else "n/a"
+                     for s in shown]
             n = per_s["mi"][name]["scenes_auroc"]
             lines.append(f"| {kind} ({n} scenes) | {name} | " + " | ".join(cells) + " |")
     iv = summary["interventional"]

@@ -99,3 +99,16 @@ def cf_folder_reseeded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cf-bench-reseeded") / "data"
     assert generate_counterfactuals(out, cfg, workers=1, progress=False)["complete"]
     return out
+
+
+@pytest.fixture(scope="session")
+def cf_training_folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small counterfactual folder of training networks (seed 8; 8 scenes, 8 removals each): the combiner's data."""
+    pytest.importorskip("libsumo")
+    from cbp_prio.sources.sumo.counterfactual import CounterfactualConfig, generate_counterfactuals
+
+    cfg = CounterfactualConfig(base=replace(CF_FOLDER_CONFIG.base, seed=8, scenes=6, shard_size=6),
+                               interventions=replace(CF_FOLDER_CONFIG.interventions, max_removals=6))
+    out = tmp_path_factory.mktemp("cf-training") / "data"
+    assert generate_counterfactuals(out, cfg, workers=1, progress=False)["complete"]
+    return out

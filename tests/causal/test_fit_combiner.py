@@ -1,0 +1,50 @@
+"""`cbp-prio fit-combiner` and the pair table on real (tiny) SUMO counterfactual folders, tiny model."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cbp_prio
+from cbp_prio.causal.labels import iter_labels
+from cbp_prio.causal.pair_table import PairTable, build_pair_table, score_columns
+from cbp_prio.cli import main as cli_main
+from cbp_prio.runtime import Predictor
+
+
+def test_pair_table_rows_are_the_labelled_pairs(cf_training_folder: Path, tiny_model_dir: Path, tmp_path: Path) -> None:
+    pred = Predictor.load(tiny_model_dir)
+    table = build_pair_table(cf_training_folder, pred, progress=False)
+    labelled = [(n, lab) for n, (_, _, lab) in enumerate(iter_labels(cf_training_folder))]
+    assert table.values.shape == (sum(int(lab.labelled.sum()) for _, lab in labelled), len(score_columns()))
+    assert np.isfinite(table.values).all()
+    first = np.flatnonzero(table.scene == 0)
+    np.testing.assert_array_equal(table.labels["either"][first], labelled[0][1].either[labelled[0][1].labelled])
+    table.save(tmp_path / "t.npz")
+    back = PairTable.load(tmp_path / "t.npz")
+    np.testing.assert_array_equal(back.values, table.values) and back.columns == table.columns
+
+
+def test_fit_combiner_ships_a_combiner(cf_training_folder: Path, cf_folder: Path, tiny_model_dir: Path,
+                                      tmp_path: Path) -> None:
+    models = tmp_path / "models"
+    shutil.copytree(tiny_model_dir, models)
+    report = tmp_path / "fit.json"
+    args = ["fit-combiner", "--data", str(cf_training_folder), "--model", str(models), "--report", str(report),
+            "--folds", "2", "--steps", "200", "--no-progress"]
+    assert cli_main(args) == 0
+    pred = Predictor.load(models)
+    assert pred.combiner is not None and set(pred.combiner.heads) == {"reacts_to_ego", "affects_ego"}
+    fit = json.loads(report.read_text())
+    assert set(fit["ablations_auroc"]) == {"without_removal", "without_maneuvers", "geometry_only", "with_removal"}
+    assert fit["fitted_on"]["seed"] == 8 and fit["fitted_on"]["removal_inputs"] is False
+    scene = next(iter(iter_labels(cf_training_folder)))[0]
+    sel = cbp_prio.select(scene, 2, predictor=pred)
+    assert sel.strategy == "combined" and sel.query_rows["removals"] == 0
+    # never on held-out networks
+    with pytest.raises(SystemExit, match="not a training seed"):
+        cli_main([*args[:2], str(cf_folder), *args[3:]])
