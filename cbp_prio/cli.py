@@ -27,6 +27,7 @@ COMMANDS: Final[dict[str, str]] = {
     "counterfactuals": "cbp_prio.causal.counterfactuals_cli",
     "causal-bench": "cbp_prio.causal.bench_cli",
     "fit-combiner": "cbp_prio.causal.fit_combiner",
+    "fit-fast": "cbp_prio.commands.fit_fast",
     "show": "cbp_prio.viz.cli",
     "train": "cbp_prio.model.train_cli",
     "evaluate": "cbp_prio.model.evaluate_cli",

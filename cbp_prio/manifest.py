@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -787,3 +788,34 @@ def graph_path(root: Path, key: str, spec: GraphSpec, where: str) -> Path:
             f"{where}: graphs.{key}.file = {name!r} must be a file name inside the models folder {root}"
         )
     return root / name
+
+
+def add_json_part(models_dir: str | os.PathLike[str], key: str, file_name: str, obj: Mapping[str, Any]) -> Path:
+    """Write a JSON part of a models folder (a combiner, a fast scorer) and list it as ``graphs.<key>``.
+
+    The old entry is unlisted before its file is replaced, and the new one listed (with its sha256)
+    only once the file is complete, so a crash never leaves a listed file with the wrong hash.
+
+    Args:
+        models_dir: the models folder.
+        key: its key under ``graphs``.
+        file_name: a plain file name inside the folder.
+        obj: the JSON object.
+
+    Returns:
+        The file written.
+    """
+    import json
+
+    from cbp_prio.io_utils import sha256_bytes, write_bytes_atomic, write_json_atomic
+
+    root = Path(models_dir)
+    manifest_path = root / MANIFEST_FILE
+    manifest = json.loads(manifest_path.read_text())
+    if manifest["graphs"].pop(key, None) is not None:
+        write_json_atomic(manifest_path, manifest)
+    data = (json.dumps(obj, indent=1) + "\n").encode()
+    path = write_bytes_atomic(root / file_name, data)
+    manifest["graphs"][key] = {"file": file_name, "sha256": sha256_bytes(data), "bytes": len(data)}
+    write_json_atomic(manifest_path, manifest)
+    return path

@@ -48,6 +48,7 @@ from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayFloat32, NDAr
 from cbp_prio.combiner import COMBINER_KEY, Combiner
 from cbp_prio.config import TOP_MODES, FeatureConfig
 from cbp_prio.errors import ModelFileError
+from cbp_prio.fast_scorer import FAST_KEY, FastScorer
 from cbp_prio.fast_select import SELECT_KEY, FusedSelect, load_select_graph, session_options
 from cbp_prio.features import ENCODER_INPUTS, EgoFrame, SceneFeatures, build_features, stack_features
 from cbp_prio.gmm import RHO_LIMIT, TrajectoryGMM
@@ -445,6 +446,8 @@ class Predictor:
         fused: the folder's fused select graph (``graphs.select``, `cbp_prio.fast_select`), or None.
         combiner: the folder's learned combiner (``graphs.combiner``, `cbp_prio.combiner`), or None: what
             `cbp_prio.select`'s default strategy ranks by.
+        fast_scorer: the folder's distilled fast scorer (``graphs.fast_scorer``, `cbp_prio.fast_scorer`), or
+            None: what ``strategy="fast"`` ranks by.
     """
 
     def __init__(
@@ -455,6 +458,7 @@ class Predictor:
         source: Path | None = None,
         fused: FusedSelect | None = None,
         combiner: Combiner | None = None,
+        fast_scorer: FastScorer | None = None,
     ) -> None:
         """Wrap two graph sessions (normally via `load`; tests and benchmarks pass their own).
 
@@ -465,6 +469,7 @@ class Predictor:
             source: where they came from, for messages.
             fused: the optional fused select graph (`cbp_prio.fast_select`), None when absent.
             combiner: the optional learned combiner of the pair scores (`cbp_prio.combiner`).
+            fast_scorer: the optional distilled fast scorer (`cbp_prio.fast_scorer`).
 
         Raises:
             ModelFileError: a malformed manifest, or one that disagrees with the runtime's constants.
@@ -478,6 +483,7 @@ class Predictor:
         self._query_head = query_head
         self.fused = fused
         self.combiner = combiner
+        self.fast_scorer = fast_scorer
         self.feature_config: FeatureConfig = parsed.feature_config
         self.num_modes = parsed.num_modes
         self.hidden = parsed.hidden
@@ -542,10 +548,14 @@ class Predictor:
             raise ModelFileError(
                 f"{fused.where}: model version {fused.model_version!r} is not the manifest's {manifest.model_version!r}"
             )
-        combiner_entry = manifest.extra_graphs.get(COMBINER_KEY)
-        combiner = None if combiner_entry is None else _load_combiner(root, combiner_entry, where)
+        entry = manifest.extra_graphs.get(COMBINER_KEY)
+        combiner = None if entry is None else Combiner.from_json(
+            _load_json_part(root, entry, COMBINER_KEY, where), str(root / str(entry.get("file"))))
+        entry = manifest.extra_graphs.get(FAST_KEY)
+        fast = None if entry is None else FastScorer.from_json(
+            _load_json_part(root, entry, FAST_KEY, where), str(root / str(entry.get("file"))))
         predictor = cls(manifest, sessions["encoder"], sessions["query_head"], source=root, fused=fused,
-                        combiner=combiner)
+                        combiner=combiner, fast_scorer=fast)
         if warm_up:
             predictor._warm_up()
         return predictor
@@ -892,27 +902,26 @@ class Predictor:
         return f"Predictor(model_version={self.model_version!r}, source={str(self.source)!r})"
 
 
-def _load_combiner(root: Path, entry: Mapping[str, Any], where: str) -> Combiner:
-    """The combiner a manifest lists (``graphs.combiner``: file and sha256), checked."""
+def _load_json_part(root: Path, entry: Mapping[str, Any], key: str, where: str) -> Any:
+    """The parsed JSON file a manifest lists under ``graphs.<key>`` (file and sha256), checked."""
     import json
 
     file, sha = entry.get("file"), entry.get("sha256")
     if not isinstance(file, str) or not isinstance(sha, str) or resolve_inside(root, file) is None:
-        raise ModelFileError(f"{where}: graphs.{COMBINER_KEY} needs a sha256 and a file name inside {root}, "
+        raise ModelFileError(f"{where}: graphs.{key} needs a sha256 and a file name inside {root}, "
                              f"got file={file!r}, sha256={sha!r}")
     path = root / file
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise ModelFileError(f"{path}: cannot read the combiner (graphs.{COMBINER_KEY}.file in {where}): {e}") from e
+        raise ModelFileError(f"{path}: cannot read graphs.{key}.file of {where}: {e}") from e
     if sha256_bytes(data) != sha:
-        raise ModelFileError(f"{path}: sha256 does not match graphs.{COMBINER_KEY}.sha256 in {where} "
-                             "(corrupt or mismatched combiner; fit it again)")
+        raise ModelFileError(f"{path}: sha256 does not match graphs.{key}.sha256 in {where} "
+                             "(corrupt or mismatched file; fit it again)")
     try:
-        parsed = json.loads(data)
+        return json.loads(data)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ModelFileError(f"{path}: the combiner is not JSON ({e})") from e
-    return Combiner.from_json(parsed, str(path))
+        raise ModelFileError(f"{path}: graphs.{key} is not JSON ({e})") from e
 
 
 def rotate_translate(gmm: TrajectoryGMM, yaw_rad: float, origin_xy: NDArrayFloat) -> TrajectoryGMM:

@@ -28,7 +28,9 @@ nearest agents now, the usual heuristic), ``hybrid`` (agents that come within
 closest first, then the rest by MI), and the two directions of influence of `cbp_prio.pair_scores`:
 ``reacts`` (the largest KL of an agent's prediction given one of the ego's maneuvers, or of the
 planner's own ``plans``, from its marginal) and ``affects`` (how far removing the agent moves the ego's
-marginal, for the ``SelectionConfig.pair.removal_limit`` nearest). ``combined`` ranks by the models
+marginal, for the ``SelectionConfig.pair.removal_limit`` nearest). ``fast`` ranks by the folder's
+distilled fast scorer (`cbp_prio.fast_scorer`: ``combined`` predicted from the encoder's embeddings and
+the pair geometry, no conditional decoding). ``combined`` ranks by the models
 folder's learned combiner (`cbp_prio.combiner`: P(the agent reacts to or affects the ego) from ``mi``,
 both directions and the pair geometry, fitted on training-network counterfactual labels); it is the
 default (`default_strategy`) when the folder has a combiner, else ``mi`` is.
@@ -52,6 +54,7 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat, NDArrayInt
 from cbp_prio.config import FAST_KL_STRIDE, MI_REFERENCE, TOP_MODES
+from cbp_prio.fast_scorer import fast_inputs
 from cbp_prio.fast_select import KL_NAME, FusedResult
 from cbp_prio.features import SceneFeatures, stack_features
 from cbp_prio.gmm import TrajectoryGMM
@@ -65,7 +68,7 @@ from cbp_prio.interactivity import (
     mutual_information,
     query_mixture,
 )
-from cbp_prio.pair_scores import PairScoreConfig, PairSignals, pair_signals
+from cbp_prio.pair_scores import PairScoreConfig, PairSignals, pair_geometry, pair_signals
 from cbp_prio.runtime import EncodedScene, Predictor, check_trajectories
 from cbp_prio.scene import Scene, SceneError
 
@@ -387,6 +390,19 @@ def _combined_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
                          "`cbp-prio fit-combiner`); this one has none: use 'mi'")
     sig = ctx.signals(with_removal=ctx.config.combined_removals)
     score = combiner.logit(combined_inputs(ctx.mutual_information(), sig))
+    return _rank(score, ctx.distance_m()), score
+
+
+@register_strategy("fast")
+def _fast_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
+    scorer = ctx.predictor.fast_scorer
+    if scorer is None:
+        raise ValueError("strategy 'fast' needs a models folder with a fast scorer (graphs.fast_scorer; "
+                         "`cbp-prio fit-fast`); this one has none")
+    t0 = time.perf_counter()
+    x = fast_inputs(ctx.encoded.agent_emb[0], pair_geometry(ctx.encoded, ctx.candidates))
+    score = scorer.score_of(x)
+    ctx.timings["signals"] += _ms(t0)
     return _rank(score, ctx.distance_m()), score
 
 

@@ -14,7 +14,6 @@ the manifest as ``graphs.combiner`` with its sha256 (`cbp_prio.runtime.Predictor
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
@@ -150,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
     """
     from cbp_prio.causal.pair_table import PairTable, build_pair_table
     from cbp_prio.combiner import COMBINER_FILE, COMBINER_KEY, INPUTS, design_matrix
-    from cbp_prio.io_utils import json_safe, sha256_bytes, write_bytes_atomic, write_json_atomic
+    from cbp_prio.io_utils import json_safe, write_json_atomic
+    from cbp_prio.manifest import add_json_part
     from cbp_prio.runtime import Predictor
     from cbp_prio.selection import SelectionConfig
     from cbp_prio.sources.shards import load_index
@@ -194,17 +194,11 @@ def run(args: argparse.Namespace) -> int:
     fitted_on = {"data": str(args.data), "seed": seed, "rows": int(x.shape[0]),
                  "scenes": int(np.unique(table.scene).size), "rule": args.rule, "hidden": args.hidden,
                  "removal_inputs": removals,
+                 "shards": [int(r["shard"]) for r in index["shards"]], "folder_complete": bool(index.get("complete")),
                  "l2": args.l2, "steps": args.steps, "model_version": predictor.model_version}
     combiner = fit_heads(x, labels, *knobs, fitted_on=fitted_on)
-    data = (json.dumps(combiner.to_json(), indent=1) + "\n").encode()
     root = Path(args.model)
-    manifest_path = root / "manifest.json"
-    manifest = json.loads(manifest_path.read_text())
-    if manifest["graphs"].pop(COMBINER_KEY, None) is not None:  # unlist the old file before replacing it
-        write_json_atomic(manifest_path, manifest)
-    write_bytes_atomic(root / COMBINER_FILE, data)
-    manifest["graphs"][COMBINER_KEY] = {"file": COMBINER_FILE, "sha256": sha256_bytes(data), "bytes": len(data)}
-    write_json_atomic(manifest_path, manifest)
+    add_json_part(root, COMBINER_KEY, COMBINER_FILE, combiner.to_json())
     Predictor.load(root)  # the folder loads with the new combiner (sha256, shapes)
     report: dict[str, Any] = {"fitted_on": fitted_on, "inputs": list(INPUTS),
                               "label_rates": {k: float(v.mean()) for k, v in labels.items()},

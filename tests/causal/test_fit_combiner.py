@@ -48,3 +48,24 @@ def test_fit_combiner_ships_a_combiner(cf_training_folder: Path, cf_folder: Path
     # never on held-out networks
     with pytest.raises(SystemExit, match="not a training seed"):
         cli_main([*args[:2], str(cf_folder), *args[3:]])
+
+
+def test_fit_fast_distils_the_default(cf_training_folder: Path, cf_folder: Path, tiny_model_dir: Path,
+                                      tmp_path: Path) -> None:
+    models = tmp_path / "models"
+    shutil.copytree(tiny_model_dir, models)
+    assert cli_main(["fit-combiner", "--data", str(cf_training_folder), "--model", str(models), "--report",
+                     str(tmp_path / "c.json"), "--folds", "2", "--steps", "100", "--no-progress"]) == 0
+    args = ["fit-fast", "--data", str(cf_training_folder), "--model", str(models), "--report",
+            str(tmp_path / "f.json"), "--hidden", "8", "4", "--steps", "100", "--val-fraction", "0.34",
+            "--no-progress"]
+    assert cli_main(args) == 0
+    report = json.loads((tmp_path / "f.json").read_text())
+    assert report["fitted_on"]["teacher"] == "combined" and report["validation"]["scenes"] == 2
+    assert -1.0 <= report["validation"]["spearman"] <= 1.0
+    pred = Predictor.load(models)
+    assert pred.fast_scorer is not None
+    scene = next(iter(iter_labels(cf_training_folder)))[0]
+    assert cbp_prio.select(scene, 2, strategy="fast", predictor=pred).strategy == "fast"
+    with pytest.raises(SystemExit, match="not a training seed"):
+        cli_main([*args[:2], str(cf_folder), *args[3:]])
