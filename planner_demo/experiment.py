@@ -70,7 +70,7 @@ from planner_demo.stateful import SELECTORS, STATEFUL_SUFFIX, base_strategy, pro
 
 DEFAULT_STRATEGIES: Final = ("mi", "distance", "hybrid", "all", "cheap")
 DEFAULT_BUDGETS: Final = ("0", "1", "2", "4", "8", "all")
-SELECTION_STRATEGIES: Final = frozenset({"mi", "distance", "hybrid"})
+SELECTION_STRATEGIES: Final = frozenset({"mi", "distance", "hybrid", "combined", "combined-plans", "fast"})
 """Strategies that choose the top tier by a score (budget 0 = ``cheap``, budget all = ``all``); their
 ``_stateful`` variants alike."""
 DEFAULT_OUT: Final = {"easy": Path("reports/planner"), "hard": Path("reports/planner/hard")}

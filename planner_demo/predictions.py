@@ -23,8 +23,9 @@ never matches strategy strings:
   the means of ``cbp_prio.metrics.constant_velocity_gmm``, with a covariance aligned with the velocity
   (along-track sigma ``0.5 + 0.5 t`` m, cross-track ``0.3 + 0.1 t`` m: a car keeps its lane far
   better than its speed);
-- ``distance``, ``mi``, ``hybrid``: ``cbp_prio.select`` with that strategy, then
-  ``cbp_prio.predict_conditional`` for all candidate plans in one batched call;
+- ``distance``, ``mi``, ``hybrid``, ``combined``, ``fast``: ``cbp_prio.select`` with that strategy, then
+  ``cbp_prio.predict_conditional`` for all candidate plans in one batched call; ``combined-plans`` is
+  ``combined`` ranking by the planner's own candidate plans (``select(..., plans=)``);
 - ``all``: every agent the model sees predicted conditionally (budget ignored);
 - ``cheap``: the cheap tier only (no conditional prediction, budget ignored): the baseline of budget 0.
 
@@ -432,6 +433,8 @@ class CbpProvider:
         cheap_only: ignore the budget and predict no agent conditionally (the budget-0 baseline).
         cheap: the cheap tier of the agents not predicted conditionally (`CHEAP_TIERS`).
         name: the registry name.
+        use_plans: pass the planner's candidate plans to ``cbp_prio.select`` (``plans=``), so that a
+            plan-aware strategy (``reacts``, ``combined``) ranks the agents by how much *these* plans move them.
     """
 
     strategy: str
@@ -439,6 +442,7 @@ class CbpProvider:
     cheap_only: bool = False
     cheap: str = DEFAULT_CHEAP_TIER
     name: str = ""
+    use_plans: bool = False
 
     def __post_init__(self) -> None:
         if self.cheap not in CHEAP_TIERS:
@@ -454,10 +458,16 @@ class CbpProvider:
             self._predict_conditional = cbp_prio.predict_conditional
             self._predictor = Predictor.default()
             self.version = f"{self._predictor.model_version}"
-            if self.strategy in ("mi", "hybrid") and not (self.predict_all or self.cheap_only):
+            if self.strategy in ("mi", "hybrid", "combined") and not (self.predict_all or self.cheap_only):
                 # the MI's settings decide the selection too: episodes of another MI are not reused
                 c = self._config
                 self.version += f"+mi={c.mi_reference},top{c.top_modes},kl{c.kl_stride}"
+            for key in ("combiner", "fast_scorer"):  # so are the learned parts the strategy ranks by
+                entry = self._predictor.manifest.extra_graphs.get(key)
+                if self.strategy in ("combined", "fast") and entry is not None:
+                    self.version += f"+{key}={str(entry.get('sha256', ''))[:12]}"
+            if self.use_plans:
+                self.version += "+plans"
         except Exception as exc:  # noqa: BLE001 - any missing piece makes the strategy unavailable
             raise ProviderUnavailableError(
                 f"strategy {self.name or self.strategy!r} needs cbp_prio.select and "
@@ -484,8 +494,9 @@ class CbpProvider:
         """
         future_steps = int(ego_plans.shape[1])
         t0 = time.perf_counter()
+        plans = np.asarray(ego_plans, dtype=np.float64) if self.use_plans else None
         selection = self._select(scene, self._budget(scene, budget), strategy=self.strategy,
-                                 predictor=self._predictor, config=self._config)
+                                 predictor=self._predictor, config=self._config, plans=plans)
         t1 = time.perf_counter()
         ids = np.asarray(selection.selected_ids, dtype=np.int64)
         scores = {int(k): float(v) for k, v in dict(selection.scores).items()}
@@ -527,6 +538,21 @@ def _distance_provider(cheap: str) -> PredictionProvider:
 @register_provider("hybrid")
 def _hybrid_provider(cheap: str) -> PredictionProvider:
     return CbpProvider(strategy="hybrid", cheap=cheap, name="hybrid")
+
+
+@register_provider("combined")
+def _combined_provider(cheap: str) -> PredictionProvider:
+    return CbpProvider(strategy="combined", cheap=cheap, name="combined")
+
+
+@register_provider("combined-plans")
+def _combined_plans_provider(cheap: str) -> PredictionProvider:
+    return CbpProvider(strategy="combined", cheap=cheap, name="combined-plans", use_plans=True)
+
+
+@register_provider("fast")
+def _fast_provider(cheap: str) -> PredictionProvider:
+    return CbpProvider(strategy="fast", cheap=cheap, name="fast")
 
 
 @register_provider("all")

@@ -22,7 +22,7 @@ STATEFUL_SUFFIX: Final = "_stateful"
 """Suffix of a stateful strategy's name."""
 SELECTORS: Final = ("stateless", "stateful")
 """Values of the command lines' ``--selector``."""
-STATEFUL_BASES: Final = ("mi", "distance", "hybrid")
+STATEFUL_BASES: Final = ("mi", "distance", "hybrid", "combined")
 """Strategies that have a stateful variant."""
 
 

@@ -5,7 +5,8 @@ scene, with the labels of `cbp_prio.causal.labels` on the *labelled pairs* (ego,
 removal branch, that the model keeps):
 
 - ``ranking`` (and ``ranking_by_network_kind``, the same per network kind): each strategy orders
-  the labelled agents: ``mi``, ``distance``, ``hybrid`` (the
+  the labelled agents: ``default`` (what ``select(scene, budget)`` ranks by without options),
+  ``combined``, ``fast``, ``mi``, ``reacts``, ``affects``, ``distance``, ``hybrid`` (the
   orders of `cbp_prio.select` with a budget covering every agent) and ``influence`` (the KL of
   `cbp_prio.influence` of each agent, averaged over the scene's simulated ego plans, ties broken by
   distance). Against each label (``reacts_to_ego``, ``affects_ego``, ``either``): AUROC and average
@@ -53,11 +54,11 @@ from cbp_prio.scene import Scene
 from cbp_prio.selection import SelectionConfig, influence, select
 from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, CounterfactualRecord, Intervention
 
-STRATEGIES: Final = ("default", "combined", "mi", "mi_mixture", "reacts", "affects", "distance", "hybrid",
+STRATEGIES: Final = ("default", "combined", "fast", "mi", "mi_mixture", "reacts", "affects", "distance", "hybrid",
                      "influence")
 """Strategies ranked; ``default`` is whatever ``select(scene, budget)`` ranks by without options (``combined``
 with a models folder that has a combiner: then both entries hold the same ranking), ``combined`` is absent
-without a combiner."""
+without a combiner, ``fast`` without a fast scorer."""
 LABELS: Final = ("reacts_to_ego", "affects_ego", "either")
 AT_N: Final = (1, 2, 4, 8)
 
@@ -197,6 +198,8 @@ def _strategy_orders(
         ("default", None, default), ("mi", "mi", paper), ("mi_mixture", "mi", mixture),
         ("reacts", "reacts", default), ("affects", "affects", default), ("distance", "distance", default),
         ("hybrid", "hybrid", default)]
+    if predictor.fast_scorer is not None:
+        runs.append(("fast", "fast", default))
     for name, strategy, config in runs:
         sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed, config=config)
         pos = {int(i): k for k, i in enumerate(sel.selected_ids)}

@@ -56,7 +56,7 @@ def test_follow_profile_stays_behind_leader(highway_graph: LaneGraph, ego_on_m0:
 
 
 def test_registry_and_cv_provider(make_scene: Fixture, ego_on_m0: Fixture) -> None:
-    assert {"mi", "distance", "hybrid", "all", "cheap", "cv"} <= set(PROVIDERS)
+    assert {"mi", "distance", "hybrid", "all", "cheap", "cv", "combined", "combined-plans", "fast"} <= set(PROVIDERS)
     with pytest.raises(KeyError, match="known"):
         make_provider("nope")
     with pytest.raises(ValueError, match="cheap tier"):
@@ -88,7 +88,7 @@ def test_model_providers_unavailable_without_model() -> None:
         assert provider.name == "mi"
 
 
-@pytest.mark.parametrize("strategy", ["mi", "distance", "cheap"])
+@pytest.mark.parametrize("strategy", ["mi", "distance", "cheap", "combined", "combined-plans"])
 def test_model_providers_cover_every_observed_agent(make_scene: Fixture, strategy: str) -> None:
     """Top tier conditional (P x N rows), the model's marginal for the context, constant velocity for
     agents beyond the model's agent cap: together every agent valid now, each exactly once."""
