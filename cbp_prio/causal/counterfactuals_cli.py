@@ -1,4 +1,4 @@
-"""``cbp-prio counterfactuals``: SUMO scenes with counterfactual branches (ego plans, agent removals) and labels."""
+"""``cbp-prio counterfactuals``: SUMO scenes with counterfactual branches (ego and agent plans, removals) and labels."""
 
 from __future__ import annotations
 
@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--egos-per-cut", type=int, default=4, help="egos cut at one time step of a simulation")
     parser.add_argument("--removals", type=int, default=20, help="REMOVE branches: the agents nearest the ego")
     parser.add_argument("--no-ego-plans", action="store_true", help="skip the ego plans (brake, accelerate, ...)")
+    parser.add_argument("--agent-plans", type=int, default=0,
+                        help="agent plans (brake, accelerate, lane change) for this many vehicles nearest the ego, "
+                             "the ego SUMO-driven: the ego's reaction to an agent's plan, as labels and training data")
     parser.add_argument("--reseed-streams", action="store_true",
                         help="relabel the same scenes under other random draws (every branch first removes the far "
                              "probe vehicles, which perturbs SUMO's shared random streams; no placebo, no bit-for-bit "
@@ -58,14 +61,16 @@ def run(args: argparse.Namespace) -> int:
     from cbp_prio.sources.sumo.generate import TEST_SEED_MIN, GenerateConfig, run_rate
     from cbp_prio.sources.sumo.scenes import CutConfig
 
-    if args.scenes <= 0 or args.shard_size <= 0 or args.seed < 0 or args.removals < 0 or args.egos_per_cut <= 0:
-        raise SystemExit("--scenes, --shard-size, --egos-per-cut must be positive; --seed, --removals >= 0")
+    if (args.scenes <= 0 or args.shard_size <= 0 or args.seed < 0 or args.removals < 0 or args.egos_per_cut <= 0
+            or args.agent_plans < 0):
+        raise SystemExit("--scenes, --shard-size, --egos-per-cut must be positive; --seed, --removals, --agent-plans "
+                         ">= 0")
     role = "held-out" if args.seed >= TEST_SEED_MIN else "training"
     base = GenerateConfig(scenes=args.scenes, seed=args.seed, shard_size=args.shard_size,
                           cut=CutConfig(egos_per_cut=args.egos_per_cut))
     cfg = CounterfactualConfig(base=base, interventions=replace(
         InterventionConfig(), max_removals=args.removals, ego_plans=not args.no_ego_plans,
-        reseed_streams=args.reseed_streams))
+        reseed_streams=args.reseed_streams, agent_plans=args.agent_plans))
     mode = ", random streams perturbed (relabelling)" if args.reseed_streams else ""
     print(f"counterfactual {role} scenes: {args.scenes} into {args.out} (seed {args.seed}, "
           f"{args.workers} workers, executor {args.executor}{mode})")

@@ -12,6 +12,10 @@ For a scene and its counterfactual branches (`counterfactual.CounterfactualRecor
   junction) displaces j by more than ``reacts_m`` (default 1 m).
 - agent j **affects the ego** if removing j displaces the ego by more than ``affects_m`` (default 1 m).
 - **either**: reacts or affects.
+- agent j **affects the ego by its plan** if one of j's own exogenous plans (agent brake, accelerate,
+  lane change, in a folder made with ``--agent-plans``; the ego SUMO-driven) displaces the ego by more
+  than ``affects_m``: the second direction of influence measured the way the model is queried for
+  it (the ego's conditional given j's future), defined for the agents that have agent plans.
 
 Labels are defined for the agents that have a removal branch (the up to 20 agents nearest the ego,
 ego excluded): the *labelled pairs* (ego, j). Both thresholds are CLI options
@@ -35,7 +39,13 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
 from cbp_prio.scene import Scene
-from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, CounterfactualRecord, Intervention, iter_counterfactuals
+from cbp_prio.sources.sumo.counterfactual import (
+    AGENT_PLANS,
+    EGO_PLANS,
+    CounterfactualRecord,
+    Intervention,
+    iter_counterfactuals,
+)
 
 DISTANCE_BANDS_M: Final = (0.0, 10.0, 20.0, 30.0, 50.0, 100.0, float("inf"))
 """Edges of the distance bands (ego to agent at the current time) of the label statistics."""
@@ -125,6 +135,10 @@ class SceneLabels:
         probe_reacts: (P,) bool a probe moved more than ``reacts_m`` under some ego plan.
         probe_distance_m: (P,) [m].
         network_kind: network kind of the scene.
+        agent_plan_displacement_m: (A,) the ego's largest displacement over the agent's own plans
+            (agent brake, accelerate, lane change) [m]; NaN where the agent has none (a folder made
+            without ``--agent-plans``: NaN throughout) or no step is comparable.
+        affects_by_plan: (A,) bool ``agent_plan_displacement_m`` > ``affects_m``.
     """
 
     labelled: NDArrayBool
@@ -141,6 +155,8 @@ class SceneLabels:
     probe_reacts: NDArrayBool
     probe_distance_m: NDArrayFloat
     network_kind: str
+    agent_plan_displacement_m: NDArrayFloat
+    affects_by_plan: NDArrayBool
 
 
 def scene_labels(scene: Scene, record: CounterfactualRecord,
@@ -176,6 +192,9 @@ def scene_labels(scene: Scene, record: CounterfactualRecord,
     labelled[scene.ego_index] = False
     reacts = labelled & (np.nan_to_num(reacts_disp, nan=0.0) > thresholds.reacts_m)
     affects = labelled & (np.nan_to_num(affects_disp, nan=0.0) > thresholds.affects_m)
+    agent_plan = np.flatnonzero(np.isin(kinds, [int(k) for k in AGENT_PLANS]))
+    agent_plan_disp = np.full(a, np.nan)
+    np.fmax.at(agent_plan_disp, record.agent[agent_plan], disp[agent_plan, scene.ego_index])  # NaN-ignoring max
     placebo = np.flatnonzero(kinds == int(Intervention.PLACEBO_REMOVE))
     placebo_disp = disp[placebo[0]] if placebo.size else np.full(a, np.nan)
     # probes: branch 0 is the factual re-run
@@ -200,6 +219,8 @@ def scene_labels(scene: Scene, record: CounterfactualRecord,
         probe_reacts=probe_reacts,
         probe_distance_m=record.probe_distance_m.astype(np.float64),
         network_kind=record.network_kind,
+        agent_plan_displacement_m=agent_plan_disp,
+        affects_by_plan=np.nan_to_num(agent_plan_disp, nan=0.0) > thresholds.affects_m,
     )
 
 
@@ -240,7 +261,9 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
         labelled agents each plan moves), ``sanity`` (``follower_brake_react_fraction``,
         ``far_probe_react_fraction`` (over the probes present in branch 0: none in a folder made
         with ``--reseed-streams``, which removes them), ``placebo_moved_fraction``, each with its count),
-        ``thresholds``, ``rate_scenes_per_min``.
+        ``thresholds``, ``rate_scenes_per_min``, ``agent_plan_agents`` (agents with agent plans, 0
+        in a folder made without ``--agent-plans``) and ``affects_by_plan_fraction`` (of them, those
+        whose plans move the ego by more than ``affects_m``).
     """
     from cbp_prio.sources.shards import load_index
     from cbp_prio.sources.sumo.generate import run_rate
@@ -251,6 +274,7 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
     follower = [0, 0]
     probes = [0, 0]
     placebo = [0, 0]
+    by_plan = [0, 0]  # agents with agent plans, of them affecting the ego by their plan
     scenes = 0
     edges = np.asarray(DISTANCE_BANDS_M)
     index = load_index(data_dir) if index is None else index
@@ -284,6 +308,9 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
         pl = lab.placebo_displacement_m[m]
         placebo[0] += int(np.isfinite(pl).sum())
         placebo[1] += int((np.nan_to_num(pl, nan=0.0) > thresholds.reacts_m).sum())
+        with_plans = np.isfinite(lab.agent_plan_displacement_m)
+        by_plan[0] += int(with_plans.sum())
+        by_plan[1] += int(lab.affects_by_plan[with_plans].sum())
         present = record.probe_valid[0].any(axis=-1)
         probes[0] += int(present.sum())
         probes[1] += int(lab.probe_reacts[present].sum())
@@ -314,6 +341,8 @@ def label_stats(data_dir: str | os.PathLike[str], thresholds: LabelThresholds = 
         },
         "thresholds": {"reacts_m": thresholds.reacts_m, "affects_m": thresholds.affects_m},
         "rate_scenes_per_min": run_rate(dict(index)),
+        "agent_plan_agents": by_plan[0],
+        "affects_by_plan_fraction": _frac(by_plan[1], by_plan[0]),
     }
 
 
@@ -355,6 +384,9 @@ def format_label_stats(stats: dict[str, Any]) -> str:
     if s["placebo_cases"]:
         lines.append(f"  noise floor: removing a far probe (placebo) moves {s['placebo_moved_fraction']:.3f} of "
                      f"{s['placebo_cases']} labelled agents by more than the reacts threshold")
+    if stats.get("agent_plan_agents"):
+        lines.append(f"  agent plans: {stats['affects_by_plan_fraction']:.3f} of {stats['agent_plan_agents']} agents "
+                     f"move the ego by more than the affects threshold with one of their plans")
     ceiling = stats.get("ceiling")
     if ceiling is not None:
         auc, se = ceiling["ceiling_auroc"], ceiling["ceiling_auroc_se"]

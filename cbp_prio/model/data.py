@@ -25,6 +25,13 @@ Hashing runs at ~0.8 GB/s here (a 9 MB shard of 500 SUMO scenes in 11 ms); the c
 saves on every start. An index without sha256 (a folder written by hand) keys the cache by the
 shards' own sha256, computed on every load.
 
+Designated query agent. A shard whose index record lists ``query_index`` (one scene agent index per
+scene: the agent whose future is an exogenous plan, e.g. agent j's own plan in the branch scenes of
+`cbp_prio.model.interventional` with ``agent_plans``) gets a ``query_agent`` array: per scene the
+feature index of that agent, -1 where the features do not keep it. Scenes of the other shards of
+such a folder get 0 (the ego); a folder without ``query_index`` has no such array, and its cache is
+the one it always was. `sample_batch` queries the designated agent where it would query the ego.
+
 Shapes: S scenes, A agents (padded), H history, L lanes, P points, F future steps, B batch,
 N targets per sample.
 """
@@ -64,6 +71,8 @@ TRAIN_MAX_LANES = 64
 CACHE_FORMAT: Final = 2
 """Version of the cache layout (bumped when the same shards would give other arrays or files)."""
 CACHE_MANIFEST: Final = "cache.json"
+QUERY_KEY: Final = "query_agent"
+"""Cached (S,) int64 feature index of each scene's designated query agent (module docstring)."""
 Verify = Literal["fast", "full"]
 """``fast``: trust a file whose size and mtime are those recorded at write time; ``full``: hash every file."""
 
@@ -114,6 +123,8 @@ def _build_one(args: tuple[str, str, FeatureConfig, dict[str, Any]]) -> str:
     feats = [build_features(s, features) for s in scenes]
     arrays = stack_features(feats, num_agents=TRAIN_MAX_AGENTS, num_lanes=TRAIN_MAX_LANES)
     compact = {k: v.astype(_COMPACT.get(k, v.dtype)) for k, v in arrays.items()}
+    if record.get("query_index") is not None:
+        compact[QUERY_KEY] = _designated(feats, record["query_index"], shard)
     for key, value in compact.items():
         if value.dtype.kind == "f" and not np.isfinite(value).all():
             raise FeatureCacheError(
@@ -125,18 +136,38 @@ def _build_one(args: tuple[str, str, FeatureConfig, dict[str, Any]]) -> str:
     return out
 
 
+def _designated(feats: Sequence[Any], query_index: Sequence[int], shard: str) -> np.ndarray:
+    """(S,) int64 feature index of each scene's ``query_index`` agent (-1 where the features drop it)."""
+    if len(query_index) != len(feats):
+        raise FeatureCacheError(f"{shard}: query_index lists {len(query_index)} agents for {len(feats)} scenes")
+    out = np.full(len(feats), -1, np.int64)
+    for s, (f, j) in enumerate(zip(feats, query_index, strict=True)):
+        hit = np.flatnonzero(f.agent_index[:TRAIN_MAX_AGENTS] == int(j))
+        if hit.size:
+            out[s] = hit[0]
+    return out
+
+
 def _merge(parts: Sequence[Path], merged: Path, manifest: dict[str, Any]) -> None:
     """Concatenate per-shard caches into one ``.npy`` per array (memory-mapped by every reader).
 
     Written key by key into a temp folder that is renamed at the end, so a reader never sees a
     partial merge; several training processes then share one copy in the page cache. Each array's
-    sha256, size and mtime go into ``cache.json`` (written last).
+    sha256, size and mtime go into ``cache.json`` (written last). Where some parts have a designated
+    query agent (`QUERY_KEY`), the scenes of the others get the ego (0).
     """
     with atomic_directory(merged) as tmp:
+        names = [set(_read_part(part)) for part in parts]
         keys = list(_read_part(parts[0]))
+        if any(QUERY_KEY in n for n in names) and QUERY_KEY not in keys:
+            keys.append(QUERY_KEY)
         arrays: dict[str, Any] = {}
         for key in keys:
-            chunks = [_read_part(part, key)[key] for part in parts]
+            chunks = [
+                _read_part(part, key)[key] if key in n
+                else np.zeros(_read_part(part, "agent_valid")["agent_valid"].shape[0], np.int64)
+                for part, n in zip(parts, names, strict=True)
+            ]
             value = np.concatenate(chunks)
             del chunks
             path = tmp / f"{key}.npy"
@@ -232,17 +263,20 @@ def _nonfinite_note(path: Path) -> str:
 
 
 def _sources(root: Path, records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """(file, sha256, scenes) of each source shard: the index's sha256, or the file's own when the index has none."""
+    """(file, sha256, scenes[, query_index]) of each source shard: the index's sha256, or the file's own without one."""
     from cbp_prio.sources.shards import file_sha256
 
-    return [
-        {
+    out = []
+    for rec in records:
+        entry: dict[str, Any] = {
             "file": str(rec["file"]),
             "sha256": str(rec["sha256"]) if rec.get("sha256") is not None else file_sha256(root / str(rec["file"])),
             "num_scenes": int(rec["num_scenes"]),
         }
-        for rec in records
-    ]
+        if rec.get("query_index") is not None:  # part of the cache key only where a record has it
+            entry["query_index"] = [int(j) for j in rec["query_index"]]
+        out.append(entry)
+    return out
 
 
 def _check_sources(root: Path, manifest: Mapping[str, Any], verify: Verify) -> None:
@@ -300,6 +334,20 @@ class FeatureArrays:
     def num_scenes(self) -> int:
         """S."""
         return int(self.arrays["agent_valid"].shape[0])
+
+    def designated_query(self, scene_index: Sequence[int] | np.ndarray) -> np.ndarray:
+        """Feature index of each scene's designated query agent (module docstring): the ego, unless the data names one.
+
+        Args:
+            scene_index: (B,) scenes.
+
+        Returns:
+            (B,) int64; 0 (the ego) for a folder without designated query agents, -1 where the
+            designated agent is not among the features.
+        """
+        idx = np.asarray(scene_index)
+        values = self.arrays.get(QUERY_KEY)
+        return np.zeros(idx.shape[0], np.int64) if values is None else np.asarray(values[idx], np.int64)
 
     @staticmethod
     def load(
@@ -380,7 +428,7 @@ def _build(
         todo = [
             (str(root / s["file"]), str(part), features, dict(rec))
             for s, part, rec in zip(sources, parts, records, strict=True)
-            if not part.exists() and s["num_scenes"]
+            if s["num_scenes"] and not (part.exists() and _has_designated(part, rec))
         ]
         if todo:
             with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
@@ -399,6 +447,11 @@ def _build(
             raise FileNotFoundError(f"{root}: its shards hold no scenes")
         _merge(filled, merged, settings | {"sources": source_entries})
         _remove_stale(cache, merged, sources, settings)
+
+
+def _has_designated(part: Path, record: Mapping[str, Any]) -> bool:
+    """Whether a part has the designated query agents its shard's record asks for (always, where it asks for none)."""
+    return record.get("query_index") is None or QUERY_KEY in _read_part(part)
 
 
 def _interacting(
@@ -431,11 +484,13 @@ def sample_batch(
     With ``queries_per_scene`` Q = 1 the row is conditional with probability
     ``conditional_fraction``; with Q > 1 row 0 is the marginal query and rows 1.. are conditional,
     all decoded from one encoding of the scene. A conditional row's query agent is a vehicle whose
-    whole future is known: the ego with probability ``ego_query_fraction`` (when its future is
-    known), otherwise with probability ``interacting_query_fraction`` one that leads, follows or
-    crosses a target (when there is one), otherwise a uniform one; its ground-truth future is the
-    query. Targets are the vehicles nearest the ego (features are sorted by distance, ego first)
-    with at least one valid future step; a row's own query agent is masked out of its targets.
+    whole future is known: with probability ``ego_query_fraction`` the scene's designated query
+    agent (`FeatureArrays.designated_query`: the ego, unless the data names another agent whose
+    future is an exogenous plan) when its future is known, otherwise with probability
+    ``interacting_query_fraction`` one that leads, follows or crosses a target (when there is one),
+    otherwise a uniform one; its ground-truth future is the query. Targets are the vehicles nearest
+    the ego (features are sorted by distance, ego first) with at least one valid future step; a
+    row's own query agent is masked out of its targets.
 
     Args:
         data: cached features.
@@ -444,7 +499,7 @@ def sample_batch(
         max_targets: N.
         conditional_fraction: share of conditional samples when Q = 1.
         queries_per_scene: Q.
-        ego_query_fraction: share of conditional rows querying the ego.
+        ego_query_fraction: share of conditional rows querying the ego (the designated query agent).
         interacting_query_fraction: share of the non-ego conditional rows querying an interacting agent.
 
     Returns:
@@ -471,6 +526,7 @@ def sample_batch(
     B, F, Q = idx.shape[0], fut.shape[2], queries_per_scene
 
     vehicle = (types == AgentType.VEHICLE) & agent_valid[:, :A]
+    designated = data.designated_query(idx)
     query_xy = np.zeros((B, Q, F, 2), np.float32)
     query_agent = np.full((B, Q), -1, np.int64)
     predict_index = np.zeros((B, max_targets), np.int64)
@@ -490,8 +546,8 @@ def sample_batch(
             elif r == 0:
                 continue
             u = rng.random()
-            if u < ego_query_fraction and full[0] == 0:
-                q = 0
+            if u < ego_query_fraction and designated[b] >= 0 and (full == designated[b]).any():
+                q = int(designated[b])
             else:
                 pool = full
                 if rng.random() < interacting_query_fraction and cand.size:

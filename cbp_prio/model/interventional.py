@@ -8,7 +8,16 @@ p(others | do(ego plan)). The scenes are written as an ordinary shard folder, on
 counterfactual shard under the same name, so the folder grows with its source (shards already
 written are kept: re-running resumes) and `cbp_prio.model.data.FeatureArrays` caches it as any other.
 
-Usage: ``python -m cbp_prio.model.interventional --cf data/cf-train [data/cf-train-b ...] --out data/cf-train-scenes``.
+With ``agent_plans`` (``--agent-plans``; the folder made with ``cbp-prio counterfactuals --agent-plans
+N``) the agent-plan branches (agent j brakes, accelerates or changes lane while the ego and the others
+are SUMO-driven) become scenes too, one more output shard per counterfactual shard, named
+``agent-plans-<shard>``: agent j's executed plan is its future, and the shard's index record lists
+j per scene as ``query_index``, which makes j the scene's designated query agent in training
+(`cbp_prio.model.data`): those scenes teach p(ego, others | do(agent j's plan)), the direction in
+which an agent affects the ego. The ego-plan shards are the same with and without the option.
+
+Usage: ``python -m cbp_prio.model.interventional --cf data/cf-train [data/cf-train-b ...] --out data/cf-train-scenes
+[--agent-plans]``.
 """
 
 from __future__ import annotations
@@ -49,12 +58,17 @@ def branch_scenes(scene: Scene, branches: list[Any]) -> list[Scene]:
     return out
 
 
+AGENT_PLAN_PREFIX = "agent-plans-"
+"""Output shards of the agent-plan branches are named ``agent-plans-<ego-plan shard name>``."""
+
+
 def materialise(
     cf_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     out_dir: str | os.PathLike[str],
     progress: bool = True,
+    agent_plans: bool = False,
 ) -> Path:
-    """Write the ego-plan branches of one or more counterfactual folders as an ordinary shard folder.
+    """Write the ego-plan (and agent-plan) branches of one or more counterfactual folders as a shard folder.
 
     Args:
         cf_dir: a counterfactual folder (its complete shards are read), or several: their branches go
@@ -62,6 +76,9 @@ def materialise(
             the shard's own name, as before).
         out_dir: destination; shards already there are kept.
         progress: show a progress bar.
+        agent_plans: also write the agent-plan branches, shard ``agent-plans-<name>`` after each
+            ego-plan shard, with the planned agent of each scene as ``query_index`` (module docstring);
+            a source folder made without ``--agent-plans`` has none, and gets no such shards.
 
     Returns:
         The index path of ``out_dir`` (its records carry ``network_kind`` and the branch kinds).
@@ -106,22 +123,16 @@ def materialise(
             else:
                 sha256 = file_sha256(target)
                 n = len(read_shard(target))
-            records.append(
-                {
-                    "file": name,
-                    "num_scenes": n,
-                    "sha256": sha256,
-                    "network_kind": rec.get("network_kind", "all"),
-                    "source": str(src / rec["file"]),
-                    "branch_kinds": kinds or None,
-                }
-            )
+            records.append(_shard_record(name, n, sha256, src, rec, kinds))
+            if agent_plans and _has_agent_plans(index):
+                records.append(_agent_plan_shard(src, rec, out, AGENT_PLAN_PREFIX + name))
     one = len(sources) == 1
     return write_index(
         out,
         {
             "format": "cbp-prio-shards",
-            "generator": "cbp_prio.model.interventional (ego-plan branches of counterfactual folders)",
+            "generator": "cbp_prio.model.interventional (ego-plan "
+            + ("and agent-plan " if agent_plans else "") + "branches of counterfactual folders)",
             "source": str(sources[0]) if one else [str(src) for src in sources],
             "arguments": indexes[0].get("arguments") if one else [ix.get("arguments") for ix in indexes],
             "seed_policy": indexes[0].get("seed_policy"),
@@ -131,13 +142,67 @@ def materialise(
     )
 
 
+def _shard_record(
+    name: str, n: int, sha256: str, src: Path, rec: dict[str, Any], kinds: dict[str, int]
+) -> dict[str, Any]:
+    """The index record of an output shard made from the counterfactual shard ``rec`` of ``src``."""
+    return {
+        "file": name,
+        "num_scenes": n,
+        "sha256": sha256,
+        "network_kind": rec.get("network_kind", "all"),
+        "source": str(src / rec["file"]),
+        "branch_kinds": kinds or None,
+    }
+
+
+def _has_agent_plans(index: dict[str, Any]) -> bool:
+    """Whether a counterfactual folder was made with ``--agent-plans`` (its arguments say so)."""
+    args = index.get("arguments")
+    return bool(isinstance(args, dict) and (args.get("interventions") or {}).get("agent_plans"))
+
+
+def _agent_plan_shard(src: Path, rec: dict[str, Any], out: Path, name: str) -> dict[str, Any]:
+    """Write (or keep) the agent-plan scenes of one counterfactual shard; its index record with ``query_index``.
+
+    The planned agents are read from the counterfactual records also when the shard is kept (a
+    resume), so the record is the same either way.
+    """
+    from cbp_prio.sources.shards import file_sha256, read_shard, write_shard
+    from cbp_prio.sources.sumo.counterfactual import AGENT_PLANS, read_records, record_branches
+
+    cfs = read_records(src / rec["counterfactual_file"])
+    per_scene = [[b for b in record_branches(cf) if b.kind in AGENT_PLANS] for cf in cfs]
+    kinds: dict[str, int] = {}
+    for branches in per_scene:
+        for b in branches:
+            kinds[b.kind.name] = kinds.get(b.kind.name, 0) + 1
+    query = [b.agent for branches in per_scene for b in branches]
+    target = out / name
+    if target.exists():
+        sha256 = file_sha256(target)
+        n = len(read_shard(target))
+    else:
+        scenes = read_shard(src / rec["file"])
+        if len(cfs) != len(scenes):
+            raise ValueError(f"{src / rec['file']}: {len(scenes)} scenes but {len(cfs)} records")
+        made = [s for scene, branches in zip(scenes, per_scene, strict=True) for s in branch_scenes(scene, branches)]
+        sha256 = write_shard(target, made)
+        n = len(made)
+    if n != len(query):
+        raise ValueError(f"{target}: {n} scenes, but its source has {len(query)} agent-plan branches")
+    return _shard_record(name, n, sha256, src, rec, kinds) | {"query_index": query}
+
+
 def main() -> None:
-    """Command line: ``--cf DIR [DIR ...] --out DIR``."""
+    """Command line: ``--cf DIR [DIR ...] --out DIR [--agent-plans]``."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cf", required=True, nargs="+", help="counterfactual folder(s) (`cbp-prio counterfactuals`)")
     p.add_argument("--out", required=True, help="shard folder to write")
+    p.add_argument("--agent-plans", action="store_true",
+                   help="also the agent-plan branches (folders made with --agent-plans), agent j the query")
     args = p.parse_args()
-    path = materialise(args.cf, args.out)
+    path = materialise(args.cf, args.out, agent_plans=args.agent_plans)
     print(json.dumps({"index": str(path)}))
 
 

@@ -146,10 +146,11 @@ def _batch(
     """A training batch of ``scenes`` (`sample_batch` with the config's sampling fractions).
 
     With ``interventional`` (counterfactual-branch scenes, `cbp_prio.model.interventional`) every
-    conditional row queries the ego and only rows that query the ego are trained: there the ego's
-    future is an exogenous plan, so those rows teach p(others | do(ego plan)); a marginal row, or a
-    row querying another agent, would teach that drivers (the ego among them) brake or swerve at
-    random, which is not the deployment marginal.
+    conditional row queries the scene's designated query agent (the ego in an ego-plan scene, agent
+    j in a scene of j's own plan: `FeatureArrays.designated_query`) and only rows that query it are
+    trained: there its future is an exogenous plan, so those rows teach p(others | do(ego plan)) and
+    p(ego, others | do(agent j's plan)); a marginal row, or a row querying another agent, would teach
+    that drivers brake or swerve at random, which is not the deployment marginal.
     """
     tc = config.train
     batch = sample_batch(
@@ -163,8 +164,9 @@ def _batch(
         tc.interacting_query_fraction,
     )
     if interventional:
-        ego_row = (batch["query_agent"] == 0).astype(np.float32)  # (B, Q)
-        batch["target_valid"] = batch["target_valid"] * ego_row[:, :, None, None]
+        designated = data.designated_query(scenes)[:, None]  # -1: the designated agent is not in the features
+        planned_row = ((batch["query_agent"] == designated) & (designated >= 0)).astype(np.float32)  # (B, Q)
+        batch["target_valid"] = batch["target_valid"] * planned_row[:, :, None, None]
     return batch
 
 

@@ -67,14 +67,42 @@ def _scenario(tmp: Path) -> tuple[list[str], list[tuple[Scene, SceneStats]]]:
     return cmd, pairs
 
 
+def _branched_scenario(tmp: Path, cfg: InterventionConfig) -> dict[int, tuple[Scene, CounterfactualRecord]]:
+    pytest.importorskip("libsumo")
+    pytest.importorskip("sumolib")
+    cmd, pairs = _scenario(tmp)
+    records = branch_unit_scenes(cmd, pairs, cfg, "hand-built")
+    return {int(s.ids[0]): (s, r) for (s, _), r in zip(pairs, records, strict=True)}
+
+
 @pytest.fixture(scope="session")
 def scenario(tmp_path_factory: pytest.TempPathFactory) -> dict[int, tuple[Scene, CounterfactualRecord]]:
     """Scenes of the scenario keyed by the ego's SUMO id (1 ego, 2 its follower, 3 the side car, 4 the probe)."""
+    return _branched_scenario(tmp_path_factory.mktemp("scenario"), replace(InterventionConfig(), max_removals=5))
+
+
+@pytest.fixture(scope="session")
+def scenario_agent_plans(tmp_path_factory: pytest.TempPathFactory) -> dict[int, tuple[Scene, CounterfactualRecord]]:
+    """The scenes of `scenario` with its branches plus the agent plans of the vehicle nearest the ego."""
+    return _branched_scenario(tmp_path_factory.mktemp("scenario-agent-plans"),
+                              replace(InterventionConfig(), max_removals=5, agent_plans=1))
+
+
+CF_AGENT_PLANS_CONFIG = CounterfactualConfig(
+    base=CF_FOLDER_CONFIG.base, interventions=replace(CF_FOLDER_CONFIG.interventions, max_removals=0, agent_plans=2),
+)
+"""The arguments of `cf_folder_agent_plans`: the scenes of `cf_folder`, no removals, agent plans of 2 vehicles."""
+
+
+@pytest.fixture(scope="session")
+def cf_folder_agent_plans(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The scenes of `cf_folder` with ego plans and the agent plans of the 2 vehicles nearest the ego."""
     pytest.importorskip("libsumo")
-    pytest.importorskip("sumolib")
-    cmd, pairs = _scenario(tmp_path_factory.mktemp("scenario"))
-    records = branch_unit_scenes(cmd, pairs, replace(InterventionConfig(), max_removals=5), "hand-built")
-    return {int(s.ids[0]): (s, r) for (s, _), r in zip(pairs, records, strict=True)}
+    from cbp_prio.sources.sumo.counterfactual import generate_counterfactuals
+
+    out = tmp_path_factory.mktemp("cf-agent-plans") / "data"
+    assert generate_counterfactuals(out, CF_AGENT_PLANS_CONFIG, workers=1, progress=False)["complete"]
+    return out
 
 
 @pytest.fixture(scope="session")

@@ -110,3 +110,44 @@ def test_branch_scenes_take_the_branch_future() -> None:
     np.testing.assert_array_equal(out.future_xy[0], 0.0)
     np.testing.assert_allclose(out.future_xy[1:], others[1:])
     np.testing.assert_array_equal(out.history_xy, scene.history_xy)
+
+
+def test_a_designated_query_agent_is_queried_where_the_ego_would_be(tmp_path: Path) -> None:
+    """A shard whose record lists ``query_index`` (agent-plan scenes) makes that agent the query of the
+    ego-query draws and of the trained interventional rows; the other shards keep the ego, and a folder
+    without ``query_index`` caches no such array (its cache is the one it always was)."""
+    from cbp_prio.features import build_features
+    from cbp_prio.model.data import QUERY_KEY, _sources
+
+    rng = np.random.default_rng(3)
+    plain = [following_scene(rng, 5) for _ in range(4)]
+    planned = [following_scene(rng, 5) for _ in range(4)]
+    query = [1, 2, 3, 4]
+    write_shard(tmp_path / "shard-00000.npz", plain)
+    write_shard(tmp_path / "agent-plans-shard-00000.npz", planned)
+    write_index(tmp_path, {"shards": [
+        {"file": "shard-00000.npz", "num_scenes": 4},
+        {"file": "agent-plans-shard-00000.npz", "num_scenes": 4, "query_index": query},
+    ]})
+    cfg = tiny_config()
+    data = FeatureArrays.load(tmp_path, cfg.features, workers=1, progress=False)
+    kept = [build_features(s, cfg.features).agent_index for s in planned]
+    want = [int(np.flatnonzero(k == j)[0]) for k, j in zip(kept, query, strict=True)]
+    designated = data.designated_query(np.arange(8))
+    assert designated.tolist() == [0] * 4 + want and min(want) > 0
+    b = sample_batch(data, np.arange(8), np.random.default_rng(0), 20, 0.95, 3, ego_query_fraction=1.0)
+    np.testing.assert_array_equal(b["query_agent"][:, 1:], np.repeat(designated[:, None], 2, axis=1))
+    cfg = replace(cfg, train=replace(cfg.train, queries_per_scene=4, ego_query_fraction=0.0))
+    tb = _batch(data, np.arange(8), np.random.default_rng(1), cfg, interventional=True)
+    trained = tb["target_valid"].sum(axis=(2, 3)) > 0  # (B, Q)
+    assert trained[:, 1:].all() and not trained[:, 0].any()
+    assert (tb["query_agent"][trained] == np.repeat(designated[:, None], 4, axis=1)[trained]).all()
+    # the planned agent is not its own target, the ego is
+    assert tb["target_valid"][4:, 1:, 0].sum() > 0
+
+    old = tmp_path / "old"
+    old.mkdir()
+    write_shard(old / "shard-00000.npz", plain)
+    write_index(old, {"shards": [{"file": "shard-00000.npz", "num_scenes": 4}]})
+    assert QUERY_KEY not in FeatureArrays.load(old, cfg.features, workers=1, progress=False).arrays
+    assert "query_index" not in _sources(old, [{"file": "shard-00000.npz", "num_scenes": 4, "sha256": "x"}])[0]

@@ -24,6 +24,12 @@ Interventions (`Intervention`), executed by TraCI while every other driver react
   ``STOP_BEFORE_JUNCTION`` (``setStop`` at the end of the ego's current lane when it can stop there
   at ``stop_max_decel_mps2`` and SUMO accepts the stop); a scene where neither is possible (ego on a
   junction, or the stop too close to brake for) has two plans.
+- agent plans (the query is scene agent j, a vehicle, ``InterventionConfig.agent_plans`` of them:
+  the vehicles nearest the ego, scene agents 1..): ``AGENT_BRAKE``, ``AGENT_ACCELERATE`` and
+  ``AGENT_LANE_CHANGE`` (to the neighbour lane j may use, left preferred; none on a junction or
+  without one), executed on j exactly as the ego's brake, accelerate and lane change, while the ego
+  and every other driver stay SUMO-driven: the branches in which an agent follows an exogenous plan,
+  from which the ego's reaction to it (the agent *affects* the ego) is measured and learned.
 - ``REMOVE``: agent j is removed from the simulation (the CausalAgents perturbation), for the
   ``max_removals`` agents nearest the ego (scene agents 1..; they are sorted by distance).
 - ``PLACEBO_REMOVE`` (a control, agent -1): the farthest probe (below) is removed. It cannot act on
@@ -79,6 +85,7 @@ from typing import Any, Final
 import numpy as np
 
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
+from cbp_prio.config import AgentType
 from cbp_prio.io_utils import sha256_bytes, write_bytes_atomic
 from cbp_prio.scene import Scene, read_npz_arrays
 from cbp_prio.sources.shards import (
@@ -122,6 +129,9 @@ class Intervention(IntEnum):
     REMOVE = 6
     PLACEBO_REMOVE = 7
     # 8 is not reused: folders written with the retired sampled speed-profile plans stored it
+    AGENT_BRAKE = 9
+    AGENT_ACCELERATE = 10
+    AGENT_LANE_CHANGE = 11
 
 
 EGO_PLANS: Final = frozenset({
@@ -129,6 +139,11 @@ EGO_PLANS: Final = frozenset({
     Intervention.LANE_CHANGE_RIGHT, Intervention.STOP_BEFORE_JUNCTION,
 })
 """Interventions on the ego (the query is agent 0)."""
+
+AGENT_PLANS: Final = frozenset({
+    Intervention.AGENT_BRAKE, Intervention.AGENT_ACCELERATE, Intervention.AGENT_LANE_CHANGE,
+})
+"""Interventions on a scene agent j > 0 other than the ego (the query is j; the ego is SUMO-driven)."""
 
 
 class BranchPointError(RuntimeError):
@@ -154,6 +169,8 @@ class InterventionConfig:
         placebo: add the ``PLACEBO_REMOVE`` control branch (removes the farthest probe).
         reseed_streams: relabel under other random draws: every branch first removes all probes
             (module docstring); no placebo branch, no bit-for-bit check of branch 0.
+        agent_plans: the vehicles nearest the ego (scene agents 1..) that get the agent plans
+            (brake, accelerate, lane change, executed with the ego plans' settings); 0 disables them.
     """
 
     max_removals: int = 20
@@ -167,6 +184,11 @@ class InterventionConfig:
     lane_change_hold_s: float = 3.0
     placebo: bool = True
     reseed_streams: bool = False
+    agent_plans: int = 0
+
+    def __post_init__(self) -> None:
+        if self.agent_plans < 0:
+            raise ValueError(f"agent_plans must be >= 0, got {self.agent_plans}")
 
 
 def _default_base() -> GenerateConfig:
@@ -189,9 +211,9 @@ class CounterfactualConfig:
     def to_json(self) -> dict[str, Any]:
         """Arguments as a JSON object (stored in the index).
 
-        ``interventions.reseed_streams`` is written only when set: folders written before the field
-        existed keep arguments equal to an ordinary run's, so that they can still be resumed (a resume
-        compares the stored arguments).
+        ``interventions.reseed_streams`` and ``interventions.agent_plans`` are written only when set:
+        folders written before the fields existed keep arguments equal to an ordinary run's, so that
+        they can still be resumed (a resume compares the stored arguments).
 
         Returns:
             The dict.
@@ -199,6 +221,8 @@ class CounterfactualConfig:
         out = asdict(self)
         if not self.interventions.reseed_streams:
             del out["interventions"]["reseed_streams"]
+        if not self.interventions.agent_plans:
+            del out["interventions"]["agent_plans"]
         return out
 
 
@@ -209,8 +233,8 @@ class CounterfactualRecord:
     Attributes:
         kind: (B,) int64 `Intervention`; branch 0 is ``NONE`` (the factual future, re-simulated; in a
             ``reseed_streams`` folder the perturbed factual: no intervention, the probes removed).
-        agent: (B,) int64 scene agent intervened on (0 = ego for ego plans, j for ``REMOVE``, -1
-            for ``NONE`` and ``PLACEBO_REMOVE``).
+        agent: (B,) int64 scene agent intervened on (0 = ego for ego plans, j for agent plans and
+            ``REMOVE``, -1 for ``NONE`` and ``PLACEBO_REMOVE``).
         future_xy: (B, A, F, 2) float32 every agent's future centre in the branch [m] (0 where invalid).
         future_valid: (B, A, F) bool agent present (a removed agent is invalid throughout).
         query_speed_mps: (B, F) float32 speed of the intervened agent (the ego for ``NONE`` and
@@ -314,9 +338,10 @@ class Branch:
 
     Attributes:
         kind: the intervention.
-        agent: scene agent intervened on (0 = ego for ego plans; -1 for ``NONE``).
-        query_future_xy: (F, 2) float32 the intervened agent's future in the branch (the ego plan
-            as executed; zeros for a removed agent).
+        agent: scene agent intervened on (0 = ego for ego plans, j for agent plans and removals;
+            -1 for ``NONE``).
+        query_future_xy: (F, 2) float32 the intervened agent's future in the branch (the ego or
+            agent plan as executed; zeros for a removed agent).
         query_future_valid: (F,) bool.
         future_xy: (A, F, 2) float32 every agent's counterfactual future.
         future_valid: (A, F) bool.
@@ -350,6 +375,7 @@ def cf_name(index: int) -> str:
 class _Plan:
     kind: Intervention
     agent: int  # scene agent index (-1 for NONE)
+    lane_step: int = 0  # AGENT_LANE_CHANGE: +1 to the left neighbour lane, -1 to the right one
 
 
 def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloat, probes: list[str],
@@ -368,18 +394,19 @@ def _branch_child(traci: Any, plan: _Plan, vids: list[str], lengths: NDArrayFloa
     for v in perturb:  # before the plan: the streams these vehicles drew from go to others
         traci.vehicle.remove(v)
     ego = vids[0]
-    if plan.kind == Intervention.BRAKE:
-        traci.vehicle.setDecel(ego, cfg.brake_decel_mps2)
-        traci.vehicle.setSpeed(ego, 0.0)
-    elif plan.kind == Intervention.ACCELERATE:
-        target = min(traci.vehicle.getMaxSpeed(ego), traci.vehicle.getSpeed(ego) + cfg.accelerate_delta_mps)
+    actor = vids[plan.agent] if plan.kind in AGENT_PLANS else ego  # who follows the plan
+    if plan.kind in (Intervention.BRAKE, Intervention.AGENT_BRAKE):
+        traci.vehicle.setDecel(actor, cfg.brake_decel_mps2)
+        traci.vehicle.setSpeed(actor, 0.0)
+    elif plan.kind in (Intervention.ACCELERATE, Intervention.AGENT_ACCELERATE):
+        target = min(traci.vehicle.getMaxSpeed(actor), traci.vehicle.getSpeed(actor) + cfg.accelerate_delta_mps)
         # SUMO caps a commanded speed at speed limit x speed factor: raise the factor to allow the target
-        limit = traci.lane.getMaxSpeed(traci.vehicle.getLaneID(ego))
-        traci.vehicle.setSpeedFactor(ego, max(traci.vehicle.getSpeedFactor(ego), target / limit))
-        traci.vehicle.setSpeed(ego, target)
-    elif plan.kind in (Intervention.LANE_CHANGE_LEFT, Intervention.LANE_CHANGE_RIGHT):
-        step = 1 if plan.kind == Intervention.LANE_CHANGE_LEFT else -1
-        traci.vehicle.changeLane(ego, traci.vehicle.getLaneIndex(ego) + step, cfg.lane_change_hold_s)
+        limit = traci.lane.getMaxSpeed(traci.vehicle.getLaneID(actor))
+        traci.vehicle.setSpeedFactor(actor, max(traci.vehicle.getSpeedFactor(actor), target / limit))
+        traci.vehicle.setSpeed(actor, target)
+    elif plan.kind in (Intervention.LANE_CHANGE_LEFT, Intervention.LANE_CHANGE_RIGHT, Intervention.AGENT_LANE_CHANGE):
+        step = {Intervention.LANE_CHANGE_LEFT: 1, Intervention.LANE_CHANGE_RIGHT: -1}.get(plan.kind, plan.lane_step)
+        traci.vehicle.changeLane(actor, traci.vehicle.getLaneIndex(actor) + step, cfg.lane_change_hold_s)
     elif plan.kind == Intervention.STOP_BEFORE_JUNCTION:
         lane = traci.vehicle.getLaneID(ego)
         try:
@@ -455,20 +482,30 @@ def _fork_branch(traci: Any, plan: _Plan, *args: Any) -> dict[str, Any]:
     return result
 
 
-def _third_plan(traci: Any, ego: str, cfg: InterventionConfig) -> Intervention | None:
-    """Lane change to a usable neighbour lane (left first), else stop before the junction, else None."""
-    road = traci.vehicle.getRoadID(ego)
+def _lane_change_step(traci: Any, vid: str) -> int | None:
+    """+1 (left) or -1 (right): a neighbour lane the vehicle may use, left first; None on a junction or without one."""
+    road = traci.vehicle.getRoadID(vid)
     if road.startswith(":"):
         return None
-    idx = traci.vehicle.getLaneIndex(ego)
-    vclass = traci.vehicle.getVehicleClass(ego)
-    for step, kind in ((1, Intervention.LANE_CHANGE_LEFT), (-1, Intervention.LANE_CHANGE_RIGHT)):
+    idx = traci.vehicle.getLaneIndex(vid)
+    vclass = traci.vehicle.getVehicleClass(vid)
+    for step in (1, -1):
         j = idx + step
         if 0 <= j < traci.edge.getLaneNumber(road):
             lane = f"{road}_{j}"
             allowed, disallowed = traci.lane.getAllowed(lane), traci.lane.getDisallowed(lane)
             if (not allowed or vclass in allowed) and vclass not in disallowed:
-                return kind
+                return step
+    return None
+
+
+def _third_plan(traci: Any, ego: str, cfg: InterventionConfig) -> Intervention | None:
+    """Lane change to a usable neighbour lane (left first), else stop before the junction, else None."""
+    if traci.vehicle.getRoadID(ego).startswith(":"):
+        return None
+    step = _lane_change_step(traci, ego)
+    if step is not None:
+        return Intervention.LANE_CHANGE_LEFT if step == 1 else Intervention.LANE_CHANGE_RIGHT
     lane = traci.vehicle.getLaneID(ego)
     to_end = traci.lane.getLength(lane) - 0.5 - traci.vehicle.getLanePosition(ego)
     speed = traci.vehicle.getSpeed(ego)
@@ -508,6 +545,18 @@ def _vehicle_length(traci: Any, vid: str) -> float:
     return float(traci.vehicletype.getLength(traci.vehicle.getTypeID(vid)))
 
 
+def _agent_plans(traci: Any, scene: Scene, vids: list[str], cfg: InterventionConfig) -> list[_Plan]:
+    """Brake, accelerate and (where a neighbour lane allows it) lane change of the nearest vehicles."""
+    vehicles = [j for j in range(1, len(vids)) if int(scene.types[j]) == AgentType.VEHICLE][: cfg.agent_plans]
+    out = []
+    for j in vehicles:
+        out += [_Plan(Intervention.AGENT_BRAKE, j), _Plan(Intervention.AGENT_ACCELERATE, j)]
+        step = _lane_change_step(traci, vids[j])
+        if step is not None:
+            out.append(_Plan(Intervention.AGENT_LANE_CHANGE, j, step))
+    return out
+
+
 def branch_scene(traci: Any, scene: Scene, cfg: InterventionConfig, network_kind: str) -> CounterfactualRecord:
     """Fork every branch of a scene from the running simulation (at the scene's current step).
 
@@ -545,6 +594,7 @@ def branch_scene(traci: Any, scene: Scene, cfg: InterventionConfig, network_kind
         if third is not None:
             plans.append(_Plan(third, 0))
     plans += [_Plan(Intervention.REMOVE, j) for j in range(1, min(len(vids), cfg.max_removals + 1))]
+    plans += _agent_plans(traci, scene, vids, cfg)
     if probes and cfg.placebo and not cfg.reseed_streams:
         plans.append(_Plan(Intervention.PLACEBO_REMOVE, -1))
     results = [_fork_branch(traci, p, vids, lengths, probes, probe_lengths, cfg, f) for p in plans]
@@ -720,10 +770,12 @@ def base_index(cfg: CounterfactualConfig) -> dict[str, Any]:
     index = _base_index(cfg.base)
     index["generator_version"] = COUNTERFACTUAL_VERSION
     index["arguments"] = cfg.to_json()
+    # without agent plans, the listing of the folders made before they existed (the index stays as it was)
+    listed = [k for k in Intervention if cfg.interventions.agent_plans or k not in AGENT_PLANS]
     index["counterfactual"] = {
         "record_format_version": RECORD_FORMAT_VERSION,
         "file_pattern": CF_PATTERN,
-        "interventions": {k.name: int(k) for k in Intervention},
+        "interventions": {k.name: int(k) for k in listed},
         "definitions": "see cbp_prio/sources/sumo/counterfactual.py module docstring",
     }
     return index
