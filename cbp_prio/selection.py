@@ -573,6 +573,20 @@ def select(
     )
 
 
+def available_strategies(predictor: Predictor | None = None) -> list[str]:
+    """The `STRATEGIES` a predictor can run (``combined`` needs a combiner, ``fast`` a fast scorer).
+
+    Args:
+        predictor: the model; None: the shipped one.
+
+    Returns:
+        Their names, sorted.
+    """
+    pred = _predictor(predictor)
+    missing = {"combined": pred.combiner is None, "fast": pred.fast_scorer is None}
+    return sorted(s for s in STRATEGIES if not missing.get(s, False))
+
+
 def default_strategy(predictor: Predictor | None = None) -> str:
     """What `select` ranks by without a ``strategy``: ``"combined"`` when the models folder has a combiner.
 

@@ -122,8 +122,9 @@ def models(tmp_path: Path) -> Path:
     """A copy of the shipped model's graphs and manifest (it has the fused select graph)."""
     out = tmp_path / "models"
     out.mkdir()
-    for name in (ENCODER_FILE, "cbp_query_head.onnx", SELECT_FILE, MANIFEST_FILE):
-        shutil.copyfile(default_models_dir() / name, out / name)
+    for path in default_models_dir().iterdir():  # every file the manifest lists (not the checkpoint)
+        if path.is_file() and path.suffix in (".onnx", ".json"):
+            shutil.copyfile(path, out / path.name)
     return out
 
 

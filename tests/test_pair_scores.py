@@ -148,7 +148,7 @@ def test_models_folder_with_a_combiner(tiny_model_dir: Path, tmp_path: Path) -> 
     enc = sel.encoded
     assert enc is not None
     mi = cbp_prio.select(scene, 11, strategy="mi", predictor=pred)
-    sig = pair_signals(pred, enc)
+    sig = pair_signals(pred, enc, with_removal=False)  # the default combined computes no removals
     expect = comb.logit(combined_inputs(np.array([mi.scores[int(i)] for i in enc.ids[1:]]), sig))
     np.testing.assert_allclose([sel.scores[int(i)] for i in enc.ids[1:]], expect, rtol=1e-6, atol=1e-9)
     (root / COMBINER_FILE).write_bytes(data + b" ")

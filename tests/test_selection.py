@@ -36,7 +36,7 @@ def predictor(tiny_models: Path) -> Predictor:
 
 @pytest.fixture(scope="session")
 def combined_predictor(tiny_models: Path) -> Predictor:
-    """The tiny model with a combiner fitted on synthetic pair scores (the tiny folder ships none)."""
+    """The tiny model with a combiner and a fast scorer fitted on synthetic data (the tiny folder ships neither)."""
     from cbp_prio.combiner import Combiner, design_matrix, fit_combiner
     from cbp_prio.pair_scores import GEOMETRY_FEATURES
 
@@ -44,8 +44,12 @@ def combined_predictor(tiny_models: Path) -> Predictor:
     n = 400
     scores = {k: rng.normal(size=n) ** 2 for k in ("mi", "reacts", "affects", "affects_shift_m", *GEOMETRY_FEATURES)}
     labels = scores["reacts"] + scores["affects"] > 2.0
+    from cbp_prio.fast_scorer import GEOMETRY_INPUTS, fit_fast_scorer
+
     pred = Predictor.load(tiny_models)
     pred.combiner = Combiner({"either": fit_combiner(design_matrix(scores), labels, hidden=0, steps=100)})
+    x = rng.normal(size=(64, 2 * pred.hidden + len(GEOMETRY_INPUTS)))
+    pred.fast_scorer = fit_fast_scorer(x, x[:, 0], (4, 2), 1e-3, 20)
     return pred
 
 
@@ -73,8 +77,8 @@ def _ego_only(scene: Scene) -> Scene:
 # ---------------------------------------------------------------------- basics
 @pytest.mark.parametrize("strategy", sorted(STRATEGIES))
 def test_select_contract(predictor: Predictor, combined_predictor: Predictor, strategy: str) -> None:
-    if strategy == "combined":
-        with pytest.raises(ValueError, match="needs a models folder with a combiner"):
+    if strategy in ("combined", "fast"):
+        with pytest.raises(ValueError, match="needs a models folder with a"):
             cbp_prio.select(synthetic_scene(6, seed=1), 2, strategy=strategy, predictor=predictor)
         predictor = combined_predictor
     scene = synthetic_scene(14, seed=1, num_invalid=2)
@@ -129,7 +133,7 @@ def test_context_marginals_and_query_rows(combined_predictor: Predictor, strateg
     assert sel.query_rows["final"] == 3
     if strategy in ("reacts", "affects"):
         assert sel.query_rows["plans"] > 0 and sel.query_rows["conditionals"] == 0
-    if strategy in ("distance", "reacts", "affects"):
+    if strategy in ("distance", "reacts", "affects", "fast"):
         assert sel.context_marginals is None and sel.query_rows["ego_marginal"] == 0
         forced = cbp_prio.select(
             scene, 3, strategy=strategy, predictor=predictor, config=SelectionConfig(context_marginals=True)

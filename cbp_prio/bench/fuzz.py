@@ -34,7 +34,7 @@ from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.io_utils import write_json_atomic
 from cbp_prio.runtime import Predictor
 from cbp_prio.scene import MAX_ABS_POSITION_M, MAX_SPEED_MPS, Scene, SceneError
-from cbp_prio.selection import STRATEGIES, influence, predict_conditional, select
+from cbp_prio.selection import available_strategies, influence, predict_conditional, select
 
 HELP: Final = "fuzz Scene, select, predict_conditional, influence with random and adversarial scenes; count failures"
 
@@ -372,7 +372,8 @@ def _run_example(seed: int, predictor: Predictor, attack: str | None, plan_attac
         scene = Scene(**kw)
         stage = "select"
         budget = int(rng.integers(0, 12))
-        strategy = sorted(STRATEGIES)[int(rng.integers(len(STRATEGIES)))]
+        strategies = available_strategies(predictor)
+        strategy = strategies[int(rng.integers(len(strategies)))]
         sel = select(scene, budget, strategy=strategy, predictor=predictor, seed=seed)
         if not all(np.isfinite(v) for v in sel.scores.values()):
             return Outcome(seed, label, "nonfinite", "selection.scores")
