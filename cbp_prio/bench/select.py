@@ -11,7 +11,9 @@ the printed ratios hold even on a busy machine where absolute times drift:
   least N lane pieces within the model's lane radius at each ``--agents``
   (`cbp_prio.sources.synthetic.urban_scene`) and the AV2 fixture scene when found
   (`find_av2_fixture`), every strategy of ``--strategies`` beside the default one, with the stage split
-  (features, graph, final) and the load average of each case.
+  (features, graph, final) and the load average of each case;
+- ``--cost``: instead, the cost model (`cbp_prio.bench.cost`): ``select`` + conditionals of the selected
+  agents against conditionals of every agent, per scene size and plan count, with the break-even size.
 
 The torch-eager side is a hook: ``--torch-adapter MODULE`` names a module with
 ``torch_predictor(checkpoint, reference, threads) -> Predictor`` (the reference is the onnxruntime
@@ -243,6 +245,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "model's lane radius at each --agents, and the AV2 fixture scene when found")
     parser.add_argument("--strategies", default=None, metavar="S1,S2",
                         help="with --lanes: strategies timed side by side (the default strategy always is)")
+    parser.add_argument("--cost", action="store_true",
+                        help="instead, the cost model: select + conditionals of the --budgets[0] selected agents "
+                        "against conditionals of every agent, for each --cost-plans, on the map scenes "
+                        "(--lanes, default 250) at each --agents, with the break-even scene size")
+    parser.add_argument("--cost-plans", type=int, nargs="+", default=[8, 32], metavar="P",
+                        help="with --cost: the plan counts timed")
     parser.add_argument("--av2", default=None, metavar="DIR",
                         help=f"with --lanes: the AV2 scenario folder (default: {AV2_FIXTURE} under the working "
                         "folder or the repository, skipped when absent)")
@@ -335,6 +343,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"note: torch-eager columns skipped: {skipped}; onnxruntime only", file=sys.stderr)
             else:
                 predictors["torch"] = torch_predictor(ckpt, ort_pred, threads=args.threads)
+        if args.cost:
+            return _run_cost_cases(args, ort_pred, result)
         if args.lanes is not None:
             return _run_map_cases(args, predictors, result)
         rows = bench_select(predictors, args.agents, args.budgets, args.repeats, strategy=args.strategy)
@@ -631,4 +641,42 @@ def _run_map_cases(args: argparse.Namespace, predictors: Mapping[str, Any], resu
             **{k: result.get(k) for k in ("model_version", "threads", "machine")},
         }
         write_json_atomic(args.json_out, doc)
+    return 0
+
+
+def _run_cost_cases(args: argparse.Namespace, predictor: Any, result: dict[str, Any]) -> int:
+    """`run` with ``--cost``: `cbp_prio.bench.cost.cost_cases` on the map scenes, a table, the break-even points."""
+    from cbp_prio.bench.cost import break_even, cost_cases
+    from cbp_prio.io_utils import write_json_atomic
+
+    strategies = _strategies(args, predictor)
+    av2 = find_av2_fixture(args.av2)
+    lanes = 250 if args.lanes is None else args.lanes
+    scenes, notes = map_scenes(args.agents, lanes, predictor.feature_config, av2)
+    budget = args.budgets[0]
+    cases = cost_cases(predictor, scenes, args.cost_plans, budget, strategies, args.repeats)
+    even = break_even([c for c in cases if c["scene"] != "av2"])
+    print(f"cost model, onnxruntime, {args.threads} thread(s), {args.repeats} calls per cell interleaved, budget "
+          f"{budget}, model {predictor.model_version}; all agents = encode + one conditional call for every agent")
+    cols = ["scene", "agents", "plans", "strategy", "select ms", "select + conditionals ms", "all agents ms", "ratio"]
+    print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols))
+    for c in cases:
+        print(f"| {c['scene']} | {c['agents']} | {c['plans']} | {c['strategy']} | {c['select_ms']:.2f} | "
+              f"{c['select_and_conditionals_ms']:.2f} | {c['all_agents_ms']:.2f} | {c['ratio']:.2f} |")
+    for b in even:
+        where = ("pays at every measured A" if b["pays_at_all_measured"] else
+                 f"break-even at A = {b['agents_break_even']:.1f}" if b["agents_break_even"] is not None else
+                 "does not pay at any measured A")
+        print(f"{b['strategy']}, {b['plans']} plans: {where} (measured A = {b['agents_measured']})")
+    result["machine"]["loadavg_after"] = load_average()
+    print(f"load average {result['machine']['loadavg_before']} before, {result['machine']['loadavg_after']} after")
+    busy = busy_note(result["machine"])
+    if busy is not None:
+        notes.append(busy)
+        print(f"note: {busy}")
+    if args.json_out:
+        write_json_atomic(args.json_out, {
+            "cases": cases, "break_even": even, "budget": budget, "strategies": strategies, "lanes": lanes,
+            "repeats": args.repeats, "notes": notes,
+            **{k: result.get(k) for k in ("model_version", "threads", "machine")}})
     return 0

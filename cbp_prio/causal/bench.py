@@ -60,6 +60,8 @@ STRATEGIES: Final = ("default", "combined", "fast", "mi", "mi_mixture", "reacts"
 with a models folder that has a combiner: then both entries hold the same ranking), ``combined`` is absent
 without a combiner, ``fast`` without a fast scorer."""
 LABELS: Final = ("reacts_to_ego", "affects_ego", "either")
+# The budget at which strategies are compared with the default's ranking (scenes with more agents only).
+OVERLAP_K: Final = 8
 AT_N: Final = (1, 2, 4, 8)
 
 
@@ -177,9 +179,10 @@ def _mean_xy(gmm: TrajectoryGMM) -> NDArrayFloat:
 def _strategy_orders(
     scene: Scene, lab_idx: NDArrayInt, predictor: Predictor, record: CounterfactualRecord, labels: SceneLabels,
     seed: int,
-) -> tuple[dict[str, NDArrayInt], dict[str, NDArrayFloat]]:
-    """Order (best first) of the labelled agents (positions into ``lab_idx``) per strategy, and their MI [nats]
-    per reference (``"mi"``: the model's marginal head, ``"mi_mixture"``: the query mixture).
+) -> tuple[dict[str, NDArrayInt], dict[str, NDArrayFloat], dict[str, NDArrayInt]]:
+    """Order (best first) of the labelled agents (positions into ``lab_idx``) per strategy, their MI [nats]
+    per reference (``"mi"``: the model's marginal head, ``"mi_mixture"``: the query mixture), and each
+    ``select`` strategy's full ranking of the scene's agents (ids, best first; labelled or not).
 
     ``mi`` and ``mi_mixture`` are ``select``'s ``mi`` with ``SelectionConfig(mi_reference="marginal")`` and
     ``"query_mixture"`` over the whole horizon (``kl_stride=1``: the MI values are the full-horizon MI that
@@ -191,6 +194,7 @@ def _strategy_orders(
     ids = scene.ids[lab_idx]
     orders: dict[str, NDArrayInt] = {}
     mi: dict[str, NDArrayFloat] = {}
+    rankings: dict[str, NDArrayInt] = {}
     default = SelectionConfig()
     paper = replace(default, mi_reference="marginal", kl_stride=1)
     mixture = replace(default, mi_reference="query_mixture", kl_stride=1)
@@ -202,6 +206,7 @@ def _strategy_orders(
         runs.append(("fast", "fast", default))
     for name, strategy, config in runs:
         sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed, config=config)
+        rankings[name] = np.asarray(sel.selected_ids, dtype=np.int64)
         pos = {int(i): k for k, i in enumerate(sel.selected_ids)}
         rank = np.asarray([pos.get(int(i), len(pos)) for i in ids], dtype=np.float64)
         orders[name] = np.lexsort((labels.distance_m[lab_idx], rank)).astype(np.int64)
@@ -216,7 +221,23 @@ def _strategy_orders(
     score = dict(zip(kl_ids.tolist(), kl.mean(axis=0).tolist(), strict=True))
     s = np.asarray([score[int(i)] for i in ids])
     orders["influence"] = np.lexsort((labels.distance_m[lab_idx], -s)).astype(np.int64)
-    return orders, mi
+    return orders, mi, rankings
+
+
+def top_k_overlap(a: NDArrayInt, b: NDArrayInt, k: int) -> float:
+    """|top-k of ``a`` ∩ top-k of ``b``| / k of two rankings (ids, best first) of at least ``k`` agents."""
+    if min(a.size, b.size) < k:
+        raise ValueError(f"top-{k} overlap needs rankings of at least {k} agents, got {a.size} and {b.size}")
+    return len(set(a[:k].tolist()) & set(b[:k].tolist())) / k
+
+
+def _overlap_summary(overlaps: dict[str, list[float]], k: int) -> dict[str, dict[str, float | int]]:
+    """Per strategy: mean ± s.e. over scenes of its top-k overlap with the default's ranking."""
+    out: dict[str, dict[str, float | int]] = {}
+    for s, v in overlaps.items():
+        mean, se = metrics.mean_and_se(np.asarray(v, dtype=np.float64))
+        out[s] = {"k": k, "mean": float(mean), "se": float(se), "scenes": len(v)}
+    return out
 
 
 def _mi_by_label(mi: list[float], label_rows: list[tuple[bool, bool]]) -> dict[str, dict[str, float | int]]:
@@ -372,6 +393,7 @@ def run_bench(
     num_pairs = scenes = 0
     mi_values: dict[str, list[float]] = {"mi": [], "mi_mixture": []}
     mi_labels: list[tuple[bool, bool]] = []
+    overlaps: dict[str, list[float]] = {}
     rng = np.random.default_rng(seed)
     bar = tqdm(total=total, unit="scene", disable=not progress)
     for scene, record, lab in iter_labels(data_dir, thresholds, index):
@@ -383,7 +405,12 @@ def run_bench(
         lab_idx = np.flatnonzero(lab.labelled & np.isin(scene.ids, enc.ids))
         num_pairs += int(lab_idx.size)
         if lab_idx.size:
-            orders, mi = _strategy_orders(scene, lab_idx, predictor, record, lab, seed)
+            orders, mi, rankings = _strategy_orders(scene, lab_idx, predictor, record, lab, seed)
+            ref = rankings["default"]
+            if ref.size > OVERLAP_K:  # a scene of at most k agents agrees trivially
+                for s, r in rankings.items():
+                    if s != "default":
+                        overlaps.setdefault(s, []).append(top_k_overlap(r, ref, OVERLAP_K))
             for key, values in mi.items():
                 mi_values[key] += values.tolist()
             mi_labels += list(zip(lab.reacts_to_ego[lab_idx].tolist(), lab.affects_ego[lab_idx].tolist(), strict=True))
@@ -405,6 +432,7 @@ def run_bench(
             kind: {s: {name: a[s][name].summary() for name in LABELS} for s in STRATEGIES if s in a}
             for kind, a in sorted(by_kind.items())
         },
+        "top_k_overlap_with_default": _overlap_summary(overlaps, OVERLAP_K),
         "interventional": _interventional_summary(pairs),
         "non_causal_invariance": _invariance_summary(inv, inv_scenes),
         "mi_nats_by_label": _mi_by_label(mi_values["mi"], mi_labels),
@@ -585,6 +613,12 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
                      for s in shown]
             n = per_s["mi"][name]["scenes_auroc"]
             lines.append(f"| {kind} ({n} scenes) | {name} | " + " | ".join(cells) + " |")
+    ov = summary.get("top_k_overlap_with_default", {})
+    if ov:
+        k = next(iter(ov.values()))["k"]
+        lines += ["", f"Top-{k} overlap with the default's ranking (all of a scene's agents, scenes with more than "
+                  f"{k}; mean ± s.e.): " + ", ".join(f"{s} {_f(m['mean'])} ± {_f(m['se'])} ({m['scenes']} scenes)"
+                                                    for s, m in ov.items()) + "."]
     iv = summary["interventional"]
     lines += [
         "",

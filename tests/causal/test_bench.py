@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbp_prio.causal.bench import auroc, average_precision
+from cbp_prio.causal.bench import auroc, average_precision, top_k_overlap
 
 TINY_MODEL = Path(__file__).resolve().parents[1] / "data" / "tiny_model"
 
@@ -38,6 +38,15 @@ def test_average_precision() -> None:
     assert math.isnan(average_precision(np.asarray([0, 1]), np.asarray([False, False])))
 
 
+def test_top_k_overlap() -> None:
+    a = np.asarray([5, 1, 2, 9, 7])
+    assert top_k_overlap(a, a, 3) == 1.0
+    assert top_k_overlap(a, np.asarray([2, 7, 1, 5, 9]), 3) == pytest.approx(2 / 3)
+    assert top_k_overlap(a, np.asarray([9, 7, 3, 5, 1]), 2) == 0.0
+    with pytest.raises(ValueError, match="at least 8 agents"):
+        top_k_overlap(a, a, 8)
+
+
 def test_causal_bench_on_the_tiny_model(cf_folder: Path, cf_folder_reseeded: Path, tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     from cbp_prio.causal import bench_cli
@@ -59,6 +68,9 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, cf_folder_reseeded: Pat
             assert set(m["precision_at"]) == set(m["recall_at"]) == {"1", "2", "4", "8"}
             p4 = m["precision_at"]["4"]
             assert p4 is None or 0.0 <= p4 <= 1.0
+    ov = res["top_k_overlap_with_default"]
+    assert "default" not in ov and all(m["k"] == 8 and 0.0 <= m["mean"] <= 1.0 for m in ov.values())
+    assert ov["distance"]["scenes"] > 0 and ov["mi"]["mean"] < 1.0 + 1e-12
     iv = res["interventional"]
     assert set(iv["wade6"]) == {"marginal", "conditional_intervened", "conditional_factual"}
     assert "endpoint_shift_ratio" in iv and iv["pairs"] >= 0
