@@ -597,6 +597,16 @@ def _strategies(args: argparse.Namespace, predictor: Any) -> list[str]:
     return out
 
 
+def _end_of_run(result: dict[str, Any], notes: list[str]) -> None:
+    """Record and print the load average after a run; add the busy-machine note to ``notes`` where it applies."""
+    result["machine"]["loadavg_after"] = load_average()
+    print(f"load average {result['machine']['loadavg_before']} before, {result['machine']['loadavg_after']} after")
+    busy = busy_note(result["machine"])
+    if busy is not None:
+        notes.append(busy)
+        print(f"note: {busy}")
+
+
 def _run_map_cases(args: argparse.Namespace, predictors: Mapping[str, Any], result: dict[str, Any]) -> int:
     """`run` with ``--lanes``: the map cases, printed as a table and written as ``{"cases": [...], ...}``."""
     from cbp_prio.io_utils import write_json_atomic
@@ -626,12 +636,7 @@ def _run_map_cases(args: argparse.Namespace, predictors: Mapping[str, Any], resu
                  f"{st['graph']:.2f}", f"{st['final']:.2f}"]
         cells += [f"{c[f'{_prefix(b)}_p50_ms']:.2f}" for b in list(predictors)[1:]]
         print("| " + " | ".join(cells) + " |")
-    result["machine"]["loadavg_after"] = load_average()
-    print(f"load average {result['machine']['loadavg_before']} before, {result['machine']['loadavg_after']} after")
-    busy = busy_note(result["machine"])
-    if busy is not None:
-        notes.append(busy)
-        print(f"note: {busy}")
+    _end_of_run(result, notes)
     if args.json_out:
         doc = {
             "cases": cases,
@@ -668,12 +673,7 @@ def _run_cost_cases(args: argparse.Namespace, predictor: Any, result: dict[str, 
                  f"break-even at A = {b['agents_break_even']:.1f}" if b["agents_break_even"] is not None else
                  "does not pay at any measured A")
         print(f"{b['strategy']}, {b['plans']} plans: {where} (measured A = {b['agents_measured']})")
-    result["machine"]["loadavg_after"] = load_average()
-    print(f"load average {result['machine']['loadavg_before']} before, {result['machine']['loadavg_after']} after")
-    busy = busy_note(result["machine"])
-    if busy is not None:
-        notes.append(busy)
-        print(f"note: {busy}")
+    _end_of_run(result, notes)
     if args.json_out:
         write_json_atomic(args.json_out, {
             "cases": cases, "break_even": even, "budget": budget, "strategies": strategies, "lanes": lanes,
