@@ -141,3 +141,42 @@ def break_even(cases: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
         out.append({"strategy": strategy, "plans": num_plans, "agents_break_even": crossing,
                     "pays_at_all_measured": all(x < 1.0 for x in r), "agents_measured": [int(x) for x in a]})
     return out
+
+
+def fit_cost_model(cases: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Least-squares linear cost model of `cost_cases` rows (one budget N), in milliseconds.
+
+    - predicting everyone: ``all_agents_ms ≈ base + per_agent · A + per_row · (A − 1) · P``;
+    - per strategy: ``select_ms ≈ base + per_agent · A``;
+    - the selected agents' conditionals: ``select_and_conditionals_ms − select_ms ≈ base + per_row · N · P``.
+
+    Args:
+        cases: rows of `cost_cases` (at least three distinct (A, P) pairs).
+
+    Returns:
+        ``{"all_agents": {...}, "select": {strategy: {...}}, "conditionals": {...}}``, each with its
+        coefficients [ms] and ``rms_ms``, the root-mean-square residual.
+    """
+    def lstsq(x: NDArrayFloat, y: NDArrayFloat, names: Sequence[str]) -> dict[str, float]:
+        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+        out = {n: float(c) for n, c in zip(names, coef, strict=True)}
+        out["rms_ms"] = float(np.sqrt(np.mean((x @ coef - y) ** 2)))
+        return out
+
+    first: dict[tuple[int, int], Mapping[str, Any]] = {}
+    for c in cases:
+        first.setdefault((c["agents"], c["plans"]), c)
+    rows = list(first.values())
+    a = np.array([r["agents"] for r in rows], dtype=np.float64)
+    p = np.array([r["plans"] for r in rows], dtype=np.float64)
+    every = lstsq(np.stack([np.ones_like(a), a, (a - 1.0) * p], axis=1),
+                  np.array([r["all_agents_ms"] for r in rows]), ("base", "per_agent", "per_row"))
+    sel = {}
+    for strategy in sorted({c["strategy"] for c in cases}):
+        rs = [c for c in cases if c["strategy"] == strategy]
+        x = np.array([[1.0, c["agents"]] for c in rs])
+        sel[strategy] = lstsq(x, np.array([c["select_ms"] for c in rs]), ("base", "per_agent"))
+    x = np.array([[1.0, min(c["budget"], c["agents"] - 1) * c["plans"]] for c in cases])
+    cond = lstsq(x, np.array([c["select_and_conditionals_ms"] - c["select_ms"] for c in cases]),
+                 ("base", "per_row"))
+    return {"all_agents": every, "select": sel, "conditionals": cond}

@@ -651,7 +651,7 @@ def _run_map_cases(args: argparse.Namespace, predictors: Mapping[str, Any], resu
 
 def _run_cost_cases(args: argparse.Namespace, predictor: Any, result: dict[str, Any]) -> int:
     """`run` with ``--cost``: `cbp_prio.bench.cost.cost_cases` on the map scenes, a table, the break-even points."""
-    from cbp_prio.bench.cost import break_even, cost_cases
+    from cbp_prio.bench.cost import break_even, cost_cases, fit_cost_model
     from cbp_prio.io_utils import write_json_atomic
 
     strategies = _strategies(args, predictor)
@@ -660,7 +660,9 @@ def _run_cost_cases(args: argparse.Namespace, predictor: Any, result: dict[str, 
     scenes, notes = map_scenes(args.agents, lanes, predictor.feature_config, av2)
     budget = args.budgets[0]
     cases = cost_cases(predictor, scenes, args.cost_plans, budget, strategies, args.repeats)
-    even = break_even([c for c in cases if c["scene"] != "av2"])
+    urban = [c for c in cases if c["scene"] != "av2"]
+    even = break_even(urban)
+    model = fit_cost_model(urban)
     print(f"cost model, onnxruntime, {args.threads} thread(s), {args.repeats} calls per cell interleaved, budget "
           f"{budget}, model {predictor.model_version}; all agents = encode + one conditional call for every agent")
     cols = ["scene", "agents", "plans", "strategy", "select ms", "select + conditionals ms", "all agents ms", "ratio"]
@@ -673,10 +675,17 @@ def _run_cost_cases(args: argparse.Namespace, predictor: Any, result: dict[str, 
                  f"break-even at A = {b['agents_break_even']:.1f}" if b["agents_break_even"] is not None else
                  "does not pay at any measured A")
         print(f"{b['strategy']}, {b['plans']} plans: {where} (measured A = {b['agents_measured']})")
+    ev, co = model["all_agents"], model["conditionals"]
+    print(f"fit [ms]: everyone ≈ {ev['base']:.2f} + {ev['per_agent']:.3f}·A + {ev['per_row']:.4f}·(A−1)·P "
+          f"(rms {ev['rms_ms']:.2f}); conditionals of the selected ≈ {co['base']:.2f} + {co['per_row']:.4f}·N·P "
+          f"(rms {co['rms_ms']:.2f}); select ≈ " + ", ".join(
+              f"{s} {m['base']:.2f} + {m['per_agent']:.3f}·A (rms {m['rms_ms']:.2f})"
+              for s, m in model["select"].items()))
     _end_of_run(result, notes)
     if args.json_out:
         write_json_atomic(args.json_out, {
-            "cases": cases, "break_even": even, "budget": budget, "strategies": strategies, "lanes": lanes,
+            "cases": cases, "break_even": even, "cost_model_ms": model, "budget": budget, "strategies": strategies,
+            "lanes": lanes,
             "repeats": args.repeats, "notes": notes,
             **{k: result.get(k) for k in ("model_version", "threads", "machine")}})
     return 0

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbp_prio.bench.cost import break_even, candidate_plans, cost_cases
+from cbp_prio.bench.cost import break_even, candidate_plans, cost_cases, fit_cost_model
 from cbp_prio.cli import main
 from cbp_prio.runtime import Predictor
 from cbp_prio.sources.synthetic import urban_scene
@@ -57,4 +57,19 @@ def test_bench_select_cost_writes_cases_and_break_even(tiny_model_dir: Path, tmp
     assert {c["scene"] for c in doc["cases"]} == {"urban-A4", "urban-A10"}
     assert {c["strategy"] for c in doc["cases"]} >= {"distance"} and doc["budget"] == 2
     assert {(b["strategy"], b["plans"]) for b in doc["break_even"]} >= {("distance", 2)}
-    assert "loadavg_after" in doc["machine"]
+    assert "loadavg_after" in doc["machine"] and set(doc["cost_model_ms"]) == {"all_agents", "select", "conditionals"}
+
+
+def test_fit_cost_model_recovers_a_linear_cost() -> None:
+    rows = []
+    for a in (8, 16, 32, 64):
+        for p in (8, 32):
+            every = 3.0 + 0.05 * a + 0.04 * (a - 1) * p
+            sel = 6.0 + 0.03 * a
+            rows.append({"strategy": "fast", "agents": a, "plans": p, "budget": 8, "select_ms": sel,
+                         "select_and_conditionals_ms": sel + 1.0 + 0.02 * min(8, a - 1) * p, "all_agents_ms": every})
+    m = fit_cost_model(rows)
+    assert m["all_agents"]["base"] == pytest.approx(3.0) and m["all_agents"]["per_row"] == pytest.approx(0.04)
+    assert m["all_agents"]["per_agent"] == pytest.approx(0.05) and m["all_agents"]["rms_ms"] < 1e-9
+    assert m["select"]["fast"]["per_agent"] == pytest.approx(0.03)
+    assert m["conditionals"]["per_row"] == pytest.approx(0.02) and m["conditionals"]["base"] == pytest.approx(1.0)
