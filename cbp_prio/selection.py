@@ -33,7 +33,9 @@ distilled fast scorer (`cbp_prio.fast_scorer`: ``combined`` predicted from the e
 the pair geometry, no conditional decoding). ``combined`` ranks by the models
 folder's learned combiner (`cbp_prio.combiner`: P(the agent reacts to or affects the ego) from ``mi``,
 both directions and the pair geometry, fitted on training-network counterfactual labels); it is the
-default (`default_strategy`) when the folder has a combiner, else ``mi`` is.
+exact scorer (`exact_strategy`) and ``fast`` its distillation. The default (`default_strategy`) is
+``fast`` where the folder has both, ``combined`` when the call passes ``plans`` (only it ranks by them),
+``combined`` for a folder without a fast scorer and ``mi`` for one without a combiner.
 
 Agents not valid at the current step are never selected (``invalid_ids``); agents beyond the model's
 agent cap are never seen (``dropped_ids``). An ego-only scene returns an empty selection without
@@ -83,9 +85,11 @@ ROW_KEYS: Final = ("ego_marginal", "conditionals", "plans", "removals", "final",
 """Keys of `Selection.query_rows` (``plans``: the plan-conditional rows of the pair scores, ``removals``: one
 encoder run and one ego row per removed agent; ``context``: the extra call of
 `SelectionConfig.context_marginals`)."""
-DEFAULT_STRATEGY: Final = "combined"
-"""The strategy `select` uses unless told otherwise, when the models folder has a combiner (else ``"mi"``:
-`default_strategy`)."""
+DEFAULT_STRATEGY: Final = "fast"
+"""The strategy `select` uses unless told otherwise, when the models folder has a combiner and a fast scorer and
+the call passes no ``plans`` (`default_strategy`)."""
+EXACT_STRATEGY: Final = "combined"
+"""The scorer `fast` is distilled from and measured against (`exact_strategy`)."""
 FUSED_STRATEGIES: Final = ("mi", "hybrid", "combined")
 """Strategies the fused select graph serves (`SelectionConfig.fast`)."""
 
@@ -476,15 +480,15 @@ def select(
     Args:
         scene: a validated scene (ego at ``scene.ego_index``).
         budget: agents to predict at most (>= 0; the ego is never counted).
-        strategy: a key of `STRATEGIES` (``"combined"``, ``"mi"``, ``"reacts"``, ``"affects"``,
-            ``"distance"``, ``"hybrid"``); None: `default_strategy` of the predictor (``"combined"`` when
-            its folder has a combiner, else ``"mi"``).
+        strategy: a key of `STRATEGIES` (``"fast"``, ``"combined"``, ``"mi"``, ``"reacts"``, ``"affects"``,
+            ``"distance"``, ``"hybrid"``); None: `default_strategy` of the predictor and the call
+            (``"fast"`` for the shipped model, ``"combined"`` when ``plans`` are given).
         predictor: the model; None uses the shipped one (`Predictor.default`, cached).
         seed: seed of the MI estimate (same scene, model and seed -> same selection).
         config: selection knobs.
         plans: (P, F, 2) the planner's own candidate ego plans, world frame, at the model's dt: ``reacts``
-            (and with it ``combined``) then scores how much *these* plans move each agent instead of
-            the ego maneuvers; the other strategies ignore them.
+            (and with it ``combined``, the default when plans are given) then scores how much *these*
+            plans move each agent instead of the ego maneuvers; the other strategies ignore them.
 
     Returns:
         The selection; ``marginals`` is world-frame of batch (N,), aligned with ``selected_ids``.
@@ -498,7 +502,7 @@ def select(
         raise SceneError(f"scene: expected a cbp_prio.Scene, got {type(scene).__name__}")
     n_budget = _check_budget(budget)
     pred = _predictor(predictor)
-    strategy = default_strategy(pred) if strategy is None else strategy
+    strategy = default_strategy(pred, with_plans=plans is not None) if strategy is None else strategy
     try:
         strategy_fn = STRATEGIES[strategy]
     except (KeyError, TypeError):
@@ -587,16 +591,39 @@ def available_strategies(predictor: Predictor | None = None) -> list[str]:
     return sorted(s for s in STRATEGIES if not missing.get(s, False))
 
 
-def default_strategy(predictor: Predictor | None = None) -> str:
-    """What `select` ranks by without a ``strategy``: ``"combined"`` when the models folder has a combiner.
+def default_strategy(predictor: Predictor | None = None, with_plans: bool = False) -> str:
+    """What `select` ranks by without a ``strategy``.
+
+    ``fast`` (`DEFAULT_STRATEGY`) where the models folder has a combiner and a fast scorer; the exact
+    scorer (`exact_strategy`: ``combined``, or ``mi`` without a combiner) where it has no fast scorer or
+    the call passes ``plans`` (``fast`` cannot rank by the planner's plans; ``combined`` does).
+
+    Args:
+        predictor: the model; None: the shipped one.
+        with_plans: the call passes the planner's plans.
+
+    Returns:
+        The strategy name.
+    """
+    pred = _predictor(predictor)
+    if pred.fast_scorer is not None and pred.combiner is not None and not with_plans:
+        return DEFAULT_STRATEGY
+    return exact_strategy(pred)
+
+
+def exact_strategy(predictor: Predictor | None = None) -> str:
+    """The exact scorer: ``combined`` (`EXACT_STRATEGY`) when the models folder has a combiner, else ``mi``.
+
+    ``fast`` is distilled from it (`cbp-prio fit-fast`) and measured against it (``causal-bench``'s
+    ``top_k_overlap_with_default``).
 
     Args:
         predictor: the model; None: the shipped one.
 
     Returns:
-        `DEFAULT_STRATEGY` (``"combined"``) or ``"mi"`` for a folder without a combiner.
+        The strategy name.
     """
-    return DEFAULT_STRATEGY if _predictor(predictor).combiner is not None else "mi"
+    return EXACT_STRATEGY if _predictor(predictor).combiner is not None else "mi"
 
 
 def _context_marginals(ctx: _Context, context: NDArrayInt) -> TrajectoryGMM | None:

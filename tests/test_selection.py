@@ -16,7 +16,16 @@ import cbp_prio
 from cbp_prio.cli import main as cli_main
 from cbp_prio.runtime import Predictor, Queries
 from cbp_prio.scene import Scene, SceneError, save_scene
-from cbp_prio.selection import ROW_KEYS, STRATEGIES, TIMING_KEYS, Selection, SelectionConfig, register_strategy
+from cbp_prio.selection import (
+    ROW_KEYS,
+    STRATEGIES,
+    TIMING_KEYS,
+    Selection,
+    SelectionConfig,
+    default_strategy,
+    exact_strategy,
+    register_strategy,
+)
 from cbp_prio.sources.synthetic import synthetic_scene
 
 pytestmark = pytest.mark.runtime
@@ -429,3 +438,8 @@ def test_planner_plans_rank_reacts(combined_predictor: Predictor) -> None:
     assert [plain.scores[int(i)] for i in enc.ids[1:]] != [sel.scores[int(i)] for i in enc.ids[1:]]
     with pytest.raises(SceneError, match="plans"):
         cbp_prio.select(scene, 4, predictor=pred, plans=plans[:, :10])
+    # the default is the fast scorer; with plans the exact scorer, which ranks by them
+    assert default_strategy(pred) == "fast" and exact_strategy(pred) == "combined"
+    assert cbp_prio.select(scene, 4, predictor=pred).strategy == "fast"
+    assert cbp_prio.select(scene, 4, predictor=pred, plans=plans).strategy == "combined"
+    assert default_strategy(pred, with_plans=True) == "combined"

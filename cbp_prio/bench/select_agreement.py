@@ -1,7 +1,7 @@
 """``cbp-prio select-agreement``: does the fast `select` choose what the full-precision estimator chooses?
 
 Over held-out scenes (every k-th scene of a data folder, so all shards and network kinds take
-part) `select(scene, budget)` runs with the fast default (`SelectionConfig()`: closed-form
+part) `select(scene, budget, strategy="mi")` runs with the fast default (`SelectionConfig()`: closed-form
 variational KL, fused graph) and with the reference (`SelectionConfig.reference()`: stratified
 control-variate estimate, 16 samples, all 40 steps). Per scene:
 
@@ -124,7 +124,7 @@ def fused_config(predictor: Any) -> Any:
 def _select_with(scene: Any, budget: int, predictor: Any, config: Any) -> Any:
     from cbp_prio.selection import select
 
-    return select(scene, budget, predictor=predictor, config=config)
+    return select(scene, budget, strategy="mi", predictor=predictor, config=config)
 
 
 def agreement(
@@ -168,8 +168,8 @@ def agreement(
     fast_cfg = fused_config(predictor)
     ref_cfg = replace(SelectionConfig.reference(), mi_reference=fast_cfg.mi_reference, num_samples=reference_samples)
     rules: dict[str, Callable[[Any], Any]] = {
-        "fast": lambda s: select(s, budget, predictor=predictor, config=fast_cfg),
-        "reference_seed_1": lambda s: select(s, budget, predictor=predictor, config=ref_cfg, seed=1),
+        "fast": lambda s: select(s, budget, strategy="mi", predictor=predictor, config=fast_cfg),
+        "reference_seed_1": lambda s: select(s, budget, strategy="mi", predictor=predictor, config=ref_cfg, seed=1),
         "distance": lambda s: select(s, budget, predictor=predictor, strategy="distance"),
     }
     for name, other in (variants or {}).items():
@@ -185,7 +185,7 @@ def agreement(
     totals: dict[str, list[float]] = {k: [] for k in (*timed, "reference")}
     fused = False
     for scene in scenes:
-        ref = select(scene, budget, predictor=predictor, config=ref_cfg, seed=0)
+        ref = select(scene, budget, strategy="mi", predictor=predictor, config=ref_cfg, seed=0)
         ids = sorted(ref.scores)
         if len(ids) >= 2:
             ref_set = set(ref.selected_ids.tolist())

@@ -51,7 +51,7 @@ from cbp_prio.config import TOP_MODES
 from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.runtime import EncodedScene, Predictor
 from cbp_prio.scene import Scene
-from cbp_prio.selection import SelectionConfig, influence, select
+from cbp_prio.selection import SelectionConfig, available_strategies, default_strategy, influence, select
 from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, CounterfactualRecord, Intervention
 
 STRATEGIES: Final = ("default", "combined", "fast", "mi", "mi_mixture", "reacts", "affects", "distance", "hybrid",
@@ -198,23 +198,24 @@ def _strategy_orders(
     default = SelectionConfig()
     paper = replace(default, mi_reference="marginal", kl_stride=1)
     mixture = replace(default, mi_reference="query_mixture", kl_stride=1)
-    runs: list[tuple[str, str | None, SelectionConfig]] = [
-        ("default", None, default), ("mi", "mi", paper), ("mi_mixture", "mi", mixture),
-        ("reacts", "reacts", default), ("affects", "affects", default), ("distance", "distance", default),
-        ("hybrid", "hybrid", default)]
-    if predictor.fast_scorer is not None:
-        runs.append(("fast", "fast", default))
+    runs: list[tuple[str, str, SelectionConfig]] = [
+        ("mi", "mi", paper), ("mi_mixture", "mi", mixture), ("reacts", "reacts", default),
+        ("affects", "affects", default), ("distance", "distance", default), ("hybrid", "hybrid", default)]
+    runs += [(s, s, default) for s in ("combined", "fast") if s in available_strategies(predictor)]
+    default_name = default_strategy(predictor)
+    if default_name not in ("combined", "fast"):  # the named mi runs use other configs than the default
+        runs.insert(0, ("default", default_name, default))
     for name, strategy, config in runs:
         sel = select(scene, scene.num_agents, strategy=strategy, predictor=predictor, seed=seed, config=config)
         rankings[name] = np.asarray(sel.selected_ids, dtype=np.int64)
         pos = {int(i): k for k, i in enumerate(sel.selected_ids)}
         rank = np.asarray([pos.get(int(i), len(pos)) for i in ids], dtype=np.float64)
         orders[name] = np.lexsort((labels.distance_m[lab_idx], rank)).astype(np.int64)
-        if name == "default" and sel.strategy == "combined":
-            orders["combined"] = orders[name]
         if name.startswith("mi"):
             scores: Mapping[int, float] = sel.scores
             mi[name] = np.asarray([scores.get(int(i), np.nan) for i in ids], dtype=np.float64)
+    if "default" not in orders:
+        orders["default"], rankings["default"] = orders[default_name], rankings[default_name]
     plans = np.flatnonzero(np.isin(record.kind, [int(k) for k in EGO_PLANS]))
     xy = np.stack([_plan_xy(record, int(b), scene.dt_s) for b in plans])
     kl, kl_ids = influence(scene, xy, predictor, agent_ids=ids, seed=seed)
@@ -232,7 +233,7 @@ def top_k_overlap(a: NDArrayInt, b: NDArrayInt, k: int) -> float:
 
 
 def _overlap_summary(overlaps: dict[str, list[float]], k: int) -> dict[str, dict[str, float | int]]:
-    """Per strategy: mean ± s.e. over scenes of its top-k overlap with the default's ranking."""
+    """Per strategy: mean ± s.e. over scenes of its top-k overlap with the exact scorer's ranking."""
     out: dict[str, dict[str, float | int]] = {}
     for s, v in overlaps.items():
         mean, se = metrics.mean_and_se(np.asarray(v, dtype=np.float64))
@@ -394,6 +395,7 @@ def run_bench(
     mi_values: dict[str, list[float]] = {"mi": [], "mi_mixture": []}
     mi_labels: list[tuple[bool, bool]] = []
     overlaps: dict[str, list[float]] = {}
+    exact = "combined" if "combined" in available_strategies(predictor) else "mi_mixture"
     rng = np.random.default_rng(seed)
     bar = tqdm(total=total, unit="scene", disable=not progress)
     for scene, record, lab in iter_labels(data_dir, thresholds, index):
@@ -406,10 +408,10 @@ def run_bench(
         num_pairs += int(lab_idx.size)
         if lab_idx.size:
             orders, mi, rankings = _strategy_orders(scene, lab_idx, predictor, record, lab, seed)
-            ref = rankings["default"]
+            ref = rankings[exact]
             if ref.size > OVERLAP_K:  # a scene of at most k agents agrees trivially
                 for s, r in rankings.items():
-                    if s != "default":
+                    if s != exact:
                         overlaps.setdefault(s, []).append(top_k_overlap(r, ref, OVERLAP_K))
             for key, values in mi.items():
                 mi_values[key] += values.tolist()
@@ -432,7 +434,8 @@ def run_bench(
             kind: {s: {name: a[s][name].summary() for name in LABELS} for s in STRATEGIES if s in a}
             for kind, a in sorted(by_kind.items())
         },
-        "top_k_overlap_with_default": _overlap_summary(overlaps, OVERLAP_K),
+        "default_strategy": default_strategy(predictor),
+        "top_k_overlap_with_exact": {"reference": exact, **_overlap_summary(overlaps, OVERLAP_K)},
         "interventional": _interventional_summary(pairs),
         "non_causal_invariance": _invariance_summary(inv, inv_scenes),
         "mi_nats_by_label": _mi_by_label(mi_values["mi"], mi_labels),
@@ -613,12 +616,13 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
                      for s in shown]
             n = per_s["mi"][name]["scenes_auroc"]
             lines.append(f"| {kind} ({n} scenes) | {name} | " + " | ".join(cells) + " |")
-    ov = summary.get("top_k_overlap_with_default", {})
+    ov = dict(summary.get("top_k_overlap_with_exact", {}))
+    reference = ov.pop("reference", None)
     if ov:
         k = next(iter(ov.values()))["k"]
-        lines += ["", f"Top-{k} overlap with the default's ranking (all of a scene's agents, scenes with more than "
-                  f"{k}; mean ± s.e.): " + ", ".join(f"{s} {_f(m['mean'])} ± {_f(m['se'])} ({m['scenes']} scenes)"
-                                                    for s, m in ov.items()) + "."]
+        lines += ["", f"`default` is `{summary['default_strategy']}`. Top-{k} overlap with the exact scorer's ranking "
+                  f"(`{reference}`; all of a scene's agents, scenes with more than {k}; mean ± s.e.): " + ", ".join(
+                      f"{s} {_f(m['mean'])} ± {_f(m['se'])} ({m['scenes']} scenes)" for s, m in ov.items()) + "."]
     iv = summary["interventional"]
     lines += [
         "",

@@ -1,6 +1,7 @@
-"""``cbp-prio fit-fast``: distil a models folder's default ranking into its fast scorer (`cbp_prio.fast_scorer`).
+"""``cbp-prio fit-fast``: distil a models folder's exact ranking into its fast scorer (`cbp_prio.fast_scorer`).
 
-The teacher is the folder's own default strategy (``combined``) on every candidate of every scene of one
+The teacher is the folder's exact scorer (`cbp_prio.selection.exact_strategy`: ``combined``; never an
+existing fast scorer, so a refit distils the same teacher) on every candidate of every scene of one
 or more *training-network* data folders (any shard folder: ``cbp-prio generate`` or ``counterfactuals``
 output; held-out seeds are refused). A scene-grouped split holds out ``--val-fraction`` of the scenes:
 the report gives their top-N overlap with the teacher, the per-scene Spearman correlation and the same
@@ -19,7 +20,7 @@ import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat, NDArrayInt
 
-HELP: Final = "distil the default ranking into the fast scorer (strategy 'fast') of a models folder"
+HELP: Final = "distil the exact ranking (combined) into the fast scorer (strategy 'fast') of a models folder"
 TOP_N: Final = (4, 8)
 
 
@@ -59,14 +60,15 @@ def spearman_per_scene(pred: NDArrayFloat, teacher: NDArrayFloat, scene: NDArray
 
 
 def teacher_rows(data_dirs: Sequence[Path], predictor: Any, max_scenes: int | None,
-                 progress: bool) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt, NDArrayFloat]:
+                 progress: bool, teacher: str) -> tuple[NDArrayFloat, NDArrayFloat, NDArrayInt, NDArrayFloat]:
     """Inputs, teacher scores, scene numbers and distances of every candidate of the folders' scenes.
 
     Args:
         data_dirs: shard folders.
-        predictor: the models folder's predictor (teacher: its default strategy).
+        predictor: the models folder's predictor.
         max_scenes: at most this many scenes in all.
         progress: show a progress bar.
+        teacher: the strategy whose scores are distilled.
 
     Returns:
         (R, I) inputs, (R,) teacher scores, (R,) scene numbers, (R,) current distances [m].
@@ -85,7 +87,7 @@ def teacher_rows(data_dirs: Sequence[Path], predictor: Any, max_scenes: int | No
         for scene in iter_scenes(folder):
             if max_scenes is not None and n >= max_scenes:
                 break
-            sel = select(scene, scene.num_agents, predictor=predictor)
+            sel = select(scene, scene.num_agents, strategy=teacher, predictor=predictor)
             enc = sel.encoded
             n += 1
             bar.update(1)
@@ -132,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
     from cbp_prio.io_utils import json_safe, write_json_atomic
     from cbp_prio.manifest import add_json_part
     from cbp_prio.runtime import Predictor
-    from cbp_prio.selection import default_strategy
+    from cbp_prio.selection import exact_strategy
     from cbp_prio.sources.shards import load_index
     from cbp_prio.sources.sumo.generate import TEST_SEED_MIN
 
@@ -147,8 +149,8 @@ def run(args: argparse.Namespace) -> int:
                              "distilled on training networks only")
         seeds.append(seed)
     predictor = Predictor.load(args.model)
-    teacher = default_strategy(predictor)
-    x, y, scene, dist = teacher_rows(args.data, predictor, args.max_scenes, not args.no_progress)
+    teacher = exact_strategy(predictor)
+    x, y, scene, dist = teacher_rows(args.data, predictor, args.max_scenes, not args.no_progress, teacher)
     scenes = np.unique(scene)
     held = np.random.default_rng(0).choice(scenes, max(1, int(round(args.val_fraction * scenes.size))), replace=False)
     val = np.isin(scene, held)

@@ -68,8 +68,9 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, cf_folder_reseeded: Pat
             assert set(m["precision_at"]) == set(m["recall_at"]) == {"1", "2", "4", "8"}
             p4 = m["precision_at"]["4"]
             assert p4 is None or 0.0 <= p4 <= 1.0
-    ov = res["top_k_overlap_with_default"]
-    assert "default" not in ov and all(m["k"] == 8 and 0.0 <= m["mean"] <= 1.0 for m in ov.values())
+    ov = dict(res["top_k_overlap_with_exact"])
+    assert ov.pop("reference") == "mi_mixture" and res["default_strategy"] == "mi"
+    assert "mi_mixture" not in ov and all(m["k"] == 8 and 0.0 <= m["mean"] <= 1.0 for m in ov.values())
     assert ov["distance"]["scenes"] > 0 and ov["mi"]["mean"] < 1.0 + 1e-12
     iv = res["interventional"]
     assert set(iv["wade6"]) == {"marginal", "conditional_intervened", "conditional_factual"}

@@ -67,5 +67,8 @@ def test_fit_fast_distils_the_default(cf_training_folder: Path, cf_folder: Path,
     assert pred.fast_scorer is not None
     scene = next(iter(iter_labels(cf_training_folder)))[0]
     assert cbp_prio.select(scene, 2, strategy="fast", predictor=pred).strategy == "fast"
+    assert cbp_prio.select(scene, 2, predictor=pred).strategy == "fast"  # the default once a folder has both
+    assert cli_main(args) == 0  # a refit distils the exact scorer again, never the fast scorer it replaces
+    assert json.loads((tmp_path / "f.json").read_text())["fitted_on"]["teacher"] == "combined"
     with pytest.raises(SystemExit, match="not a training seed"):
         cli_main([*args[:2], str(cf_folder), *args[3:]])
