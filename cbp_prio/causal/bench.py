@@ -60,6 +60,8 @@ STRATEGIES: Final = ("default", "combined", "fast", "mi", "mi_mixture", "reacts"
 with a models folder that has a combiner: then both entries hold the same ranking), ``combined`` is absent
 without a combiner, ``fast`` without a fast scorer."""
 LABELS: Final = ("reacts_to_ego", "affects_ego", "either")
+ORACLE: Final = "oracle_either"
+"""`oracle_either_order`: reported under ``label_stats.oracle_either`` (overall and by network kind), not ranked."""
 # The budget at which strategies are compared with the default's ranking (scenes with more agents only).
 OVERLAP_K: Final = 8
 AT_N: Final = (1, 2, 4, 8)
@@ -223,6 +225,19 @@ def _strategy_orders(
     s = np.asarray([score[int(i)] for i in ids])
     orders["influence"] = np.lexsort((labels.distance_m[lab_idx], -s)).astype(np.int64)
     return orders, mi, rankings
+
+
+def oracle_either_order(labels: SceneLabels, lab_idx: NDArrayInt) -> NDArrayInt:
+    """The order (best first) a perfect "either" ranking gives the labelled agents: agents that react to and
+    affect the ego, then those that do one of them, then the rest; ties by distance.
+
+    Its per-label AUROC and precision@N are the best a single ranking that is perfect on "either" reaches on
+    "reacts" and "affects" (the agents that react and those that affect are mostly different ones) and the
+    best precision@N any ranking reaches where a scene has fewer than N positives.
+    """
+    both = labels.reacts_to_ego[lab_idx] & labels.affects_ego[lab_idx]
+    key = 2.0 * labels.either[lab_idx] + both
+    return np.lexsort((labels.distance_m[lab_idx], -key)).astype(np.int64)
 
 
 def top_k_overlap(a: NDArrayInt, b: NDArrayInt, k: int) -> float:
@@ -417,6 +432,7 @@ def run_bench(
                 mi_values[key] += values.tolist()
             mi_labels += list(zip(lab.reacts_to_ego[lab_idx].tolist(), lab.affects_ego[lab_idx].tolist(), strict=True))
             kind_acc = by_kind.setdefault(lab.network_kind, {})
+            orders[ORACLE] = oracle_either_order(lab, lab_idx)
             for s, order in orders.items():
                 for name in LABELS:
                     for a in (acc, kind_acc):
@@ -428,6 +444,7 @@ def run_bench(
             for k, v in ch.items():
                 inv[k] += v
     bar.close()
+    oracle = {"all": acc.pop(ORACLE, {}), **{kind: a.pop(ORACLE, {}) for kind, a in sorted(by_kind.items())}}
     summary = {
         "ranking": {s: {name: acc[s][name].summary() for name in LABELS} for s in STRATEGIES if s in acc},
         "ranking_by_network_kind": {
@@ -446,9 +463,12 @@ def run_bench(
         "model_version": predictor.model_version,
         "thresholds": {"reacts_m": thresholds.reacts_m, "affects_m": thresholds.affects_m},
     }
+    stats = summary["label_stats"]
+    assert isinstance(stats, dict)
+    stats["oracle_either"] = {
+        part: {name: {k: m[name].summary()[k] for k in ("auroc", "auroc_se", "precision_at")} for name in m}
+        for part, m in oracle.items() if m}
     if ceiling is not None:
-        stats = summary["label_stats"]
-        assert isinstance(stats, dict)
         stats["ceiling_auroc"], stats["ceiling"] = dict(ceiling["ceiling_auroc"]), dict(ceiling)
     roc: dict[str, dict[str, tuple[NDArrayFloat, NDArrayBool]]] = {
         s: {name: (np.asarray(acc[s][name].pooled_scores, dtype=np.float64),
@@ -593,6 +613,18 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
             "reaches only the streams of the far probes): " + ", ".join(
                 f"{name} {_f(c['ceiling_auroc'][name])} ± {_f(c['ceiling_auroc_se'][name])} "
                 f"(kappa {_f(c['kappa'][name])})" for name in c["ceiling_auroc"]) + ".",
+            "",
+        ]
+    orc = ls.get("oracle_either", {}).get("all")
+    if orc:
+        lines += [
+            "One ranking, perfect on \"either\" (`oracle_either_order`: react and affect, then one of them, then "
+            "neither): " + ", ".join(f"{name} AUROC {_f(m['auroc'])}, P@4 {_f(m['precision_at']['4'])}"
+                                       for name, m in orc.items())
+            + " — the best one ranking reaches on each label (reactors and affecters are mostly different agents; "
+            "P@4 is capped where a scene has fewer than 4 positives). By network kind (AUROC reacts / affects): "
+            + ", ".join(f"{kind} {_f(m['reacts_to_ego']['auroc'])} / {_f(m['affects_ego']['auroc'])}"
+                        for kind, m in ls["oracle_either"].items() if kind != "all") + ".",
             "",
         ]
     lines += [

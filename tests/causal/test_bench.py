@@ -68,6 +68,11 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, cf_folder_reseeded: Pat
             assert set(m["precision_at"]) == set(m["recall_at"]) == {"1", "2", "4", "8"}
             p4 = m["precision_at"]["4"]
             assert p4 is None or 0.0 <= p4 <= 1.0
+    orc = res["label_stats"]["oracle_either"]
+    assert orc["all"]["either"]["auroc"] == 1.0  # the oracle is perfect on its own label
+    aurocs = [orc["all"][n]["auroc"] for n in ("reacts_to_ego", "affects_ego")]
+    assert all(v is None or 0.0 <= v <= 1.0 for v in aurocs), aurocs  # None: no scene with both classes
+    assert set(orc) - {"all"} <= {"grid", "highway", "random", "roundabout"} and "oracle_either" not in res["ranking"]
     ov = dict(res["top_k_overlap_with_exact"])
     assert ov.pop("reference") == "mi_mixture" and res["default_strategy"] == "mi"
     assert "mi_mixture" not in ov and all(m["k"] == 8 and 0.0 <= m["mean"] <= 1.0 for m in ov.values())
@@ -93,6 +98,6 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, cf_folder_reseeded: Pat
     page = out.with_suffix(".md").read_text()
     assert "| mi | reacts_to_ego |" in page and "| mi_mixture | reacts_to_ego |" in page
     assert "reference: the query mixture" in page
-    assert "Ceiling of the labels" in page
+    assert "Ceiling of the labels" in page and "perfect on \"either\"" in page
     assert (tmp_path / "bench_roc.png").stat().st_size > 1000
     assert (tmp_path / "bench_endpoint_shift.png").stat().st_size > 1000
