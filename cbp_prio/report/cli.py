@@ -231,8 +231,10 @@ def run(args: argparse.Namespace) -> int:
     """
     from cbp_prio.report.page import evaluate_targets
     from cbp_prio.report.pairs import PairConfig
+    from cbp_prio.report.pruning import STRATEGIES as PRUNING_STRATEGIES
     from cbp_prio.report.pruning import PruningConfig
     from cbp_prio.runtime import ModelFileError
+    from cbp_prio.selection import available_strategies
     from cbp_prio.sources.shards import ShardError
 
     t_start = time.perf_counter()
@@ -243,7 +245,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     pair_cfg = PairConfig(max_queries=args.max_queries, max_targets=args.max_targets, seed=args.seed)
-    prune_cfg = PruningConfig(seed=args.seed, full_predicted=FULL_PREDICTED)
+    runnable = set(available_strategies(inputs.predictor))  # ``fast`` needs a models folder with a fast scorer
+    prune_cfg = PruningConfig(seed=args.seed, full_predicted=FULL_PREDICTED,
+                              strategies=tuple(s for s in PRUNING_STRATEGIES if s in runnable))
     scored = score_and_prune(inputs, pair_cfg, prune_cfg, args.pruning_scenes, show=not args.no_progress)
     if len(scored.table) == 0:
         print("error: no scene had a query vehicle and another target vehicle with ground truth", file=sys.stderr)

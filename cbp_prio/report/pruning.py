@@ -1,8 +1,8 @@
 """The agent-pruning experiment (paper Fig. 4): does the ego's prediction suffer when only N agents are kept?
 
 For a scene whose ego future is fully known and which has at least ``min_candidates`` other agents
-(so that every budget really prunes), each strategy (`cbp_prio.select`: ``mi``, ``distance``,
-``hybrid``) ranks the other agents once; the top N (N = 1..8, a prefix of that ranking) are kept.
+(so that every budget really prunes), each strategy (`cbp_prio.select`: ``fast``, the default, ``mi``,
+``distance``, ``hybrid``) ranks the other agents once; the top N (N = 1..8, a prefix of that ranking) are kept.
 The ego's marginal prediction error (wADE^6 against its ground truth) is compared with the full
 scene, where the model predicts the ``full_predicted`` agents nearest the ego (ego included; the
 paper and our training predict the 20 nearest):
@@ -34,7 +34,7 @@ from cbp_prio.config import TOP_MODES
 from cbp_prio.runtime import Predictor
 from cbp_prio.scene import Scene
 
-STRATEGIES: Final = ("mi", "distance", "hybrid")
+STRATEGIES: Final = ("fast", "mi", "distance", "hybrid")
 """Selection strategies compared (keys of `cbp_prio.selection.STRATEGIES`)."""
 MODES: Final = ("removed", "context")
 
@@ -153,7 +153,7 @@ def prune_scene(predictor: Predictor, scene: Scene, config: PruningConfig = Prun
         ranked = np.asarray(sel.selected_ids, dtype=np.int64)
         if strategy == "mi":
             same_definition = SelectionConfig(mi_reference="marginal", fast=False)
-            same = select(scene, budget, predictor=predictor, seed=config.seed, config=same_definition)
+            same = select(scene, budget, strategy="mi", predictor=predictor, seed=config.seed, config=same_definition)
             mi_scores = dict(same.scores)
         selected[strategy] = ranked
         removed = np.zeros(len(config.budgets))

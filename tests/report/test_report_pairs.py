@@ -165,7 +165,9 @@ def test_subset_scene_keeps_ego_and_order() -> None:
 
 
 def test_prune_scene(report_predictor: Predictor) -> None:
-    cfg = PruningConfig(budgets=(1, 2, 3))
+    with pytest.raises(ValueError, match="fast scorer"):  # the default strategies include `fast`; the tiny model has none
+        prune_scene(report_predictor, synthetic_scene(14, seed=4), PruningConfig(budgets=(1,)))
+    cfg = PruningConfig(budgets=(1, 2, 3), strategies=("mi", "distance", "hybrid"))
     res = prune_scene(report_predictor, synthetic_scene(14, seed=4), cfg)
     assert res is not None and res.num_candidates == 13 and np.isfinite(res.baseline_wade)
     for mode in ("removed", "context"):
