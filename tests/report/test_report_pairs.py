@@ -165,7 +165,7 @@ def test_subset_scene_keeps_ego_and_order() -> None:
 
 
 def test_prune_scene(report_predictor: Predictor) -> None:
-    with pytest.raises(ValueError, match="fast scorer"):  # the default strategies include `fast`; the tiny model has none
+    with pytest.raises(ValueError, match="fast scorer"):  # the default strategies include `fast`; tiny has none
         prune_scene(report_predictor, synthetic_scene(14, seed=4), PruningConfig(budgets=(1,)))
     cfg = PruningConfig(budgets=(1, 2, 3), strategies=("mi", "distance", "hybrid"))
     res = prune_scene(report_predictor, synthetic_scene(14, seed=4), cfg)
