@@ -362,6 +362,11 @@ def test_select_cli(
     assert cli_main(["select", str(shard), "--budget", "2", "--models", str(tiny_models)]) == 2
     assert cli_main(["select", str(av2_scenario_dir), "--budget", "4", "--models", str(tiny_models)]) == 0
     assert "4 selected" in capsys.readouterr().out
+    assert cli_main(["select", str(scene_file), "--budget", "2", "--models", str(tiny_models)]) == 0
+    assert "nats" in capsys.readouterr().out  # MI
+    assert cli_main(["select", str(scene_file), "--budget", "2"]) == 0  # the shipped model: fast, a logit
+    out = capsys.readouterr().out
+    assert "strategy fast" in out and "logit" in out and "nats" not in out
 
 
 # ---------------------------------------------------------------------- property test

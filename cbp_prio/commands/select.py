@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--budget", type=int, required=True, help="agents to predict at most (ego excluded)")
     parser.add_argument("--strategy", default=None, choices=sorted(STRATEGIES),
-                        help="selection strategy (default: the model's, combined when it has a combiner, else mi)")
+                        help="selection strategy (default: the model's default_strategy; fast for the shipped model)")
     parser.add_argument("--index", type=int, default=None, help="scene number in a shard, data folder or TFRecord")
     parser.add_argument("--models", default=None, help="models folder (default: the shipped models/)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the MI estimate")
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     names = dict(zip(scene.ids.tolist(), scene.id_names.tolist(), strict=True)) if scene.id_names is not None else {}
     print(f"scene {args.scene}: {scene.num_agents} agents, ego {scene.ego_id}, model {sel.model_version}")
     print(f"strategy {sel.strategy}, budget {sel.budget}: {len(sel.selected_ids)} selected")
-    unit = {"distance": "-m", "combined": "logit"}.get(sel.strategy, "nats")
+    unit = {"distance": "-m", "combined": "logit", "fast": "logit"}.get(sel.strategy, "nats")
     for rank, i in enumerate(sel.selected_ids.tolist(), start=1):
         label = f" ({names[i]})" if i in names else ""
         print(f"  {rank:2d}. id {i}{label}  score {sel.scores[i]:.4f} {unit}")
