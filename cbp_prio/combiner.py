@@ -18,11 +18,8 @@ Shapes: R rows (candidates), D inputs, H hidden units.
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
@@ -253,26 +250,6 @@ class Combiner:
                        dict(data.get("fitted_on", {})))
         except ValueError as e:
             raise ModelFileError(f"{where}: {e}") from e
-
-    @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> Combiner:
-        """Read a ``combiner.json``.
-
-        Args:
-            path: the file.
-
-        Returns:
-            The combiner.
-
-        Raises:
-            ModelFileError: unreadable or malformed.
-        """
-        p = Path(path)
-        try:
-            data = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ModelFileError(f"{p}: cannot read the combiner ({e})") from e
-        return cls.from_json(data, str(p))
 
 
 def _sigmoid(x: NDArrayFloat) -> NDArrayFloat:

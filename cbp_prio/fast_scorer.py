@@ -15,11 +15,8 @@ Shapes: R rows (pairs), D embedding width, G geometry inputs, H1 / H2 hidden uni
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
@@ -124,26 +121,6 @@ class FastScorer:
         if not ok:
             raise ModelFileError(f"{where}: fast scorer arrays have inconsistent shapes or non-finite values")
         return cls(**a, b3=b3, fitted_on=dict(data.get("fitted_on", {})))
-
-    @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> FastScorer:
-        """Read a ``fast_scorer.json``.
-
-        Args:
-            path: the file.
-
-        Returns:
-            The scorer.
-
-        Raises:
-            ModelFileError: unreadable or malformed.
-        """
-        p = Path(path)
-        try:
-            data = json.loads(p.read_text())
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ModelFileError(f"{p}: cannot read the fast scorer ({e})") from e
-        return cls.from_json(data, str(p))
 
 
 def fit_fast_scorer(
