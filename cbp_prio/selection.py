@@ -386,12 +386,29 @@ def _affects_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
     return _rank(score, ctx.distance_m()), score
 
 
+MODEL_PARTS: Final[Mapping[str, tuple[str, str]]] = {
+    "combined": ("combiner", "a combiner (graphs.combiner; `cbp-prio fit-combiner`); this one has none: use 'mi'"),
+    "fast": ("fast_scorer", "a fast scorer (graphs.fast_scorer; `cbp-prio fit-fast`); this one has none"),
+}
+"""Strategies that need a part of the models folder: strategy -> (`Predictor` attribute, what to say it lacks)."""
+
+
+def _model_part(predictor: Predictor, strategy: str) -> Any:
+    """The models-folder part ``strategy`` needs (`MODEL_PARTS`).
+
+    Raises:
+        ValueError: the folder has none.
+    """
+    attribute, what = MODEL_PARTS[strategy]
+    part = getattr(predictor, attribute)
+    if part is None:
+        raise ValueError(f"strategy {strategy!r} needs a models folder with {what}")
+    return part
+
+
 @register_strategy("combined")
 def _combined_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
-    combiner = ctx.predictor.combiner
-    if combiner is None:
-        raise ValueError("strategy 'combined' needs a models folder with a combiner (graphs.combiner; "
-                         "`cbp-prio fit-combiner`); this one has none: use 'mi'")
+    combiner = _model_part(ctx.predictor, "combined")
     sig = ctx.signals(with_removal=ctx.config.combined_removals)
     score = combiner.logit(combined_inputs(ctx.mutual_information(), sig))
     return _rank(score, ctx.distance_m()), score
@@ -399,10 +416,7 @@ def _combined_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
 
 @register_strategy("fast")
 def _fast_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
-    scorer = ctx.predictor.fast_scorer
-    if scorer is None:
-        raise ValueError("strategy 'fast' needs a models folder with a fast scorer (graphs.fast_scorer; "
-                         "`cbp-prio fit-fast`); this one has none")
+    scorer = _model_part(ctx.predictor, "fast")
     t0 = time.perf_counter()
     x = fast_inputs(ctx.encoded.agent_emb[0], pair_geometry(ctx.encoded, ctx.candidates))
     score = scorer.score_of(x)
@@ -587,8 +601,7 @@ def available_strategies(predictor: Predictor | None = None) -> list[str]:
         Their names, sorted.
     """
     pred = _predictor(predictor)
-    missing = {"combined": pred.combiner is None, "fast": pred.fast_scorer is None}
-    return sorted(s for s in STRATEGIES if not missing.get(s, False))
+    return sorted(s for s in STRATEGIES if s not in MODEL_PARTS or getattr(pred, MODEL_PARTS[s][0]) is not None)
 
 
 def default_strategy(predictor: Predictor | None = None, with_plans: bool = False) -> str:
