@@ -9,6 +9,8 @@ value per row, shape (...). A row with no valid step returns NaN; `mean_and_se` 
 - ``minFDE^6 = min_k ||s_T - mu_kT||`` at the last valid step T (`min_fde`).
 - miss (Argoverse): ``minFDE^6 > threshold_m`` (`miss_rate`; 1.0 miss, 0.0 hit; its mean is the rate).
 
+Ranking agreement: `top_k_overlap` (the share of one ranking's top k in another's).
+
 Beside the paper's definitions, the leaderboards' own conventions (see docs/real_data.md for where
 our numbers can and cannot be compared with published ones):
 
@@ -31,7 +33,7 @@ from typing import Final
 
 import numpy as np
 
-from cbp_prio.array_types import NDArrayBool, NDArrayFloat
+from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
 from cbp_prio.config import DT_S, FUTURE_STEPS, TOP_MODES
 from cbp_prio.gmm import TrajectoryGMM
 
@@ -153,6 +155,17 @@ def mean_and_se(values: NDArrayFloat) -> tuple[float, float]:
     if v.size == 1:
         return float(v[0]), math.nan
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size))
+
+
+def top_k_overlap(a: NDArrayInt, b: NDArrayInt, k: int) -> float:
+    """|top-k of ``a`` ∩ top-k of ``b``| / k of two rankings (ids or positions, best first), ``k`` long or more.
+
+    Raises:
+        ValueError: a ranking shorter than ``k``.
+    """
+    if min(a.size, b.size) < k:
+        raise ValueError(f"top-{k} overlap needs rankings of at least {k} agents, got {a.size} and {b.size}")
+    return len(set(a[:k].tolist()) & set(b[:k].tolist())) / k
 
 
 def constant_velocity_gmm(

@@ -240,13 +240,6 @@ def oracle_either_order(labels: SceneLabels, lab_idx: NDArrayInt) -> NDArrayInt:
     return np.lexsort((labels.distance_m[lab_idx], -key)).astype(np.int64)
 
 
-def top_k_overlap(a: NDArrayInt, b: NDArrayInt, k: int) -> float:
-    """|top-k of ``a`` ∩ top-k of ``b``| / k of two rankings (ids, best first) of at least ``k`` agents."""
-    if min(a.size, b.size) < k:
-        raise ValueError(f"top-{k} overlap needs rankings of at least {k} agents, got {a.size} and {b.size}")
-    return len(set(a[:k].tolist()) & set(b[:k].tolist())) / k
-
-
 def _overlap_summary(overlaps: dict[str, list[float]], k: int) -> dict[str, dict[str, float | int]]:
     """Per strategy: mean ± s.e. over scenes of its top-k overlap with the exact scorer's ranking."""
     out: dict[str, dict[str, float | int]] = {}
@@ -427,7 +420,7 @@ def run_bench(
             if ref.size > OVERLAP_K:  # a scene of at most k agents agrees trivially
                 for s, r in rankings.items():
                     if s != exact:
-                        overlaps.setdefault(s, []).append(top_k_overlap(r, ref, OVERLAP_K))
+                        overlaps.setdefault(s, []).append(metrics.top_k_overlap(r, ref, OVERLAP_K))
             for key, values in mi.items():
                 mi_values[key] += values.tolist()
             mi_labels += list(zip(lab.reacts_to_ego[lab_idx].tolist(), lab.affects_ego[lab_idx].tolist(), strict=True))

@@ -19,6 +19,7 @@ from typing import Any, Final
 import numpy as np
 
 from cbp_prio.array_types import NDArrayFloat, NDArrayInt
+from cbp_prio.metrics import top_k_overlap
 
 HELP: Final = "distil the exact ranking (combined) into the fast scorer (strategy 'fast') of a models folder"
 TOP_N: Final = (4, 8)
@@ -40,9 +41,7 @@ def top_overlap(pred: NDArrayFloat, teacher: NDArrayFloat, scene: NDArrayInt, n:
     for s in np.unique(scene):
         m = scene == s
         if m.sum() > n:
-            a = set(np.argsort(-pred[m], kind="stable")[:n].tolist())
-            b = set(np.argsort(-teacher[m], kind="stable")[:n].tolist())
-            values.append(len(a & b) / n)
+            values.append(top_k_overlap(np.argsort(-pred[m], kind="stable"), np.argsort(-teacher[m], kind="stable"), n))
     return (float(np.mean(values)) if values else float("nan")), len(values)
 
 

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbp_prio.causal.bench import auroc, average_precision, top_k_overlap
+from cbp_prio.causal.bench import auroc, average_precision
+from cbp_prio.metrics import top_k_overlap
 
 TINY_MODEL = Path(__file__).resolve().parents[1] / "data" / "tiny_model"
 
