@@ -36,6 +36,7 @@ COMMANDS: Final[dict[str, str]] = {
     "bench-mi": "cbp_prio.bench.mi",
     "bench-select": "cbp_prio.bench.select",
     "select-agreement": "cbp_prio.bench.select_agreement",
+    "lane-cap": "cbp_prio.bench.lane_cap",
     "fuzz": "cbp_prio.bench.fuzz",
     "report": "cbp_prio.report.cli",
     "mine": "cbp_prio.report.mine_cli",

@@ -27,7 +27,6 @@ import math
 import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,6 +39,7 @@ from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.model.network import CBPModel, GMMTensors
 from cbp_prio.model.pairs import PAIR_TYPES, braking_plan, leader_matrix, pair_types, transplant_motion
 from cbp_prio.scene import Scene
+from cbp_prio.sources.shards import iter_stratified
 
 METRIC_NAMES = ("wade6", "minade6", "minfde6", "miss")
 CONVENTIONS = ("paper", "av2", "womd")
@@ -437,42 +437,6 @@ def summarise(scores: PairScores) -> dict[str, Any]:
     out["brake_test"] = _brake_summary(scores.brake)
     out["scenes"] = int(np.unique(scores.scene).size)
     return out
-
-
-def iter_stratified(data_dir: str | os.PathLike[str]) -> Iterator[Scene]:
-    """Scenes of a data folder interleaved across network kinds, so any prefix is stratified.
-
-    Shards are grouped by the ``network_kind`` of their index entry (one group if absent); the
-    groups are read in parallel and one scene is taken from each in turn (round robin) until all
-    are exhausted.
-
-    Args:
-        data_dir: a folder written by ``cbp-prio generate``.
-
-    Yields:
-        Scenes: kind 1's first, kind 2's first, ..., kind 1's second, ...
-    """
-    from cbp_prio.sources.shards import list_shards, load_index, read_shard
-
-    index = load_index(data_dir)
-    paths = list_shards(data_dir)
-    kinds: dict[str, list[Path]] = {}
-    for rec, path in zip(index["shards"], paths, strict=True):
-        kinds.setdefault(str(rec.get("network_kind", "all")), []).append(path)
-
-    def chain(group: list[Path]) -> Iterator[Scene]:
-        for p in group:
-            yield from read_shard(p)
-
-    streams = [chain(g) for _, g in sorted(kinds.items())]
-    while streams:
-        alive = []
-        for st in streams:
-            scene = next(st, None)
-            if scene is not None:
-                yield scene
-                alive.append(st)
-        streams = alive
 
 
 def interventional_scores(

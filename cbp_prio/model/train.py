@@ -422,7 +422,7 @@ def train(
     if control_data is not None and rank == 0:
         from itertools import islice
 
-        from cbp_prio.model.evaluate import iter_stratified
+        from cbp_prio.sources.shards import iter_stratified
 
         control_set = list(islice(iter_stratified(control_data), control_scenes))
     trained_on = data_summary(data_dir)

@@ -420,3 +420,37 @@ def iter_scenes(data_dir: str | os.PathLike[str], shards: Sequence[int] | None =
     chosen = records if shards is None else [records[i] for i in shards]
     for rec in chosen:
         yield from read_shard(Path(data_dir) / rec["file"], rec)
+
+
+def iter_stratified(data_dir: str | os.PathLike[str]) -> Iterator[Scene]:
+    """Scenes of a data folder interleaved across network kinds, so any prefix is stratified.
+
+    Shards are grouped by the ``network_kind`` of their index entry (one group if absent); the
+    groups are read in parallel and one scene is taken from each in turn (round robin) until all
+    are exhausted.
+
+    Args:
+        data_dir: a folder written by ``cbp-prio generate``.
+
+    Yields:
+        Scenes: kind 1's first, kind 2's first, ..., kind 1's second, ...
+    """
+    index = load_index(data_dir)
+    paths = list_shards(data_dir)
+    kinds: dict[str, list[Path]] = {}
+    for rec, path in zip(index["shards"], paths, strict=True):
+        kinds.setdefault(str(rec.get("network_kind", "all")), []).append(path)
+
+    def chain(group: list[Path]) -> Iterator[Scene]:
+        for p in group:
+            yield from read_shard(p)
+
+    streams = [chain(g) for _, g in sorted(kinds.items())]
+    while streams:
+        alive = []
+        for st in streams:
+            scene = next(st, None)
+            if scene is not None:
+                yield scene
+                alive.append(st)
+        streams = alive
