@@ -7,7 +7,8 @@ a small network fitted on the causal labels of *training-network* counterfactual
 (``cbp-prio fit-combiner``, `cbp_prio.causal.fit_combiner`), never on the held-out benchmark, and
 shipped next to the model's graphs as ``combiner.json`` (listed in the manifest with its sha256).
 
-Inputs (`design_matrix`, `INPUTS`): log(1 + x) of the KL scores and the removal shift, the
+Inputs (`design_matrix`, `INPUTS`): log(1 + x) of the KL scores (the ego's maneuvers on the agent, the
+agent's own maneuvers on the ego) and the removal shift, the
 geometry scaled to O(1), the leader / follower indicators of the ego's corridor. Model: per label a
 head (`Head`: standardised inputs -> one tanh hidden layer -> logit; ``hidden = 0``: logistic
 regression), and the ranking score P(the agent reacts to or affects the ego) (`Combiner`). Higher =
@@ -33,8 +34,9 @@ COMBINER_KEY: Final = "combiner"
 FORMAT_VERSION: Final = 1
 INPUTS: Final = (
     "log_mi", "log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate", "log_kl_lane_change",
-    "log_kl_stop", "log_affects", "log_affects_shift", "log_distance", "longitudinal", "lateral", "abs_lateral",
-    "heading_cos", "heading_sin", "speed", "ego_speed", "closing_speed", "log_cv_min_distance", "cv_time_to_min",
+    "log_kl_stop", "log_affects", "log_affects_shift", "log_affects_plan", "log_kl_agent_keep", "log_kl_agent_brake",
+    "log_kl_agent_accelerate", "log_distance", "longitudinal", "lateral", "abs_lateral", "heading_cos",
+    "heading_sin", "speed", "ego_speed", "closing_speed", "log_cv_min_distance", "cv_time_to_min",
     "leader", "second_ahead", "follower", "second_behind",
 )
 """The combiner's inputs, in `design_matrix` order."""
@@ -45,7 +47,8 @@ def design_matrix(scores: Mapping[str, NDArrayFloat]) -> NDArrayFloat:
 
     Args:
         scores: name -> (R,) arrays: ``mi``, ``reacts``, ``kl_<maneuver>`` (missing maneuvers: absent or 0),
-            ``affects``, ``affects_shift_m`` and the `cbp_prio.pair_scores.GEOMETRY_FEATURES`.
+            ``affects``, ``affects_shift_m``, the `cbp_prio.pair_scores.GEOMETRY_FEATURES`, ``affects_plan`` and
+            ``kl_agent_<maneuver>`` (`cbp_prio.maneuvers.AGENT_MANEUVERS`; absent: 0).
 
     Returns:
         (R, D) float64.
@@ -65,7 +68,8 @@ def design_matrix(scores: Mapping[str, NDArrayFloat]) -> NDArrayFloat:
     cols = [
         log1p(col("mi")), log1p(col("reacts")), log1p(opt("kl_keep")), log1p(opt("kl_brake")),
         log1p(opt("kl_accelerate")), log1p(lane_change), log1p(opt("kl_stop_before_junction")),
-        log1p(col("affects")), log1p(col("affects_shift_m")), log1p(col("distance_m")),
+        log1p(col("affects")), log1p(col("affects_shift_m")), log1p(opt("affects_plan")), log1p(opt("kl_agent_keep")),
+        log1p(opt("kl_agent_brake")), log1p(opt("kl_agent_accelerate")), log1p(col("distance_m")),
         col("longitudinal_m") / 50.0, col("lateral_m") / 10.0, np.abs(col("lateral_m")) / 10.0,
         col("heading_cos"), col("heading_sin"), col("speed_mps") / 15.0, col("ego_speed_mps") / 15.0,
         col("closing_speed_mps") / 15.0, log1p(col("cv_min_distance_m")), col("cv_time_to_min_s") / 8.0,
@@ -241,7 +245,8 @@ class Combiner:
         """
         if data.get("format_version") != FORMAT_VERSION or tuple(data.get("inputs", ())) != INPUTS:
             raise ModelFileError(f"{where}: combiner format {data.get('format_version')!r} with inputs "
-                                 f"{data.get('inputs')!r}; this runtime reads format {FORMAT_VERSION} with {INPUTS}")
+                                 f"{data.get('inputs')!r}; this runtime reads format {FORMAT_VERSION} with {INPUTS} "
+                                 "(fit it again: cbp-prio fit-combiner)")
         heads = data.get("heads")
         if not isinstance(heads, dict) or not heads:
             raise ModelFileError(f"{where}: combiner without heads")

@@ -15,7 +15,11 @@ highway they are all "keep the lane at some speed". `ego_maneuvers` builds, in t
   ego's corridor ahead (``|y| <= corridor_half_width_m``), only when it needs at most
   ``stop_max_decel_mps2`` and lies more than 1 m ahead.
 
-Only the ego's state (current position, heading and speed) and the scene's lane features are used; no
+`agent_maneuvers` builds the mirror queries for the other direction (how much an agent moves the ego):
+``keep``, ``brake`` and ``accelerate`` of every candidate agent from its own current position, heading
+and speed, straight along its heading (`AGENT_MANEUVERS`).
+
+Only the agents' states (current position, heading and speed) and the scene's lane features are used; no
 simulator knowledge. Straight lines are enough: following the lane centre instead changed the
 "reacts to ego" AUROC of the causal benchmark by at most 0.006 (docs/interactivity.md).
 
@@ -29,13 +33,16 @@ from typing import Final
 
 import numpy as np
 
-from cbp_prio.array_types import NDArrayFloat
+from cbp_prio.array_types import NDArrayFloat, NDArrayInt
 from cbp_prio.features import SceneFeatures
 
 MANEUVERS: Final = (
     "keep", "brake", "accelerate", "lane_change_left", "lane_change_right", "stop_before_junction",
 )
 """Every maneuver `ego_maneuvers` may build, in this order (the conditional ones only where possible)."""
+
+AGENT_MANEUVERS: Final = ("keep", "brake", "accelerate")
+"""The plans `agent_maneuvers` builds for every candidate agent, in this order."""
 
 
 @dataclass(frozen=True)
@@ -96,12 +103,12 @@ class Maneuvers:
 
 
 def _distance_profile(speed_mps: NDArrayFloat) -> NDArrayFloat:
-    """(F,) travelled distance at steps 1..F from speeds at steps 0..F (trapezoid rule), per unit dt."""
-    return np.cumsum(0.5 * (speed_mps[1:] + speed_mps[:-1]))
+    """(..., F) travelled distance at steps 1..F from speeds (..., F + 1) at steps 0..F (trapezoid), per unit dt."""
+    return np.cumsum(0.5 * (speed_mps[..., 1:] + speed_mps[..., :-1]), axis=-1)
 
 
-def _speed_limited(v0: float, accel: float, cap: float, t: NDArrayFloat) -> NDArrayFloat:
-    """(F + 1,) speed from v0 changing at ``accel`` [m/s^2] towards ``cap`` (never past it)."""
+def _speed_limited(v0: float | NDArrayFloat, accel: float, cap: float | NDArrayFloat, t: NDArrayFloat) -> NDArrayFloat:
+    """(..., F + 1) speed from v0 changing at ``accel`` [m/s^2] towards ``cap`` (never past it); arrays broadcast."""
     v = v0 + accel * t
     return np.minimum(v, cap) if accel > 0 else np.maximum(v, cap)
 
@@ -184,3 +191,41 @@ def ego_maneuvers(
         if stop_at > 1.0 and v0 > 0.0 and v0 * v0 / (2.0 * stop_at) <= config.stop_max_decel_mps2:
             add("stop_before_junction", _speed_limited(v0, -v0 * v0 / (2.0 * stop_at), 0.0, t))
     return Maneuvers(names=tuple(names), xy=np.stack(plans))
+
+
+def agent_maneuvers(
+    features: SceneFeatures,
+    candidates: NDArrayInt,
+    future_steps: int,
+    dt_s: float,
+    config: ManeuverConfig = ManeuverConfig(),  # noqa: B008 - frozen
+) -> NDArrayFloat:
+    """``keep``, ``brake`` and ``accelerate`` (`AGENT_MANEUVERS`) of each candidate agent, ego frame.
+
+    Each plan runs straight along the agent's current heading from its current position, with the speed
+    profiles of the ego's plans of the same names (the same knobs).
+
+    Args:
+        features: the scene's features (its frame is the ego frame).
+        candidates: (C,) agent-axis positions of the agents.
+        future_steps: F.
+        dt_s: the model's time step [s].
+        config: the maneuver knobs.
+
+    Returns:
+        (len(AGENT_MANEUVERS), C, F, 2) float64 positions [m] at steps 1..F.
+    """
+    idx = np.asarray(candidates, dtype=np.int64)
+    xy = features.agent_xy.astype(np.float64)[idx]  # (C, 2)
+    heading = features.agent_heading.astype(np.float64)[idx]
+    v0 = features.agent_speed_mps.astype(np.float64)[idx]
+    t = dt_s * np.arange(future_steps + 1, dtype=np.float64)[None, :]  # (1, F + 1)
+    v = v0[:, None]
+    speeds = (
+        np.broadcast_to(v, (idx.size, future_steps + 1)),
+        _speed_limited(v, -config.brake_decel_mps2, 0.0, t),
+        _speed_limited(v, config.accel_mps2, v + config.accel_delta_mps, t),
+    )
+    direction = np.stack([np.cos(heading), np.sin(heading)], axis=-1)  # (C, 2)
+    travelled = dt_s * np.stack([_distance_profile(sp) for sp in speeds])  # (3, C, F)
+    return xy[None, :, None, :] + travelled[..., None] * direction[None, :, None, :]

@@ -496,6 +496,7 @@ class Predictor:
         threads: int = 1,
         inter_op_threads: int = 1,
         warm_up: bool = True,
+        combiner: bool = True,
     ) -> Predictor:
         """Load and check a models folder and create its onnxruntime sessions once.
 
@@ -504,6 +505,8 @@ class Predictor:
             threads: onnxruntime intra-op threads per session.
             inter_op_threads: onnxruntime inter-op threads per session.
             warm_up: run each graph once on a tiny input so the first real call is not slow.
+            combiner: read the folder's combiner (False: leave it unread and unchecked, as `fit-combiner` does
+                to replace one whose inputs this runtime no longer computes).
 
         Returns:
             The predictor.
@@ -548,14 +551,14 @@ class Predictor:
             raise ModelFileError(
                 f"{fused.where}: model version {fused.model_version!r} is not the manifest's {manifest.model_version!r}"
             )
-        entry = manifest.extra_graphs.get(COMBINER_KEY)
-        combiner = None if entry is None else Combiner.from_json(
+        entry = manifest.extra_graphs.get(COMBINER_KEY) if combiner else None
+        comb = None if entry is None else Combiner.from_json(
             _load_json_part(root, entry, COMBINER_KEY, where), str(root / str(entry.get("file"))))
         entry = manifest.extra_graphs.get(FAST_KEY)
         fast = None if entry is None else FastScorer.from_json(
             _load_json_part(root, entry, FAST_KEY, where), str(root / str(entry.get("file"))))
         predictor = cls(manifest, sessions["encoder"], sessions["query_head"], source=root, fused=fused,
-                        combiner=combiner, fast_scorer=fast)
+                        combiner=comb, fast_scorer=fast)
         if warm_up:
             predictor._warm_up()
         return predictor

@@ -28,8 +28,9 @@ nearest agents now, the usual heuristic), ``hybrid`` (agents that come within
 closest first, then the rest by MI), and the two directions of influence of `cbp_prio.pair_scores`:
 ``reacts`` (the largest KL of an agent's prediction given one of the ego's maneuvers, or of the
 planner's own ``plans``, from its marginal) and ``affects`` (how far removing the agent moves the ego's
-marginal, for the ``SelectionConfig.pair.removal_limit`` nearest). ``fast`` ranks by the folder's
-distilled fast scorer (`cbp_prio.fast_scorer`: ``combined`` predicted from the encoder's embeddings and
+marginal, for the ``SelectionConfig.pair.removal_limit`` nearest) and ``affects_plan`` (the largest KL of
+the ego's prediction given one of the agent's own maneuvers: keep, hard brake, accelerate). ``fast`` ranks by
+the folder's distilled fast scorer (`cbp_prio.fast_scorer`: ``combined`` predicted from the encoder's embeddings and
 the pair geometry, no conditional decoding). ``combined`` ranks by the models
 folder's learned combiner (`cbp_prio.combiner`: P(the agent reacts to or affects the ego) from ``mi``,
 both directions and the pair geometry, fitted on training-network counterfactual labels); it is the
@@ -70,6 +71,7 @@ from cbp_prio.interactivity import (
     mutual_information,
     query_mixture,
 )
+from cbp_prio.maneuvers import AGENT_MANEUVERS
 from cbp_prio.pair_scores import PairScoreConfig, PairSignals, pair_geometry, pair_signals
 from cbp_prio.runtime import EncodedScene, Predictor, check_trajectories
 from cbp_prio.scene import Scene, SceneError
@@ -82,7 +84,8 @@ encoder graph and its inputs (with the fused graph: only its inputs), ``fused`` 
 graph, ``signals`` the pair scores of `cbp_prio.pair_scores` (plan KLs and removals); stages a call does not
 run are 0."""
 ROW_KEYS: Final = ("ego_marginal", "conditionals", "plans", "removals", "final", "context")
-"""Keys of `Selection.query_rows` (``plans``: the plan-conditional rows of the pair scores, ``removals``: one
+"""Keys of `Selection.query_rows` (``plans``: the plan-conditional rows of the pair scores, the ego's plans and
+the candidates' own maneuvers, ``removals``: one
 encoder run and one ego row per removed agent; ``context``: the extra call of
 `SelectionConfig.context_marginals`)."""
 DEFAULT_STRATEGY: Final = "fast"
@@ -309,7 +312,7 @@ class _Context:
             t0 = time.perf_counter()
             sig = pair_signals(self.predictor, self.encoded, self.config.pair, self.plans_xy_ego, with_removal)
             self.timings["signals"] += _ms(t0)
-            self.rows["plans"] += (1 + len(sig.plan_names)) * len(self.candidates)
+            self.rows["plans"] += (1 + len(sig.plan_names)) * len(self.candidates) + 1 + sig.agent_plan_kl.size
             if with_removal:
                 self.rows["removals"] += min(self.config.pair.removal_limit, len(self.candidates))
             self._signals, self._with_removal = sig, with_removal
@@ -386,6 +389,12 @@ def _affects_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
     return _rank(score, ctx.distance_m()), score
 
 
+@register_strategy("affects_plan")
+def _affects_plan_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
+    score = ctx.signals(with_removal=False).affects_plan
+    return _rank(score, ctx.distance_m()), score
+
+
 MODEL_PARTS: Final[Mapping[str, tuple[str, str]]] = {
     "combined": ("combiner", "a combiner (graphs.combiner; `cbp-prio fit-combiner`); this one has none: use 'mi'"),
     "fast": ("fast_scorer", "a fast scorer (graphs.fast_scorer; `cbp-prio fit-fast`); this one has none"),
@@ -435,7 +444,10 @@ def combined_inputs(mi: NDArrayFloat, sig: PairSignals) -> dict[str, NDArrayFloa
         Name -> (C,) arrays.
     """
     out: dict[str, NDArrayFloat] = {"mi": mi, "reacts": sig.reacts, "affects": sig.affects,
-                                    "affects_shift_m": sig.affects_shift_m, **sig.geometry}
+                                    "affects_shift_m": sig.affects_shift_m, "affects_plan": sig.affects_plan,
+                                    **sig.geometry}
+    for k, name in enumerate(AGENT_MANEUVERS):
+        out[f"kl_agent_{name}"] = sig.agent_plan_kl[k]
     for k, name in enumerate(sig.plan_names):
         out[f"kl_{name}"] = sig.plan_kl[k]
     return out

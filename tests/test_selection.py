@@ -140,9 +140,9 @@ def test_context_marginals_and_query_rows(combined_predictor: Predictor, strateg
     assert enc is not None and set(sel.query_rows) == set(ROW_KEYS)
     A, C = enc.num_agents, enc.num_agents - 1
     assert sel.query_rows["final"] == 3
-    if strategy in ("reacts", "affects"):
+    if strategy in ("reacts", "affects", "affects_plan"):
         assert sel.query_rows["plans"] > 0 and sel.query_rows["conditionals"] == 0
-    if strategy in ("distance", "reacts", "affects", "fast"):
+    if strategy in ("distance", "reacts", "affects", "affects_plan", "fast"):
         assert sel.context_marginals is None and sel.query_rows["ego_marginal"] == 0
         forced = cbp_prio.select(
             scene, 3, strategy=strategy, predictor=predictor, config=SelectionConfig(context_marginals=True)

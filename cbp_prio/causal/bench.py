@@ -6,7 +6,7 @@ removal branch, that the model keeps):
 
 - ``ranking`` (and ``ranking_by_network_kind``, the same per network kind): each strategy orders
   the labelled agents: ``default`` (what ``select(scene, budget)`` ranks by without options),
-  ``combined``, ``fast``, ``mi``, ``reacts``, ``affects``, ``distance``, ``hybrid`` (the
+  ``combined``, ``fast``, ``mi``, ``reacts``, ``affects``, ``affects_plan``, ``distance``, ``hybrid`` (the
   orders of `cbp_prio.select` with a budget covering every agent) and ``influence`` (the KL of
   `cbp_prio.influence` of each agent, averaged over the scene's simulated ego plans, ties broken by
   distance). Against each label (``reacts_to_ego``, ``affects_ego``, ``either``): AUROC and average
@@ -20,6 +20,10 @@ removal branch, that the model keeps):
   = distance between the mixture means of (b) and (c) at the last step valid in both futures,
   simulated = distance between the counterfactual and factual positions at that step;
   ``endpoint_shift_ratio`` = mean predicted / mean simulated. Also per intervention kind.
+- ``interventional_agent_plans`` (`agent_plan_accuracy`; only with a folder made with ``--agent-plans``): the
+  other direction: for every branch in which an agent j follows a plan that moved the ego, the ego's
+  wADE^6 / minADE^6 against its counterfactual future of its marginal, of its prediction given j's plan
+  as simulated and given j's factual future, with the endpoint shifts.
 - ``non_causal_invariance`` (the CausalAgents test): the labelled agents that neither react nor
   affect (non-causal) are removed from the scene; the ego and the reacting agents are predicted
   again (marginals) and the mean absolute change of their minADE^6 against the factual future is
@@ -52,10 +56,17 @@ from cbp_prio.gmm import TrajectoryGMM
 from cbp_prio.runtime import EncodedScene, Predictor
 from cbp_prio.scene import Scene
 from cbp_prio.selection import SelectionConfig, available_strategies, default_strategy, influence, select
-from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, CounterfactualRecord, Intervention
+from cbp_prio.sources.sumo.counterfactual import (
+    AGENT_PLANS,
+    EGO_PLANS,
+    CounterfactualRecord,
+    Intervention,
+    index_has_agent_plans,
+    iter_counterfactuals,
+)
 
-STRATEGIES: Final = ("default", "combined", "fast", "mi", "mi_mixture", "reacts", "affects", "distance", "hybrid",
-                     "influence")
+STRATEGIES: Final = ("default", "combined", "fast", "mi", "mi_mixture", "reacts", "affects", "affects_plan",
+                     "distance", "hybrid", "influence")
 """Strategies ranked; ``default`` is whatever ``select(scene, budget)`` ranks by without options (``combined``
 with a models folder that has a combiner: then both entries hold the same ranking), ``combined`` is absent
 without a combiner, ``fast`` without a fast scorer."""
@@ -166,11 +177,15 @@ class _Pair:
     simulated_shift_m: float
 
 
-def _plan_xy(record: CounterfactualRecord, b: int, dt_s: float) -> NDArrayFloat:
-    """(F, 2) the ego's future in branch b, continued at constant velocity after it leaves the network."""
-    valid = record.future_valid[b, 0]
+def _plan_xy(record: CounterfactualRecord, b: int, dt_s: float, agent: int = 0) -> NDArrayFloat:
+    """(F, 2) an agent's future in branch b (default the ego), continued at constant velocity after it ends."""
+    return _full_future(record.future_xy[b, agent], record.future_valid[b, agent], dt_s)
+
+
+def _full_future(xy: NDArrayFloat, valid: NDArrayBool, dt_s: float) -> NDArrayFloat:
+    """(F, 2) a future valid up to its first invalid step, continued at constant velocity from there."""
     n = int(np.argmin(valid)) if not valid.all() else valid.shape[0]
-    return metrics.extend_constant_velocity(record.future_xy[b, 0].astype(np.float64), max(n, 1), dt_s)
+    return metrics.extend_constant_velocity(xy.astype(np.float64), max(n, 1), dt_s)
 
 
 def _mean_xy(gmm: TrajectoryGMM) -> NDArrayFloat:
@@ -202,7 +217,8 @@ def _strategy_orders(
     mixture = replace(default, mi_reference="query_mixture", kl_stride=1)
     runs: list[tuple[str, str, SelectionConfig]] = [
         ("mi", "mi", paper), ("mi_mixture", "mi", mixture), ("reacts", "reacts", default),
-        ("affects", "affects", default), ("distance", "distance", default), ("hybrid", "hybrid", default)]
+        ("affects", "affects", default), ("affects_plan", "affects_plan", default), ("distance", "distance", default),
+        ("hybrid", "hybrid", default)]
     runs += [(s, s, default) for s in ("combined", "fast") if s in available_strategies(predictor)]
     default_name = default_strategy(predictor)
     if default_name not in ("combined", "fast"):  # the named mi runs use other configs than the default
@@ -307,6 +323,114 @@ def _interventional(scene: Scene, enc: EncodedScene, predictor: Predictor, recor
                 simulated_shift_m=sims,
             ))
     return pairs
+
+
+def _agent_plan_pairs(scene: Scene, enc: EncodedScene, predictor: Predictor, record: CounterfactualRecord,
+                      thresholds: LabelThresholds) -> list[_Pair]:
+    """The ego's accuracy given an agent's executed plan, for each agent-plan branch that moved the ego.
+
+    A branch counts where agent j (kept by the model) follows a plan and the ego's counterfactual
+    future moves by more than ``thresholds.affects_m`` from its factual one at some step valid in both.
+    Roles as in `_interventional`, with j the query agent and the ego the predicted one.
+    """
+    assert scene.future_xy is not None and scene.future_valid is not None
+    ego = scene.ego_index
+    branches: dict[int, list[int]] = {}
+    for branch in np.flatnonzero(np.isin(record.kind, [int(k) for k in AGENT_PLANS])).tolist():
+        j = int(record.agent[branch])
+        both = record.future_valid[branch, ego] & scene.future_valid[ego]
+        if not both.any() or not np.isin(scene.ids[j], enc.ids):
+            continue
+        moved = np.linalg.norm(record.future_xy[branch, ego][both] - scene.future_xy[ego][both], axis=-1).max()
+        if moved > thresholds.affects_m:
+            branches.setdefault(j, []).append(branch)
+    pairs = []
+    for j, bs in branches.items():
+        fact_j = _full_future(scene.future_xy[j], scene.future_valid[j], scene.dt_s)
+        queries = np.stack([fact_j] + [_plan_xy(record, b, scene.dt_s, agent=j) for b in bs])
+        q = int(enc.indices_of(scene.ids[[j]])[0])
+        out = predictor.conditional_and_marginal(enc, q, enc.frame.to_ego(queries), enc.indices_of(scene.ids[[ego]]))
+        cond = Predictor.to_world(enc, out.conditional)  # (1 + P, 1)
+        marg = Predictor.to_world(enc, out.marginal)  # (1,)
+        cond_mean = _mean_xy(cond)
+        for p, b in enumerate(bs):
+            truth, valid = record.future_xy[b, ego].astype(np.float64), record.future_valid[b, ego]
+            t = int(np.flatnonzero(valid & scene.future_valid[ego])[-1])
+            gm = [marg[0], cond[1 + p, 0], cond[0, 0]]
+            pairs.append(_Pair(
+                kind=Intervention(int(record.kind[b])).name.lower(),
+                wade=tuple(float(metrics.weighted_ade(g, truth, valid, TOP_MODES)) for g in gm),  # type: ignore[arg-type]
+                minade=tuple(float(metrics.min_ade(g, truth, valid, TOP_MODES)) for g in gm),  # type: ignore[arg-type]
+                predicted_shift_m=float(np.linalg.norm(cond_mean[1 + p, 0, t] - cond_mean[0, 0, t])),
+                simulated_shift_m=float(np.linalg.norm(truth[t] - scene.future_xy[ego, t])),
+            ))
+    return pairs
+
+
+def agent_plan_accuracy(
+    data_dir: str | os.PathLike[str],
+    predictor: Predictor,
+    thresholds: LabelThresholds = LabelThresholds(),  # noqa: B008 - frozen
+    max_scenes: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """The ego's prediction given another agent's executed plan (the direction in which an agent affects the ego).
+
+    For every agent-plan branch (`cbp_prio.sources.sumo.counterfactual.AGENT_PLANS`: agent j brakes,
+    accelerates or changes lane while the ego and the others are SUMO-driven) that moved the ego by more
+    than ``thresholds.affects_m``: wADE^6 / minADE^6 of the ego against its counterfactual future of the
+    marginal, of the prediction conditioned on j's plan as simulated, and of the one conditioned on
+    j's *factual* future (the wrong-query control), and the endpoint shifts, as ``interventional``.
+
+    Args:
+        data_dir: a counterfactual folder made with ``--agent-plans``.
+        predictor: the model.
+        thresholds: label thresholds (``affects_m`` decides which branches moved the ego).
+        max_scenes: use at most this many scenes (index order).
+        progress: show a progress bar.
+
+    Returns:
+        The block (`_interventional_summary`'s keys) with ``scenes`` and ``data``.
+
+    Raises:
+        ValueError: the folder has no agent-plan branches.
+    """
+    from tqdm import tqdm
+
+    from cbp_prio.sources.shards import load_index
+
+    index = load_index(data_dir)
+    if not index_has_agent_plans(index):
+        raise ValueError(f"{data_dir}: made without --agent-plans (no agent-plan branches)")
+    total = int(sum(r["num_scenes"] for r in index["shards"]))
+    total = min(total, max_scenes) if max_scenes is not None else total
+    pairs: list[_Pair] = []
+    scenes = 0
+    with tqdm(total=total, unit="scene", disable=not progress) as bar:
+        for scene, record in iter_counterfactuals(data_dir, index):
+            if scenes >= total:
+                break
+            scenes += 1
+            bar.update(1)
+            pairs += _agent_plan_pairs(scene, predictor.encode(scene), predictor, record, thresholds)
+    return {"data": str(data_dir), "scenes": scenes, **_interventional_summary(pairs)}
+
+
+def has_agent_plans(data_dir: str | os.PathLike[str]) -> bool:
+    """Whether ``data_dir`` is a counterfactual folder made with ``--agent-plans`` (False for any other folder).
+
+    Args:
+        data_dir: a folder.
+
+    Returns:
+        Whether its index says so.
+    """
+    from cbp_prio.sources.shards import ShardError, load_index
+
+    try:
+        return index_has_agent_plans(load_index(data_dir))
+    except (ShardError, OSError, ValueError):
+        return False
 
 
 def _marginal_minade(predictor: Predictor, scene: Scene, ids: NDArrayInt) -> NDArrayFloat:
@@ -671,6 +795,32 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
         lines.append(f"| {kind} | {b['pairs']} | {_f(b['wade6']['marginal'])} | "
                      f"{_f(b['wade6']['conditional_intervened'])} | {_f(b['wade6']['conditional_factual'])} | "
                      f"{_f(b['endpoint_shift_ratio'])} |")
+    ap = summary.get("interventional_agent_plans")
+    if ap:
+        lines += [
+            "",
+            f"## The ego given an agent's plan ({ap['pairs']} (agent plan, ego) pairs of {ap['scenes']} scenes in "
+            f"`{ap['data']}` that moved the ego by more than {summary['thresholds']['affects_m']:g} m; truth = the "
+            "ego's counterfactual future)",
+            "",
+            "| prediction of the ego | wADE⁶ [m] | minADE⁶ [m] |",
+            "|---|---|---|",
+        ]
+        for role in _ROLES:
+            lines.append(f"| {role} | {_f(ap['wade6'][role])} ± {_f(ap['wade6_se'][role])} | "
+                         f"{_f(ap['minade6'][role])} ± {_f(ap['minade6_se'][role])} |")
+        lines += [
+            "",
+            f"Endpoint shift of the ego: predicted {_f(ap['predicted_endpoint_shift_m'], 2)} m vs simulated "
+            f"{_f(ap['simulated_endpoint_shift_m'], 2)} m (ratio {_f(ap['endpoint_shift_ratio'])}).",
+            "",
+            "| agent plan | pairs | wADE⁶ marginal | cond. intervened | cond. factual | shift ratio |",
+            "|---|---|---|---|---|---|",
+        ]
+        for kind, b in ap["by_kind"].items():
+            lines.append(f"| {kind} | {b['pairs']} | {_f(b['wade6']['marginal'])} | "
+                         f"{_f(b['wade6']['conditional_intervened'])} | {_f(b['wade6']['conditional_factual'])} | "
+                         f"{_f(b['endpoint_shift_ratio'])} |")
     nc = summary["non_causal_invariance"]
     lines += [
         "",

@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the first scenes of --data labelled again under perturbed random streams "
                              "(cbp-prio counterfactuals --reseed-streams, same --seed): report the ceiling of the "
                              "labels (label_stats.ceiling)")
+    parser.add_argument("--agent-plan-data", type=Path, default=None,
+                        help="counterfactual folder made with --agent-plans (default: --data, if it was): report "
+                             "the ego's accuracy given another agent's plan (interventional_agent_plans)")
     add_threshold_arguments(parser)
     parser.add_argument("--no-figures", action="store_true", help="skip the figures (no matplotlib needed)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -47,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     Returns:
         Exit code.
     """
-    from cbp_prio.causal.bench import markdown_page, run_bench, write_figures
+    from cbp_prio.causal.bench import agent_plan_accuracy, has_agent_plans, markdown_page, run_bench, write_figures
     from cbp_prio.causal.ceiling import label_ceiling
     from cbp_prio.causal.labels import format_label_stats, thresholds_from_args
     from cbp_prio.io_utils import write_json_atomic, write_text_atomic
@@ -61,8 +64,16 @@ def run(args: argparse.Namespace) -> int:
         ceiling = None if args.relabelled is None else label_ceiling(args.data, args.relabelled, thresholds)
     except ValueError as e:
         raise SystemExit(f"--relabelled {args.relabelled}: {e}") from e
+    agent_dir = args.agent_plan_data
+    if agent_dir is None and has_agent_plans(args.data):
+        agent_dir = args.data
+    elif agent_dir is not None and not has_agent_plans(agent_dir):
+        raise SystemExit(f"--agent-plan-data {agent_dir}: not a counterfactual folder made with --agent-plans")
     result = run_bench(args.data, predictor, thresholds, max_scenes=args.max_scenes,
                        seed=args.seed, progress=not args.no_progress, ceiling=ceiling)
+    if agent_dir is not None:
+        result.summary["interventional_agent_plans"] = agent_plan_accuracy(
+            agent_dir, predictor, thresholds, max_scenes=args.max_scenes, progress=not args.no_progress)
     summary = json_safe(result.summary)
     write_json_atomic(args.json, summary)
     md = args.markdown if args.markdown is not None else args.json.with_suffix(".md")
@@ -76,6 +87,10 @@ def run(args: argparse.Namespace) -> int:
     iv = result.summary["interventional"]
     print("interventional wADE6: " + json.dumps({k: round(v, 3) for k, v in iv["wade6"].items()})
           + f", endpoint shift ratio {iv['endpoint_shift_ratio']:.3f} over {iv['pairs']} pairs")
+    ap = result.summary.get("interventional_agent_plans")
+    if ap:
+        print("ego given an agent's plan, wADE6: " + json.dumps({k: round(v, 3) for k, v in ap["wade6"].items()})
+              + f" over {ap['pairs']} pairs")
     nc = result.summary["non_causal_invariance"]
     print(f"non-causal invariance: remove non-causal {nc['remove_non_causal_m']:.3f} m, "
           f"remove causal {nc['remove_causal_m']:.3f} m")

@@ -27,12 +27,14 @@ if TYPE_CHECKING:
 
 HELP: Final = "fit the learned ranking combiner on training-network counterfactual labels, add it to a models folder"
 LABELS: Final = ("reacts_to_ego", "affects_ego", "either")
+_AGENT_PLAN_INPUTS: Final = ("log_affects_plan", "log_kl_agent_keep", "log_kl_agent_brake", "log_kl_agent_accelerate")
 ABLATIONS: Final[Mapping[str, tuple[str, ...]]] = {
     "without_removal": ("log_affects", "log_affects_shift"),
     "without_maneuvers": ("log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate", "log_kl_lane_change",
                           "log_kl_stop"),
+    "without_agent_plans": _AGENT_PLAN_INPUTS,
     "geometry_only": ("log_mi", "log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate",
-                      "log_kl_lane_change", "log_kl_stop", "log_affects", "log_affects_shift"),
+                      "log_kl_lane_change", "log_kl_stop", "log_affects", "log_affects_shift", *_AGENT_PLAN_INPUTS),
 }
 """Input groups zeroed (after standardisation: set to their mean) for the ablation controls."""
 RULES: Final[Mapping[str, tuple[str, ...]]] = {"union": ("reacts_to_ego", "affects_ego"), "either": ("either",)}
@@ -161,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= seed < TEST_SEED_MIN:
         raise SystemExit(f"{args.data}: seed {seed} is not a training seed (< {TEST_SEED_MIN}); the combiner is "
                          "fitted on training networks only, never on the held-out benchmark")
-    predictor = Predictor.load(args.model)
+    predictor = Predictor.load(args.model, combiner=False)  # the combiner is what is fitted here
     if args.table is not None and args.table.exists():
         table = PairTable.load(args.table)
     else:
@@ -189,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     ablations["with_removal"] = cross_validate(x_with_removal, labels, table.scene, args.folds, *knobs)
     singles: dict[str, dict[str, float]] = {}
     for name, col, sign in (("mi", "mi", 1.0), ("reacts", "reacts", 1.0), ("affects", "affects", 1.0),
-                            ("distance", "distance_m", -1.0)):
+                            ("affects_plan", "affects_plan", 1.0), ("distance", "distance_m", -1.0)):
         singles[name] = {lab: per_scene_auroc(sign * table.column(col), labels[lab], table.scene) for lab in LABELS}
     fitted_on = {"data": str(args.data), "seed": seed, "rows": int(x.shape[0]),
                  "scenes": int(np.unique(table.scene).size), "rule": args.rule, "hidden": args.hidden,

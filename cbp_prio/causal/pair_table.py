@@ -9,7 +9,8 @@ labels.
 
 Columns (`PairTable.columns`): ``mi``, ``kl_<maneuver>`` for each `cbp_prio.maneuvers.MANEUVERS` entry
 (0 where the scene does not allow the maneuver), ``reacts`` (their max), ``affects``,
-``affects_shift_m`` and the `cbp_prio.pair_scores.GEOMETRY_FEATURES`.
+``affects_shift_m``, the `cbp_prio.pair_scores.GEOMETRY_FEATURES`, ``affects_plan`` and ``kl_agent_<maneuver>``
+for each `cbp_prio.maneuvers.AGENT_MANEUVERS` entry.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 from cbp_prio.array_types import NDArrayBool, NDArrayFloat, NDArrayInt
 from cbp_prio.causal.labels import LabelThresholds, iter_labels
 from cbp_prio.io_utils import write_bytes_atomic
-from cbp_prio.maneuvers import MANEUVERS
+from cbp_prio.maneuvers import AGENT_MANEUVERS, MANEUVERS
 from cbp_prio.pair_scores import GEOMETRY_FEATURES, PairScoreConfig
 from cbp_prio.runtime import Predictor
 from cbp_prio.scene import Scene
@@ -87,7 +88,8 @@ class PairTable:
 
 def score_columns() -> tuple[str, ...]:
     """The table's score columns, in order."""
-    return ("mi", *(f"kl_{m}" for m in MANEUVERS), "reacts", "affects", "affects_shift_m", *GEOMETRY_FEATURES)
+    return ("mi", *(f"kl_{m}" for m in MANEUVERS), "reacts", "affects", "affects_shift_m", *GEOMETRY_FEATURES,
+            "affects_plan", *(f"kl_agent_{m}" for m in AGENT_MANEUVERS))
 
 
 def scene_scores(scene: Scene, predictor: Predictor, ids: NDArrayInt, config: PairScoreConfig,

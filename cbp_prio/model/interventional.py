@@ -90,7 +90,7 @@ def materialise(
     from tqdm import tqdm
 
     from cbp_prio.sources.shards import file_sha256, load_index, read_shard, write_index, write_shard
-    from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, read_records, record_branches
+    from cbp_prio.sources.sumo.counterfactual import EGO_PLANS, index_has_agent_plans, read_records, record_branches
 
     sources = [Path(cf_dir)] if isinstance(cf_dir, str | os.PathLike) else [Path(d) for d in cf_dir]
     if not sources:
@@ -124,7 +124,7 @@ def materialise(
                 sha256 = file_sha256(target)
                 n = len(read_shard(target))
             records.append(_shard_record(name, n, sha256, src, rec, kinds))
-            if agent_plans and _has_agent_plans(index):
+            if agent_plans and index_has_agent_plans(index):
                 records.append(_agent_plan_shard(src, rec, out, AGENT_PLAN_PREFIX + name))
     one = len(sources) == 1
     return write_index(
@@ -154,12 +154,6 @@ def _shard_record(
         "source": str(src / rec["file"]),
         "branch_kinds": kinds or None,
     }
-
-
-def _has_agent_plans(index: dict[str, Any]) -> bool:
-    """Whether a counterfactual folder was made with ``--agent-plans`` (its arguments say so)."""
-    args = index.get("arguments")
-    return bool(isinstance(args, dict) and (args.get("interventions") or {}).get("agent_plans"))
 
 
 def _agent_plan_shard(src: Path, rec: dict[str, Any], out: Path, name: str) -> dict[str, Any]:

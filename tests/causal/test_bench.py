@@ -102,3 +102,35 @@ def test_causal_bench_on_the_tiny_model(cf_folder: Path, cf_folder_reseeded: Pat
     assert "Ceiling of the labels" in page and "perfect on \"either\"" in page
     assert (tmp_path / "bench_roc.png").stat().st_size > 1000
     assert (tmp_path / "bench_endpoint_shift.png").stat().st_size > 1000
+
+
+def test_agent_plan_accuracy(cf_folder_agent_plans: Path, cf_folder: Path, tmp_path: Path) -> None:
+    from cbp_prio.causal import bench_cli
+    from cbp_prio.causal.bench import agent_plan_accuracy, has_agent_plans
+    from cbp_prio.causal.labels import LabelThresholds
+    from cbp_prio.runtime import Predictor
+
+    pred = Predictor.load(TINY_MODEL)
+    assert has_agent_plans(cf_folder_agent_plans) and not has_agent_plans(cf_folder)
+    assert not has_agent_plans(tmp_path)  # not a data folder at all
+    res = agent_plan_accuracy(cf_folder_agent_plans, pred, progress=False)
+    assert res["scenes"] == 4 and res["pairs"] > 0
+    assert set(res["wade6"]) == {"marginal", "conditional_intervened", "conditional_factual"}
+    assert all(np.isfinite(v) and v > 0 for v in res["wade6"].values())
+    assert set(res["by_kind"]) <= {"agent_brake", "agent_accelerate", "agent_lane_change"}
+    assert sum(b["pairs"] for b in res["by_kind"].values()) == res["pairs"]
+    # a higher threshold keeps only the branches that moved the ego further
+    strict = agent_plan_accuracy(cf_folder_agent_plans, pred, LabelThresholds(affects_m=50.0), progress=False)
+    assert strict["pairs"] < res["pairs"]
+    with pytest.raises(ValueError, match="without --agent-plans"):
+        agent_plan_accuracy(cf_folder, pred, progress=False)
+    parser = argparse.ArgumentParser()
+    bench_cli.add_arguments(parser)
+    out = tmp_path / "b.json"
+    base = ["--data", str(cf_folder), "--model", str(TINY_MODEL), "--json", str(out), "--no-progress", "--no-figures"]
+    with pytest.raises(SystemExit, match="made with --agent-plans"):
+        bench_cli.run(parser.parse_args([*base, "--agent-plan-data", str(cf_folder)]))
+    assert bench_cli.run(parser.parse_args([*base, "--agent-plan-data", str(cf_folder_agent_plans)])) == 0
+    summary = json.loads(out.read_text())
+    assert summary["interventional_agent_plans"]["pairs"] == res["pairs"]
+    assert "The ego given an agent's plan" in out.with_suffix(".md").read_text()

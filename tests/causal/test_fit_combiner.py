@@ -13,6 +13,9 @@ import cbp_prio
 from cbp_prio.causal.labels import iter_labels
 from cbp_prio.causal.pair_table import PairTable, build_pair_table, score_columns
 from cbp_prio.cli import main as cli_main
+from cbp_prio.combiner import COMBINER_FILE, COMBINER_KEY, FORMAT_VERSION, INPUTS
+from cbp_prio.errors import ModelFileError
+from cbp_prio.manifest import add_json_part
 from cbp_prio.runtime import Predictor
 
 
@@ -33,6 +36,12 @@ def test_fit_combiner_ships_a_combiner(cf_training_folder: Path, cf_folder: Path
                                       tmp_path: Path) -> None:
     models = tmp_path / "models"
     shutil.copytree(tiny_model_dir, models)
+    # a combiner of an older runtime (other inputs): the folder no longer loads, and fit-combiner replaces it
+    older = [i for i in INPUTS if "agent" not in i]
+    stale = {"format_version": FORMAT_VERSION, "inputs": older, "heads": {}, "fitted_on": {}}
+    add_json_part(models, COMBINER_KEY, COMBINER_FILE, stale)
+    with pytest.raises(ModelFileError, match="fit-combiner"):
+        Predictor.load(models)
     report = tmp_path / "fit.json"
     args = ["fit-combiner", "--data", str(cf_training_folder), "--model", str(models), "--report", str(report),
             "--folds", "2", "--steps", "200", "--no-progress"]
@@ -40,7 +49,8 @@ def test_fit_combiner_ships_a_combiner(cf_training_folder: Path, cf_folder: Path
     pred = Predictor.load(models)
     assert pred.combiner is not None and set(pred.combiner.heads) == {"reacts_to_ego", "affects_ego"}
     fit = json.loads(report.read_text())
-    assert set(fit["ablations_auroc"]) == {"without_removal", "without_maneuvers", "geometry_only", "with_removal"}
+    assert set(fit["ablations_auroc"]) == {"without_removal", "without_maneuvers", "without_agent_plans",
+                                           "geometry_only", "with_removal"}
     assert fit["fitted_on"]["seed"] == 8 and fit["fitted_on"]["removal_inputs"] is False
     scene = next(iter(iter_labels(cf_training_folder)))[0]
     sel = cbp_prio.select(scene, 2, predictor=pred)

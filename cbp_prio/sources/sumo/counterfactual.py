@@ -811,6 +811,19 @@ def generate_counterfactuals(
 # reading
 
 
+def index_has_agent_plans(index: Mapping[str, Any]) -> bool:
+    """Whether a counterfactual folder's index says it was made with ``--agent-plans``.
+
+    Args:
+        index: the folder's index (`load_index`).
+
+    Returns:
+        Whether its arguments ask for agent plans.
+    """
+    args = index.get("arguments")
+    return bool(isinstance(args, dict) and (args.get("interventions") or {}).get("agent_plans"))
+
+
 def iter_counterfactuals(
     data_dir: str | os.PathLike[str], index: Mapping[str, Any] | None = None
 ) -> Iterator[tuple[Scene, CounterfactualRecord]]:
