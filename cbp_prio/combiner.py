@@ -9,7 +9,9 @@ shipped next to the model's graphs as ``combiner.json`` (listed in the manifest 
 
 Inputs (`design_matrix`, `INPUTS`): log(1 + x) of the KL scores (the ego's maneuvers on the agent, the
 agent's own maneuvers on the ego) and the removal shift, the
-geometry scaled to O(1), the leader / follower indicators of the ego's corridor. Model: per label a
+geometry scaled to O(1), the leader / follower indicators of the ego's corridor. Not the MI: its 7 x C
+rows of conditional decoding add nothing to the cross-validated AUROC (``fit-combiner``'s ``with_mi``
+control). Model: per label a
 head (`Head`: standardised inputs -> one tanh hidden layer -> logit; ``hidden = 0``: logistic
 regression), and the ranking score P(the agent reacts to or affects the ego) (`Combiner`). Higher =
 more important; `cbp_prio.select`'s default strategy ranks by it.
@@ -33,7 +35,7 @@ COMBINER_KEY: Final = "combiner"
 """Key of the combiner in the manifest (``{"file", "sha256"}``)."""
 FORMAT_VERSION: Final = 1
 INPUTS: Final = (
-    "log_mi", "log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate", "log_kl_lane_change",
+    "log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate", "log_kl_lane_change",
     "log_kl_stop", "log_affects", "log_affects_shift", "log_affects_plan", "log_kl_agent_keep", "log_kl_agent_brake",
     "log_kl_agent_accelerate", "log_distance", "longitudinal", "lateral", "abs_lateral", "heading_cos",
     "heading_sin", "speed", "ego_speed", "closing_speed", "log_cv_min_distance", "cv_time_to_min",
@@ -46,7 +48,7 @@ def design_matrix(scores: Mapping[str, NDArrayFloat]) -> NDArrayFloat:
     """The combiner's inputs (`INPUTS`) from the per-candidate scores.
 
     Args:
-        scores: name -> (R,) arrays: ``mi``, ``reacts``, ``kl_<maneuver>`` (missing maneuvers: absent or 0),
+        scores: name -> (R,) arrays: ``reacts``, ``kl_<maneuver>`` (missing maneuvers: absent or 0),
             ``affects``, ``affects_shift_m``, the `cbp_prio.pair_scores.GEOMETRY_FEATURES`, ``affects_plan`` and
             ``kl_agent_<maneuver>`` (`cbp_prio.maneuvers.AGENT_MANEUVERS`; absent: 0).
 
@@ -66,7 +68,7 @@ def design_matrix(scores: Mapping[str, NDArrayFloat]) -> NDArrayFloat:
 
     lane_change = np.maximum(opt("kl_lane_change_left"), opt("kl_lane_change_right"))
     cols = [
-        log1p(col("mi")), log1p(col("reacts")), log1p(opt("kl_keep")), log1p(opt("kl_brake")),
+        log1p(col("reacts")), log1p(opt("kl_keep")), log1p(opt("kl_brake")),
         log1p(opt("kl_accelerate")), log1p(lane_change), log1p(opt("kl_stop_before_junction")),
         log1p(col("affects")), log1p(col("affects_shift_m")), log1p(opt("affects_plan")), log1p(opt("kl_agent_keep")),
         log1p(opt("kl_agent_brake")), log1p(opt("kl_agent_accelerate")), log1p(col("distance_m")),
@@ -272,7 +274,8 @@ def fit_combiner(
     """Fit one head by full-batch Adam on the logistic loss (deterministic for a seed).
 
     Args:
-        x: (R, D) `design_matrix` rows.
+        x: (R, D) `design_matrix` rows (a shipped combiner has D = len(`INPUTS`); other widths serve
+            controls that add or drop an input).
         y: (R,) 0/1 labels.
         hidden: H hidden units (0: logistic regression).
         l2: weight decay on the weights (not the biases), per row.
@@ -287,8 +290,8 @@ def fit_combiner(
     """
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64).reshape(-1)
-    if x.ndim != 2 or x.shape[0] != y.shape[0] or x.shape[1] != len(INPUTS):
-        raise ValueError(f"fit_combiner: x {x.shape} and y {y.shape} do not match (D = {len(INPUTS)})")
+    if x.ndim != 2 or x.shape[0] != y.shape[0] or x.shape[1] == 0:
+        raise ValueError(f"fit_combiner: x {x.shape} and y {y.shape} do not match")
     if y.min() == y.max():
         raise ValueError("fit_combiner: the labels have a single class")
     mean = x.mean(axis=0)

@@ -46,7 +46,7 @@ def fast_inputs(agent_emb: NDArrayFloat, geometry: Mapping[str, NDArrayFloat]) -
     emb = np.asarray(agent_emb, dtype=np.float64)
     c = emb.shape[0] - 1
     zeros = np.zeros(c)
-    scores = {"mi": zeros, "reacts": zeros, "affects": zeros, "affects_shift_m": zeros, **geometry}
+    scores = {"reacts": zeros, "affects": zeros, "affects_shift_m": zeros, **geometry}
     geo = design_matrix(scores)[:, INPUTS.index("log_distance"):]
     return np.concatenate([np.repeat(emb[:1], c, axis=0), emb[1:], geo], axis=1)
 

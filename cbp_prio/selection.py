@@ -32,8 +32,9 @@ marginal, for the ``SelectionConfig.pair.removal_limit`` nearest) and ``affects_
 the ego's prediction given one of the agent's own maneuvers: keep, hard brake, accelerate). ``fast`` ranks by
 the folder's distilled fast scorer (`cbp_prio.fast_scorer`: ``combined`` predicted from the encoder's embeddings and
 the pair geometry, no conditional decoding). ``combined`` ranks by the models
-folder's learned combiner (`cbp_prio.combiner`: P(the agent reacts to or affects the ego) from ``mi``,
-both directions and the pair geometry, fitted on training-network counterfactual labels); it is the
+folder's learned combiner (`cbp_prio.combiner`: P(the agent reacts to or affects the ego) from both
+directions and the pair geometry, fitted on training-network counterfactual labels; no MI, which adds
+nothing to it); it is the
 exact scorer (`exact_strategy`) and ``fast`` its distillation. The default (`default_strategy`) is
 ``fast`` where the folder has both, ``combined`` when the call passes ``plans`` (only it ranks by them),
 ``combined`` for a folder without a fast scorer and ``mi`` for one without a combiner.
@@ -419,7 +420,7 @@ def _model_part(predictor: Predictor, strategy: str) -> Any:
 def _combined_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
     combiner = _model_part(ctx.predictor, "combined")
     sig = ctx.signals(with_removal=ctx.config.combined_removals)
-    score = combiner.logit(combined_inputs(ctx.mutual_information(), sig))
+    score = combiner.logit(combined_inputs(sig))
     return _rank(score, ctx.distance_m()), score
 
 
@@ -433,17 +434,16 @@ def _fast_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
     return _rank(score, ctx.distance_m()), score
 
 
-def combined_inputs(mi: NDArrayFloat, sig: PairSignals) -> dict[str, NDArrayFloat]:
-    """The combiner's per-candidate inputs (`cbp_prio.combiner.design_matrix`) from the MI and the pair scores.
+def combined_inputs(sig: PairSignals) -> dict[str, NDArrayFloat]:
+    """The combiner's per-candidate inputs (`cbp_prio.combiner.design_matrix`) from the pair scores.
 
     Args:
-        mi: (C,) ``mi`` scores [nats].
-        sig: the pair scores of the same candidates.
+        sig: the pair scores of the candidates.
 
     Returns:
         Name -> (C,) arrays.
     """
-    out: dict[str, NDArrayFloat] = {"mi": mi, "reacts": sig.reacts, "affects": sig.affects,
+    out: dict[str, NDArrayFloat] = {"reacts": sig.reacts, "affects": sig.affects,
                                     "affects_shift_m": sig.affects_shift_m, "affects_plan": sig.affects_plan,
                                     **sig.geometry}
     for k, name in enumerate(AGENT_MANEUVERS):

@@ -147,9 +147,9 @@ def test_models_folder_with_a_combiner(tiny_model_dir: Path, tmp_path: Path) -> 
     assert sel.query_rows["plans"] > 0 and sel.query_rows["removals"] >= 0 and sel.timings_ms["signals"] > 0
     enc = sel.encoded
     assert enc is not None
-    mi = cbp_prio.select(scene, 11, strategy="mi", predictor=pred)
+    assert sel.query_rows["conditionals"] == 0  # the combiner takes no MI: no MI decoding
     sig = pair_signals(pred, enc, with_removal=False)  # the default combined computes no removals
-    expect = comb.logit(combined_inputs(np.array([mi.scores[int(i)] for i in enc.ids[1:]]), sig))
+    expect = comb.logit(combined_inputs(sig))
     np.testing.assert_allclose([sel.scores[int(i)] for i in enc.ids[1:]], expect, rtol=1e-6, atol=1e-9)
     (root / COMBINER_FILE).write_bytes(data + b" ")
     with pytest.raises(ModelFileError, match="sha256"):

@@ -131,7 +131,7 @@ def test_distance_strategy_picks_nearest(predictor: Predictor) -> None:
 
 @pytest.mark.parametrize("strategy", sorted(STRATEGIES))
 def test_context_marginals_and_query_rows(combined_predictor: Predictor, strategy: str) -> None:
-    """Context marginals come from the all-agents marginal select already made (free for mi/hybrid/combined),
+    """Context marginals come from the all-agents marginal select already made (free for mi/hybrid),
     world frame."""
     predictor = combined_predictor
     scene = synthetic_scene(12, seed=31)
@@ -140,9 +140,9 @@ def test_context_marginals_and_query_rows(combined_predictor: Predictor, strateg
     assert enc is not None and set(sel.query_rows) == set(ROW_KEYS)
     A, C = enc.num_agents, enc.num_agents - 1
     assert sel.query_rows["final"] == 3
-    if strategy in ("reacts", "affects", "affects_plan"):
+    if strategy in ("reacts", "affects", "affects_plan", "combined"):
         assert sel.query_rows["plans"] > 0 and sel.query_rows["conditionals"] == 0
-    if strategy in ("distance", "reacts", "affects", "affects_plan", "fast"):
+    if strategy in ("distance", "reacts", "affects", "affects_plan", "combined", "fast"):
         assert sel.context_marginals is None and sel.query_rows["ego_marginal"] == 0
         forced = cbp_prio.select(
             scene, 3, strategy=strategy, predictor=predictor, config=SelectionConfig(context_marginals=True)

@@ -3,9 +3,11 @@
 Builds the pair table of a *training* counterfactual folder (`cbp_prio.causal.pair_table`; a held-out
 folder, seed >= 1000, is refused: the held-out benchmark must never teach the ranking), reports the
 combiner's per-scene AUROC in a scene-grouped k-fold cross-validation next to each single score and
-to ablations without the removal inputs and without the maneuver inputs (the controls of the gain),
+to ablations without the removal, the maneuver and the agent-plan inputs (the controls of the gain),
 and to the same combiner with the removal inputs (which the default ``combined`` does not compute:
-`cbp_prio.selection.SelectionConfig.combined_removals`; it is then fitted with them at 0), fits the
+`cbp_prio.selection.SelectionConfig.combined_removals`; it is then fitted with them at 0) and with the
+MI (which it does not take: the MI's conditional decoding of 7 x C rows adds nothing to the cross-validated
+AUROC, ``ablations_auroc.with_mi``), fits the
 final combiner on every row, writes ``combiner.json`` into the models folder and lists it in
 the manifest as ``graphs.combiner`` with its sha256 (`cbp_prio.runtime.Predictor` loads it;
 `cbp_prio.select`'s default strategy then ranks by it). The fit report goes to ``--report``.
@@ -33,7 +35,7 @@ ABLATIONS: Final[Mapping[str, tuple[str, ...]]] = {
     "without_maneuvers": ("log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate", "log_kl_lane_change",
                           "log_kl_stop"),
     "without_agent_plans": _AGENT_PLAN_INPUTS,
-    "geometry_only": ("log_mi", "log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate",
+    "geometry_only": ("log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate",
                       "log_kl_lane_change", "log_kl_stop", "log_affects", "log_affects_shift", *_AGENT_PLAN_INPUTS),
 }
 """Input groups zeroed (after standardisation: set to their mean) for the ablation controls."""
@@ -189,6 +191,8 @@ def run(args: argparse.Namespace) -> int:
     ablations = {name: cross_validate(x_with_removal, labels, table.scene, args.folds, *knobs, drop=drop)
                  for name, drop in ABLATIONS.items()}
     ablations["with_removal"] = cross_validate(x_with_removal, labels, table.scene, args.folds, *knobs)
+    x_with_mi = np.concatenate([x, np.log1p(np.maximum(columns["mi"], 0.0))[:, None]], axis=1)
+    ablations["with_mi"] = cross_validate(x_with_mi, labels, table.scene, args.folds, *knobs)
     singles: dict[str, dict[str, float]] = {}
     for name, col, sign in (("mi", "mi", 1.0), ("reacts", "reacts", 1.0), ("affects", "affects", 1.0),
                             ("affects_plan", "affects_plan", 1.0), ("distance", "distance_m", -1.0)):

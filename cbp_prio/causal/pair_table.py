@@ -113,7 +113,7 @@ def scene_scores(scene: Scene, predictor: Predictor, ids: NDArrayInt, config: Pa
     encoded = sel.encoded
     assert encoded is not None
     mi = np.asarray([sel.scores[int(i)] for i in encoded.ids[1:]], dtype=np.float64)
-    values = combined_inputs(mi, pair_signals(predictor, encoded, config))  # name -> (C,), the combiner's inputs
+    values = {"mi": mi, **combined_inputs(pair_signals(predictor, encoded, config))}  # name -> (C,)
     pos = encoded.indices_of(ids) - 1  # candidate positions
     zeros = np.zeros(encoded.num_agents - 1)
     return np.stack([values.get(c, zeros)[pos] for c in score_columns()], axis=-1)

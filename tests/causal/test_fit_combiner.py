@@ -50,7 +50,7 @@ def test_fit_combiner_ships_a_combiner(cf_training_folder: Path, cf_folder: Path
     assert pred.combiner is not None and set(pred.combiner.heads) == {"reacts_to_ego", "affects_ego"}
     fit = json.loads(report.read_text())
     assert set(fit["ablations_auroc"]) == {"without_removal", "without_maneuvers", "without_agent_plans",
-                                           "geometry_only", "with_removal"}
+                                           "geometry_only", "with_removal", "with_mi"}
     assert fit["fitted_on"]["seed"] == 8 and fit["fitted_on"]["removal_inputs"] is False
     scene = next(iter(iter_labels(cf_training_folder)))[0]
     sel = cbp_prio.select(scene, 2, predictor=pred)

@@ -1,0 +1,8 @@
+#!/bin/bash
+# Rebuild the data folders of this arm on a fresh machine (data/ is not in git), then start or continue the run:
+#   training/cbp_v6/prepare.sh [--no-progress]
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+source training/prepare_agent_plan_data.sh
+if [ -f training/cbp_v6/checkpoint.pt ]; then exec training/cbp_v6/run.sh --resume "$@"; fi
+exec training/cbp_v6/run.sh "$@"
