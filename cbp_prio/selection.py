@@ -94,7 +94,7 @@ DEFAULT_STRATEGY: Final = "fast"
 the call passes no ``plans`` (`default_strategy`)."""
 EXACT_STRATEGY: Final = "combined"
 """The scorer `fast` is distilled from and measured against (`exact_strategy`)."""
-FUSED_STRATEGIES: Final = ("mi", "hybrid", "combined")
+FUSED_STRATEGIES: Final = ("mi", "hybrid")
 """Strategies the fused select graph serves (`SelectionConfig.fast`)."""
 
 
