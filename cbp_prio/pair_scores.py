@@ -16,9 +16,10 @@ agent-axis positions 1..A-1):
 - **the agent's options move the ego** (`agent_plan_kl`, the mirror of ``plan_kl``): for each candidate n and
   each of its maneuvers q (`cbp_prio.maneuvers.agent_maneuvers`: keep, hard brake, accelerate, straight
   along its heading), ``KL[p(S^ego | n follows q) || p(S^ego)]``, all in one query-head call that predicts
-  the ego only; ``affects_plan`` is the largest over the maneuvers. Measured on 150 held-out causal-bench
-  scenes: "affects the ego" AUROC 0.79 against the removal effect's 0.77 and the distance's 0.64, at the
-  cost of one call instead of one encoder run per removed agent;
+  the ego only; ``affects_plan`` is the largest over the maneuvers. On the held-out ``causal-bench``
+  (1,000 scenes) its "affects the ego" AUROC is 0.771 against the removal effect's 0.742 and the
+  distance's 0.638 (reports/causal/causal_bench.json), at the cost of one call instead of one encoder run
+  per removed agent;
 - **pair geometry** (`pair_geometry`): current distance, position in the ego frame, heading
   difference, speeds and the closest approach of both under constant velocity.
 

@@ -13,7 +13,7 @@ graphs take any number L of lane pieces).
 The JSON records per variant the mean wADE^6 / minADE^6 [m] with their standard errors, the relative
 change against the shipped config, and the paired per-agent difference with its standard error; plus how
 many scenes had more pieces within the radius than the cap (the scenes where the cap binds) and the
-distribution of those counts. The issue's bar: the cap changes marginal wADE^6 by at most 1 %.
+distribution of those counts. The bar: the cap changes marginal wADE^6 by at most 1 % (`TARGET_RELATIVE_CHANGE`).
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
@@ -175,6 +175,19 @@ class _Pair:
     minade: tuple[float, float, float]
     predicted_shift_m: float
     simulated_shift_m: float
+
+    @classmethod
+    def scored(cls, kind: int, predictions: Sequence[TrajectoryGMM], truth: NDArrayFloat, valid: NDArrayBool,
+               predicted_shift_m: float, simulated_shift_m: float) -> _Pair:
+        """A pair whose three predictions (marginal, given the intervened query, given the factual one; each
+        a single mixture) are scored against the counterfactual ``truth`` (F, 2) at its ``valid`` (F,) steps."""
+        return cls(
+            kind=Intervention(int(kind)).name.lower(),
+            wade=tuple(float(metrics.weighted_ade(g, truth, valid, TOP_MODES)) for g in predictions),  # type: ignore[arg-type]
+            minade=tuple(float(metrics.min_ade(g, truth, valid, TOP_MODES)) for g in predictions),  # type: ignore[arg-type]
+            predicted_shift_m=predicted_shift_m,
+            simulated_shift_m=simulated_shift_m,
+        )
 
 
 def _plan_xy(record: CounterfactualRecord, b: int, dt_s: float, agent: int = 0) -> NDArrayFloat:
@@ -312,15 +325,10 @@ def _interventional(scene: Scene, enc: EncodedScene, predictor: Predictor, recor
             if not both.any():
                 continue
             t = int(np.flatnonzero(both)[-1])
-            sims = float(np.linalg.norm(truth[t] - scene.future_xy[j, t]))
-            pred_shift = float(np.linalg.norm(cond_mean[1 + p, n, t] - cond_mean[0, n, t]))
-            gm = [marg[n], cond[1 + p, n], cond[0, n]]
-            pairs.append(_Pair(
-                kind=Intervention(int(record.kind[b])).name.lower(),
-                wade=tuple(float(metrics.weighted_ade(g, truth, valid, TOP_MODES)) for g in gm),  # type: ignore[arg-type]
-                minade=tuple(float(metrics.min_ade(g, truth, valid, TOP_MODES)) for g in gm),  # type: ignore[arg-type]
-                predicted_shift_m=pred_shift,
-                simulated_shift_m=sims,
+            pairs.append(_Pair.scored(
+                record.kind[b], [marg[n], cond[1 + p, n], cond[0, n]], truth, valid,
+                predicted_shift_m=float(np.linalg.norm(cond_mean[1 + p, n, t] - cond_mean[0, n, t])),
+                simulated_shift_m=float(np.linalg.norm(truth[t] - scene.future_xy[j, t])),
             ))
     return pairs
 
@@ -356,11 +364,8 @@ def _agent_plan_pairs(scene: Scene, enc: EncodedScene, predictor: Predictor, rec
         for p, b in enumerate(bs):
             truth, valid = record.future_xy[b, ego].astype(np.float64), record.future_valid[b, ego]
             t = int(np.flatnonzero(valid & scene.future_valid[ego])[-1])
-            gm = [marg[0], cond[1 + p, 0], cond[0, 0]]
-            pairs.append(_Pair(
-                kind=Intervention(int(record.kind[b])).name.lower(),
-                wade=tuple(float(metrics.weighted_ade(g, truth, valid, TOP_MODES)) for g in gm),  # type: ignore[arg-type]
-                minade=tuple(float(metrics.min_ade(g, truth, valid, TOP_MODES)) for g in gm),  # type: ignore[arg-type]
+            pairs.append(_Pair.scored(
+                record.kind[b], [marg[0], cond[1 + p, 0], cond[0, 0]], truth, valid,
                 predicted_shift_m=float(np.linalg.norm(cond_mean[1 + p, 0, t] - cond_mean[0, 0, t])),
                 simulated_shift_m=float(np.linalg.norm(truth[t] - scene.future_xy[ego, t])),
             ))
@@ -693,6 +698,27 @@ def _f(x: Any, digits: int = 3) -> str:
     return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
 
 
+def _interventional_lines(block: dict[str, Any], heading: str, prediction: str, shift: str, kind: str) -> list[str]:
+    """Markdown of an `_interventional_summary` block: accuracy by role, the endpoint shift, the table by kind."""
+    lines = ["", heading, "", f"| {prediction} | wADE⁶ [m] | minADE⁶ [m] |", "|---|---|---|"]
+    for role in _ROLES:
+        lines.append(f"| {role} | {_f(block['wade6'][role])} ± {_f(block['wade6_se'][role])} | "
+                     f"{_f(block['minade6'][role])} ± {_f(block['minade6_se'][role])} |")
+    lines += [
+        "",
+        f"{shift}: predicted {_f(block['predicted_endpoint_shift_m'], 2)} m vs simulated "
+        f"{_f(block['simulated_endpoint_shift_m'], 2)} m (ratio {_f(block['endpoint_shift_ratio'])}).",
+        "",
+        f"| {kind} | pairs | wADE⁶ marginal | cond. intervened | cond. factual | shift ratio |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, b in block["by_kind"].items():
+        lines.append(f"| {name} | {b['pairs']} | {_f(b['wade6']['marginal'])} | "
+                     f"{_f(b['wade6']['conditional_intervened'])} | {_f(b['wade6']['conditional_factual'])} | "
+                     f"{_f(b['endpoint_shift_ratio'])} |")
+    return lines
+
+
 def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) -> str:
     """The benchmark's markdown page.
 
@@ -773,54 +799,16 @@ def markdown_page(summary: dict[str, Any], figures: list[Path], command: str) ->
                   f"(`{reference}`; all of a scene's agents, scenes with more than {k}; mean ± s.e.): " + ", ".join(
                       f"{s} {_f(m['mean'])} ± {_f(m['se'])} ({m['scenes']} scenes)" for s, m in ov.items()) + "."]
     iv = summary["interventional"]
-    lines += [
-        "",
-        f"## Interventional accuracy ({iv['pairs']} (plan, reacting agent) pairs; truth = the counterfactual future)",
-        "",
-        "| prediction | wADE⁶ [m] | minADE⁶ [m] |",
-        "|---|---|---|",
-    ]
-    for role in _ROLES:
-        lines.append(f"| {role} | {_f(iv['wade6'][role])} ± {_f(iv['wade6_se'][role])} | "
-                     f"{_f(iv['minade6'][role])} ± {_f(iv['minade6_se'][role])} |")
-    lines += [
-        "",
-        f"Endpoint shift: predicted {_f(iv['predicted_endpoint_shift_m'], 2)} m vs simulated "
-        f"{_f(iv['simulated_endpoint_shift_m'], 2)} m (ratio {_f(iv['endpoint_shift_ratio'])}).",
-        "",
-        "| intervention | pairs | wADE⁶ marginal | cond. intervened | cond. factual | shift ratio |",
-        "|---|---|---|---|---|---|",
-    ]
-    for kind, b in iv["by_kind"].items():
-        lines.append(f"| {kind} | {b['pairs']} | {_f(b['wade6']['marginal'])} | "
-                     f"{_f(b['wade6']['conditional_intervened'])} | {_f(b['wade6']['conditional_factual'])} | "
-                     f"{_f(b['endpoint_shift_ratio'])} |")
+    lines += _interventional_lines(
+        iv, f"## Interventional accuracy ({iv['pairs']} (plan, reacting agent) pairs; truth = the counterfactual "
+        "future)",
+        "prediction", "Endpoint shift", "intervention")
     ap = summary.get("interventional_agent_plans")
     if ap:
-        lines += [
-            "",
-            f"## The ego given an agent's plan ({ap['pairs']} (agent plan, ego) pairs of {ap['scenes']} scenes in "
+        lines += _interventional_lines(
+            ap, f"## The ego given an agent's plan ({ap['pairs']} (agent plan, ego) pairs of {ap['scenes']} scenes in "
             f"`{ap['data']}` that moved the ego by more than {summary['thresholds']['affects_m']:g} m; truth = the "
-            "ego's counterfactual future)",
-            "",
-            "| prediction of the ego | wADE⁶ [m] | minADE⁶ [m] |",
-            "|---|---|---|",
-        ]
-        for role in _ROLES:
-            lines.append(f"| {role} | {_f(ap['wade6'][role])} ± {_f(ap['wade6_se'][role])} | "
-                         f"{_f(ap['minade6'][role])} ± {_f(ap['minade6_se'][role])} |")
-        lines += [
-            "",
-            f"Endpoint shift of the ego: predicted {_f(ap['predicted_endpoint_shift_m'], 2)} m vs simulated "
-            f"{_f(ap['simulated_endpoint_shift_m'], 2)} m (ratio {_f(ap['endpoint_shift_ratio'])}).",
-            "",
-            "| agent plan | pairs | wADE⁶ marginal | cond. intervened | cond. factual | shift ratio |",
-            "|---|---|---|---|---|---|",
-        ]
-        for kind, b in ap["by_kind"].items():
-            lines.append(f"| {kind} | {b['pairs']} | {_f(b['wade6']['marginal'])} | "
-                         f"{_f(b['wade6']['conditional_intervened'])} | {_f(b['wade6']['conditional_factual'])} | "
-                         f"{_f(b['endpoint_shift_ratio'])} |")
+            "ego's counterfactual future)", "prediction of the ego", "Endpoint shift of the ego", "agent plan")
     nc = summary["non_causal_invariance"]
     lines += [
         "",

@@ -29,14 +29,15 @@ if TYPE_CHECKING:
 
 HELP: Final = "fit the learned ranking combiner on training-network counterfactual labels, add it to a models folder"
 LABELS: Final = ("reacts_to_ego", "affects_ego", "either")
+_REMOVAL_INPUTS: Final = ("log_affects", "log_affects_shift")
+_MANEUVER_INPUTS: Final = ("log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate", "log_kl_lane_change",
+                           "log_kl_stop")
 _AGENT_PLAN_INPUTS: Final = ("log_affects_plan", "log_kl_agent_keep", "log_kl_agent_brake", "log_kl_agent_accelerate")
 ABLATIONS: Final[Mapping[str, tuple[str, ...]]] = {
-    "without_removal": ("log_affects", "log_affects_shift"),
-    "without_maneuvers": ("log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate", "log_kl_lane_change",
-                          "log_kl_stop"),
+    "without_removal": _REMOVAL_INPUTS,
+    "without_maneuvers": _MANEUVER_INPUTS,
     "without_agent_plans": _AGENT_PLAN_INPUTS,
-    "geometry_only": ("log_reacts", "log_kl_keep", "log_kl_brake", "log_kl_accelerate",
-                      "log_kl_lane_change", "log_kl_stop", "log_affects", "log_affects_shift", *_AGENT_PLAN_INPUTS),
+    "geometry_only": (*_MANEUVER_INPUTS, *_REMOVAL_INPUTS, *_AGENT_PLAN_INPUTS),
 }
 """Input groups zeroed (after standardisation: set to their mean) for the ablation controls."""
 RULES: Final[Mapping[str, tuple[str, ...]]] = {"union": ("reacts_to_ego", "affects_ego"), "either": ("either",)}

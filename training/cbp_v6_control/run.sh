@@ -1,14 +1,10 @@
 #!/bin/bash
-# Warm-started fine-tune of the shipped model, the control of training/cbp_v6: the same steps, schedule, seed and ordinary scenes, and the same ego-plan branches (data/cf-train-agents-egoplans) without the agent-plan shards, so that a gain of cbp_v6 over this arm is the agent-plan data's and not more training's.
-# 1,000 steps x 32 scenes x 2 processes (~10 min at 0.6 s/step on both cores), AdamW fresh, cosine from 1e-4, seed 6:
+# Warm-started fine-tune of the shipped model, the control of training/cbp_v6: the same recipe
+# (training/finetune_agent_plans.sh) and the same ego-plan branches (data/cf-train-agents-egoplans) without the
+# agent-plan shards, so that a gain of cbp_v6 over this arm is the agent-plan data's and not more training's.
 #   training/cbp_v6_control/run.sh [--no-progress]              start
 #   training/cbp_v6_control/run.sh --resume [--no-progress]      continue exactly from training/cbp_v6_control/checkpoint.pt
-# Needs the data folders of training/prepare_agent_plan_data.sh (training/cbp_v6_control/prepare.sh builds them and resumes).
+# Needs the data folders of training/prepare_agent_plan_data.sh (training/cbp_v6_control/prepare.sh builds them).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-OMP_NUM_THREADS=1 exec nice -n 5 .venv/bin/torchrun --standalone --nproc_per_node 2 -m cbp_prio.cli train \
-  --data data/train --out training/cbp_v6_control --init-from cbp_prio/shipped_model/model.pt \
-  --steps 1000 --warmup-steps 50 --lr 1e-4 --seed 6 --batch-size 32 --threads 1 \
-  --interventional-data data/cf-train-agents-egoplans --interventional-fraction 0.5 \
-  --checkpoint-every 100 --log-every 20 --control-data data/test --control-scenes 48 \
-  --control-counterfactuals data/cf-head "$@"
+exec training/finetune_agent_plans.sh training/cbp_v6_control data/cf-train-agents-egoplans "$@"
