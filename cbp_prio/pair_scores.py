@@ -250,6 +250,8 @@ def pair_signals(
     config: PairScoreConfig = PairScoreConfig(),  # noqa: B008 - frozen
     plans_xy_ego: NDArrayFloat | None = None,
     with_removal: bool = True,
+    with_ego_plans: bool = True,
+    with_agent_plans: bool = True,
 ) -> PairSignals:
     """Both directions of influence and the geometry for every candidate of an encoded scene.
 
@@ -262,11 +264,15 @@ def pair_signals(
             is then their max. None: the maneuvers only.
         with_removal: compute the removal effect (False: ``affects`` and ``affects_shift_m`` are 0, no
             encoder runs).
+        with_ego_plans: compute the ego-plan KLs (False: ``plan_kl`` and ``reacts`` are 0, no query-head call).
+        with_agent_plans: compute the agent-plan KLs (False: ``agent_plan_kl`` and ``affects_plan`` are 0, no
+            query-head call).
 
     Returns:
-        The signals of candidates 1..A-1.
+        The signals of candidates 1..A-1; a part not computed is all zeros (the strategies that read one
+        part ask for it alone, `cbp_prio.selection`).
     """
-    from cbp_prio.maneuvers import agent_maneuvers, ego_maneuvers
+    from cbp_prio.maneuvers import AGENT_MANEUVERS, agent_maneuvers, ego_maneuvers
 
     candidates = np.arange(1, encoded.num_agents, dtype=np.int64)
     fc = predictor.feature_config
@@ -276,13 +282,18 @@ def pair_signals(
         own = np.asarray(plans_xy_ego, dtype=np.float64)
         names += [f"plan_{i}" for i in range(own.shape[0])]
         plans = np.concatenate([plans, own])
-    kl = plan_kl(predictor, encoded, plans, candidates, config.kl_stride)
+    C = candidates.shape[0]
+    kl = plan_kl(predictor, encoded, plans, candidates, config.kl_stride) if with_ego_plans \
+        else np.zeros((len(names), C))
     limit = config.removal_limit if with_removal else 0
     affects, shift = removal_effect(predictor, encoded, candidates, limit, config.kl_stride)
     reacts = kl[len(man.names):].max(axis=0) if plans_xy_ego is not None and len(names) > len(man.names) \
         else kl[: len(man.names)].max(axis=0)
-    own_kl = agent_plan_kl(predictor, encoded, agent_maneuvers(encoded.features, candidates, fc.future_steps, fc.dt_s,
-                                                                config.maneuvers), candidates, config.kl_stride)
+    if with_agent_plans:
+        own_plans = agent_maneuvers(encoded.features, candidates, fc.future_steps, fc.dt_s, config.maneuvers)
+        own_kl = agent_plan_kl(predictor, encoded, own_plans, candidates, config.kl_stride)
+    else:
+        own_kl = np.zeros((len(AGENT_MANEUVERS), C))
     return PairSignals(plan_names=tuple(names), plan_kl=kl, reacts=reacts, affects=affects,
                        affects_shift_m=shift, agent_plan_kl=own_kl, affects_plan=own_kl.max(axis=0),
                        geometry=pair_geometry(encoded, candidates))

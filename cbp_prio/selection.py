@@ -270,7 +270,7 @@ class _Context:
     ) -> None:
         self.plans_xy_ego = plans_xy_ego  # the planner's own ego plans (ego frame), None: the maneuvers
         self._signals: PairSignals | None = None
-        self._with_removal = False
+        self._signal_parts: dict[str, bool] = {}
         self.predictor = predictor
         self.encoded = encoded
         self.config = config
@@ -303,20 +303,34 @@ class _Context:
             self.rows["ego_marginal"] += self.encoded.num_agents
         return self._marginal
 
-    def signals(self, with_removal: bool = True) -> PairSignals:
+    def signals(self, removal: bool = False, ego_plans: bool = False, agent_plans: bool = False) -> PairSignals:
         """Both directions of influence and the pair geometry of every candidate (`cbp_prio.pair_scores`).
 
+        Only the parts asked for are computed (the others are 0); a later call asking for more recomputes
+        with the union, so each model call runs at most twice per `select` and once for every strategy.
+
         Args:
-            with_removal: the removal effect is needed (else it is 0 and no extra encoder runs).
+            removal: the removal effect (``pair.removal_limit`` encoder runs).
+            ego_plans: the KLs of every candidate given the ego's plans (one query-head call).
+            agent_plans: the KLs of the ego given every candidate's own maneuvers (one query-head call).
         """
-        if self._signals is None or (with_removal and not self._with_removal):
+        want = {"removal": removal, "ego_plans": ego_plans, "agent_plans": agent_plans}
+        have = self._signal_parts
+        if self._signals is None or any(on and not have.get(k, False) for k, on in want.items()):
+            parts = {k: on or have.get(k, False) for k, on in want.items()}
             t0 = time.perf_counter()
-            sig = pair_signals(self.predictor, self.encoded, self.config.pair, self.plans_xy_ego, with_removal)
+            sig = pair_signals(self.predictor, self.encoded, self.config.pair, self.plans_xy_ego,
+                               with_removal=parts["removal"], with_ego_plans=parts["ego_plans"],
+                               with_agent_plans=parts["agent_plans"])
             self.timings["signals"] += _ms(t0)
-            self.rows["plans"] += (1 + len(sig.plan_names)) * len(self.candidates) + 1 + sig.agent_plan_kl.size
-            if with_removal:
-                self.rows["removals"] += min(self.config.pair.removal_limit, len(self.candidates))
-            self._signals, self._with_removal = sig, with_removal
+            C = len(self.candidates)
+            if parts["ego_plans"]:
+                self.rows["plans"] += (1 + len(sig.plan_names)) * C
+            if parts["agent_plans"]:
+                self.rows["plans"] += 1 + sig.agent_plan_kl.size
+            if parts["removal"]:
+                self.rows["removals"] += min(self.config.pair.removal_limit, C)
+            self._signals, self._signal_parts = sig, parts
         return self._signals
 
     def mutual_information(self) -> NDArrayFloat:
@@ -380,19 +394,19 @@ def _mi_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
 
 @register_strategy("reacts")
 def _reacts_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
-    score = ctx.signals(with_removal=False).reacts
+    score = ctx.signals(ego_plans=True).reacts
     return _rank(score, ctx.distance_m()), score
 
 
 @register_strategy("affects")
 def _affects_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
-    score = ctx.signals().affects
+    score = ctx.signals(removal=True).affects
     return _rank(score, ctx.distance_m()), score
 
 
 @register_strategy("affects_plan")
 def _affects_plan_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
-    score = ctx.signals(with_removal=False).affects_plan
+    score = ctx.signals(agent_plans=True).affects_plan
     return _rank(score, ctx.distance_m()), score
 
 
@@ -419,7 +433,7 @@ def _model_part(predictor: Predictor, strategy: str) -> Any:
 @register_strategy("combined")
 def _combined_strategy(ctx: _Context) -> tuple[NDArrayInt, NDArrayFloat]:
     combiner = _model_part(ctx.predictor, "combined")
-    sig = ctx.signals(with_removal=ctx.config.combined_removals)
+    sig = ctx.signals(removal=ctx.config.combined_removals, ego_plans=True, agent_plans=True)
     score = combiner.logit(combined_inputs(sig))
     return _rank(score, ctx.distance_m()), score
 

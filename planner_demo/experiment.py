@@ -62,7 +62,7 @@ from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic, write_text_
 from planner_demo.cli import DEFAULT_WORKDIR, parse_budget, parse_count, parse_duration_s, parse_seed
 from planner_demo.closed_loop import METRICS_VERSION, EpisodeMetrics, EpisodeResult
 from planner_demo.config import LoopConfig
-from planner_demo.hard_suite import HARD_FAMILIES, HARD_KNOBS, knobs_digest
+from planner_demo.hard_suite import HARD_FAMILIES, active_knobs, knobs_digest, knobs_from_dict, use_knobs
 from planner_demo.outcomes import outcome_summary
 from planner_demo.predictions import CHEAP_TIERS, DEFAULT_CHEAP_TIER, PredictionProvider
 from planner_demo.scenarios import SUITES
@@ -136,6 +136,8 @@ class StudyJob:
         version: model version tag stored with the result.
         workdir: scenario files folder.
         duration_s: simulated seconds.
+        knobs: the hard suite's knob overrides as JSON (`planner_demo.hard_suite.knobs_from_dict`; empty:
+            the shipped `HARD_KNOBS`).
     """
 
     label: str
@@ -148,6 +150,7 @@ class StudyJob:
     version: str
     workdir: str
     duration_s: float
+    knobs: str = ""
 
 
 @functools.lru_cache(maxsize=8)
@@ -214,9 +217,11 @@ def scenario_knobs(scenarios: Sequence[str]) -> dict[str, Any]:
         scenarios: the study's scenarios.
 
     Returns:
-        Family -> its `planner_demo.hard_suite.FamilyKnobs` as a dict, and ``digest`` (empty without one).
+        Family -> its active `planner_demo.hard_suite.FamilyKnobs` as a dict, and ``digest`` (empty without
+        one): a file ``--knobs`` reads back.
     """
-    knobs = {sc: dataclasses.asdict(HARD_KNOBS[sc]) for sc in scenarios if sc in HARD_KNOBS}
+    active = active_knobs()
+    knobs = {sc: dataclasses.asdict(active[sc]) for sc in scenarios if sc in active}
     return {**knobs, "digest": knobs_digest()} if knobs else {}
 
 
@@ -237,8 +242,10 @@ def run_job(job: StudyJob) -> dict[str, Any]:
             "seed": job.seed, "duration_s": job.duration_s}
     cpu0 = time.process_time()
     try:
-        res = run_episode(job.scenario, job.seed, job.strategy, job.budget, Path(job.workdir),
-                          replace(LoopConfig(), duration_s=job.duration_s), provider=_provider(job.strategy, job.cheap))
+        with use_knobs(knobs_from_dict(json.loads(job.knobs)) if job.knobs else None):
+            res = run_episode(job.scenario, job.seed, job.strategy, job.budget, Path(job.workdir),
+                              replace(LoopConfig(), duration_s=job.duration_s),
+                              provider=_provider(job.strategy, job.cheap))
     except Exception as exc:  # noqa: BLE001 - one broken episode must not end the study
         return {**base, "error": f"{job.scenario}/{job.seed}: {type(exc).__name__}: {exc}"}
     return {**base, "metrics": res.metrics.to_json(), "cycle_times_ms": list(res.cycle_times_ms),
@@ -729,6 +736,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=parse_seed, default=1000)
     p.add_argument("--duration-s", type=parse_duration_s, default=20.0)
     p.add_argument("--cheap-tier", choices=CHEAP_TIERS, default=DEFAULT_CHEAP_TIER)
+    p.add_argument("--knobs", type=Path, default=None,
+                   help="JSON of hard-suite knob overrides (family -> fields, e.g. a report's \"knobs\" block; "
+                        "default: the shipped HARD_KNOBS)")
     p.add_argument("--workdir", type=Path, default=DEFAULT_WORKDIR)
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="ray: one task per episode")
     p.add_argument("--workers", type=parse_count, default=1, help="parallel episodes (local processes or Ray CPUs)")
@@ -750,6 +760,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.list:
         print("\n".join(SUITES[args.suite]))
         return 0
+    knobs_text, knobs = "", None
+    if args.knobs is not None:
+        try:
+            knobs_text = json.dumps(json.loads(args.knobs.read_text()), sort_keys=True)
+            knobs = knobs_from_dict(json.loads(knobs_text))
+        except (OSError, ValueError) as e:  # JSONDecodeError is a ValueError
+            raise SystemExit(f"--knobs {args.knobs}: {e}") from e
+    with use_knobs(knobs):
+        return _run_study(args, knobs_text)
+
+
+def _run_study(args: argparse.Namespace, knobs_text: str) -> int:
+    """`main` after the options are read, with the study's knobs active."""
     from tqdm import tqdm
 
     from cbp_prio.sources.sumo.executors import map_units
@@ -779,7 +802,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if version is None:  # keep what earlier runs stored, run nothing new
             continue
         jobs += [StudyJob(label, i, sc, seed, strategy, budget, args.cheap_tier, version, str(args.workdir),
-                          args.duration_s) for i, sc, seed in episodes if i not in done[label]]
+                          args.duration_s, knobs_text) for i, sc, seed in episodes if i not in done[label]]
     errors: list[str] = []
     with tqdm(total=len(jobs), desc="episodes", unit="ep") as bar:
         for rec in map_units(run_job, jobs, args.workers, executor=args.executor, ray_address=args.ray_address):
@@ -802,9 +825,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     calib = calibration(done)
     table = (format_table([(label, summaries[label]) for label in summaries]) + paired_markdown(compared)
              + "\n\n" + outcome_markdown(summaries, calib, compared["stability"]))
+    tag = scenario_tag(scenarios)
+    source = f" from `{args.knobs}`" if args.knobs else ""
+    hard_knobs = f"; hard-suite knobs `{tag.removeprefix('/hard=')}`{source}" if tag else ""
     header = (f"# {args.title}\n\n{args.episodes} episodes per cell ({', '.join(scenarios)}; seeds "
               f"{args.seed}..{args.seed + args.episodes - 1}; {args.duration_s:.0f} s each; cheap tier "
-              f"`{args.cheap_tier}`).\n\n")
+              f"`{args.cheap_tier}`{hard_knobs}).\n\n")
     notes = "".join(f"\n- `{s}` unavailable: {msg}" for s, msg in unavailable.items())
     notes += "".join(f"\n- failed episode: {e}" for e in errors)
     write_text_atomic(out_dir / "planner_experiment.md",

@@ -21,6 +21,9 @@ same networks as the easy suite (`planner_demo.scenarios.scenario_network`) and 
 Every knob is a field of a frozen dataclass (`FamilyKnobs`, `DriverPopulation`, `DriverClass`) with
 its documented default; `HARD_KNOBS` holds the suite's, and `knobs_digest` tags episode folders and
 study records with them, so that changing a knob never reuses files or episodes built with another.
+A calibration round with other knobs needs no code change: `knobs_from_dict` reads overrides (the
+``knobs`` block of a study's report, or any part of it) and `use_knobs` makes them the active knobs
+while episodes are built (``python -m planner_demo.experiment --knobs FILE``).
 
 Drivers are sampled per episode (`write_population`): a ``vTypeDistribution`` ``mix`` of ``types``
 equally likely vTypes, each *imperfect* with probability ``imperfect_share`` (drawn per episode),
@@ -48,6 +51,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -263,15 +268,111 @@ HARD_FAMILIES: Final = tuple(HARD_KNOBS)
 SUITES["hard"] = HARD_FAMILIES
 
 
-def knobs_digest(knobs: dict[str, FamilyKnobs] = HARD_KNOBS) -> str:
+_active_knobs: dict[str, FamilyKnobs] = dict(HARD_KNOBS)
+"""The knobs episodes are built with now (`use_knobs` swaps them)."""
+
+
+def active_knobs() -> dict[str, FamilyKnobs]:
+    """The knobs episodes are built with now: `HARD_KNOBS` unless inside `use_knobs`.
+
+    Returns:
+        Family -> knobs (a copy).
+    """
+    return dict(_active_knobs)
+
+
+@contextmanager
+def use_knobs(knobs: Mapping[str, FamilyKnobs] | None) -> Iterator[None]:
+    """Build episodes with other knobs inside the block (None: `HARD_KNOBS`); restored on exit.
+
+    Args:
+        knobs: family -> knobs for every family (`knobs_from_dict` completes partial ones).
+
+    Raises:
+        ValueError: a family is missing or unknown.
+    """
+    global _active_knobs
+    chosen = dict(HARD_KNOBS if knobs is None else knobs)
+    if set(chosen) != set(HARD_KNOBS):
+        raise ValueError(f"knobs: expected the families {sorted(HARD_KNOBS)}, got {sorted(chosen)}")
+    before = _active_knobs
+    _active_knobs = chosen
+    try:
+        yield
+    finally:
+        _active_knobs = before
+
+
+def _replace_fields(base: Any, changes: Mapping[str, Any], where: str) -> Any:
+    """``base`` (a knobs dataclass) with ``changes`` applied, nested dataclasses merged recursively."""
+    fields = {f.name: f for f in dataclasses.fields(base)}
+    updates: dict[str, Any] = {}
+    for name, value in changes.items():
+        if name not in fields:
+            raise ValueError(f"knobs: {where} has no field {name!r} (fields: {', '.join(fields)})")
+        current = getattr(base, name)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, Mapping):
+                raise ValueError(f"knobs: {where}.{name} must be an object, got {value!r}")
+            updates[name] = _replace_fields(current, value, f"{where}.{name}")
+        elif isinstance(current, tuple):
+            if not (isinstance(value, (list, tuple)) and len(value) == 2 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)) or value[0] > value[1]:
+                raise ValueError(f"knobs: {where}.{name} must be a range [low, high] with low <= high, got {value!r}")
+            updates[name] = (float(value[0]), float(value[1]))
+        elif current is None or isinstance(current, float):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+                raise ValueError(f"knobs: {where}.{name} must be a number, got {value!r}")
+            updates[name] = None if value is None else float(value)
+        elif isinstance(current, int):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"knobs: {where}.{name} must be a positive integer, got {value!r}")
+            updates[name] = value
+        else:  # pragma: no cover - every knob is a range, a number or a dataclass
+            raise ValueError(f"knobs: {where}.{name} cannot be set")
+    return dataclasses.replace(base, **updates)
+
+
+def knobs_from_dict(overrides: Mapping[str, Any]) -> dict[str, FamilyKnobs]:
+    """Every family's knobs: `HARD_KNOBS` with the given fields replaced.
+
+    Args:
+        overrides: family -> the fields to change, nested like `dataclasses.asdict` of `FamilyKnobs`
+            (ranges as ``[low, high]``); the ``knobs`` block of a study's ``planner_experiment.json``
+            reproduces its knobs (its ``digest`` entry, if present, must match them).
+
+    Returns:
+        Family -> knobs, for every family.
+
+    Raises:
+        ValueError: an unknown family or field, a malformed value, or a ``digest`` the knobs do not have.
+    """
+    knobs = dict(HARD_KNOBS)
+    for family, changes in overrides.items():
+        if family == "digest":
+            continue
+        if family not in HARD_KNOBS:
+            raise ValueError(f"knobs: unknown family {family!r} (families: {', '.join(HARD_KNOBS)})")
+        if not isinstance(changes, Mapping):
+            raise ValueError(f"knobs: {family} must be an object, got {changes!r}")
+        knobs[family] = _replace_fields(HARD_KNOBS[family], changes, family)
+    digest = overrides.get("digest")
+    if digest is not None and digest != knobs_digest(knobs):
+        raise ValueError(f"knobs: the file's digest {digest} is not that of its knobs ({knobs_digest(knobs)}): "
+                         "a knob was edited without removing the digest, or the suite's defaults changed")
+    return knobs
+
+
+def knobs_digest(knobs: Mapping[str, FamilyKnobs] | None = None) -> str:
     """A short tag of the knobs (episode folders and study records carry it).
 
     Args:
-        knobs: knobs per family.
+        knobs: knobs per family (None: the active ones, `active_knobs`).
 
     Returns:
         8 hex digits of the SHA-256 of their JSON.
     """
+    knobs = _active_knobs if knobs is None else knobs
     text = json.dumps({k: dataclasses.asdict(v) for k, v in sorted(knobs.items())}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:8]
 
@@ -279,7 +380,7 @@ def knobs_digest(knobs: dict[str, FamilyKnobs] = HARD_KNOBS) -> str:
 def _setup(name: str, kind: str, seed: int, workdir: Path, salt: int) -> tuple[Path, Any, np.random.Generator,
                                                                               Path, FamilyKnobs, Path]:
     """Network, generator, episode folder, knobs and the written driver population of one episode."""
-    knobs = HARD_KNOBS[name]
+    knobs = _active_knobs[name]
     net_file, net = scenario_network(kind, seed, workdir)
     rng = np.random.default_rng([seed, salt])
     d = episode_dir(workdir, f"{name}-{knobs_digest()}", seed)

@@ -1,6 +1,6 @@
 """Stateful selection in the planner loop: `cbp_prio.Selector` behind the prediction providers.
 
-``<strategy>_stateful`` (``mi_stateful``, ``distance_stateful``, ``hybrid_stateful``) is the provider
+``<strategy>_stateful`` (``fast_stateful``, ``mi_stateful``, ``distance_stateful``, ...) is the provider
 of ``<strategy>`` whose top tier comes from a `cbp_prio.Selector` (hysteresis, `cbp_prio.SelectorConfig`
 defaults) instead of a fresh `cbp_prio.select` every cycle. The selector's state lives in the provider:
 `StatefulCbpProvider.reset` forgets it, and `planner_demo.closed_loop.run_episode` calls it at the
@@ -22,7 +22,7 @@ STATEFUL_SUFFIX: Final = "_stateful"
 """Suffix of a stateful strategy's name."""
 SELECTORS: Final = ("stateless", "stateful")
 """Values of the command lines' ``--selector``."""
-STATEFUL_BASES: Final = ("mi", "distance", "hybrid", "combined")
+STATEFUL_BASES: Final = ("fast", "mi", "distance", "hybrid", "combined")
 """Strategies that have a stateful variant."""
 
 

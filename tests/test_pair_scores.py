@@ -87,6 +87,31 @@ def test_signals_with_planner_plans(predictor: Predictor) -> None:
     np.testing.assert_allclose(own.reacts, own.plan_kl[-2:].max(axis=0))
 
 
+def test_signal_parts_computed_alone_equal_the_full_call(predictor: Predictor) -> None:
+    scene = synthetic_scene(9, seed=4)
+    enc = predictor.encode(scene)
+    config = PairScoreConfig(removal_limit=3)
+    full = pair_signals(predictor, enc, config)
+    assert full.affects.any() and full.affects_plan.any() and full.reacts.any()
+    alone = {
+        "removal": pair_signals(predictor, enc, config, with_ego_plans=False, with_agent_plans=False),
+        "ego_plans": pair_signals(predictor, enc, config, with_removal=False, with_agent_plans=False),
+        "agent_plans": pair_signals(predictor, enc, config, with_removal=False, with_ego_plans=False),
+    }
+    fields = {"removal": ("affects", "affects_shift_m"), "ego_plans": ("plan_kl", "reacts"),
+              "agent_plans": ("agent_plan_kl", "affects_plan")}
+    for part, sig in alone.items():
+        assert sig.plan_names == full.plan_names
+        for other, names in fields.items():
+            for name in names:
+                got, ref = getattr(sig, name), getattr(full, name)
+                assert got.shape == ref.shape
+                if other == part:
+                    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-9)
+                else:
+                    assert not got.any(), (part, name)
+
+
 def _table(n: int, rng: np.random.Generator) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Synthetic scores where reacting agents are followers with a high plan KL, affecting ones leaders."""
     scores = {name: rng.normal(size=n) ** 2 for name in ("mi", "reacts", "affects", "affects_shift_m")}

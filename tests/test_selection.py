@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 import cbp_prio
 from cbp_prio.cli import main as cli_main
+from cbp_prio.maneuvers import AGENT_MANEUVERS
 from cbp_prio.runtime import Predictor, Queries
 from cbp_prio.scene import Scene, SceneError, save_scene
 from cbp_prio.selection import (
@@ -141,7 +142,15 @@ def test_context_marginals_and_query_rows(combined_predictor: Predictor, strateg
     A, C = enc.num_agents, enc.num_agents - 1
     assert sel.query_rows["final"] == 3
     if strategy in ("reacts", "affects", "affects_plan", "combined"):
-        assert sel.query_rows["plans"] > 0 and sel.query_rows["conditionals"] == 0
+        assert sel.query_rows["conditionals"] == 0
+        # each strategy pays only for the signals it reads
+        agent_plan_rows = 1 + len(AGENT_MANEUVERS) * C
+        expected = {"affects": 0, "affects_plan": agent_plan_rows}
+        if strategy in expected:
+            assert sel.query_rows["plans"] == expected[strategy]
+        else:
+            assert sel.query_rows["plans"] > (agent_plan_rows if strategy == "combined" else 0)
+        assert (sel.query_rows["removals"] > 0) == (strategy == "affects")
     if strategy in ("distance", "reacts", "affects", "affects_plan", "combined", "fast"):
         assert sel.context_marginals is None and sel.query_rows["ego_marginal"] == 0
         forced = cbp_prio.select(

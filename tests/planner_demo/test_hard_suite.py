@@ -26,7 +26,10 @@ from planner_demo.hard_suite import (
     HARD_FAMILIES,
     HARD_KNOBS,
     DriverPopulation,
+    active_knobs,
     knobs_digest,
+    knobs_from_dict,
+    use_knobs,
     write_population,
 )
 from planner_demo.outcomes import outcome_summary
@@ -65,6 +68,62 @@ def test_population_is_seeded_and_drawn_from_its_classes(tmp_path: Path) -> None
 def test_knobs_digest_follows_the_knobs() -> None:
     changed = {**HARD_KNOBS, "cut_in": dataclasses.replace(HARD_KNOBS["cut_in"], flow_vph=(1.0, 2.0))}
     assert knobs_digest() == knobs_digest(dict(HARD_KNOBS)) != knobs_digest(changed)
+
+
+def test_knobs_from_a_file_reproduce_the_digest_and_refuse_mistakes() -> None:
+    shipped = knobs_digest()
+    report_block = {"cut_in": dataclasses.asdict(HARD_KNOBS["cut_in"]), "digest": shipped}
+    assert knobs_from_dict(json.loads(json.dumps(report_block))) == HARD_KNOBS  # a report's block round-trips
+    harsher = knobs_from_dict({"chain_braking": {"flow_vph": [1800, 2300],
+                                                 "population": {"imperfect_share": [0.6, 0.9],
+                                                                "imperfect": {"tau_s": [0.3, 0.5]}}}})
+    cb = harsher["chain_braking"]
+    assert cb.flow_vph == (1800.0, 2300.0) and cb.population.imperfect_share == (0.6, 0.9)
+    assert cb.population.imperfect.tau_s == (0.3, 0.5)
+    assert cb.population.imperfect.sigma == HARD_KNOBS["chain_braking"].population.imperfect.sigma  # untouched
+    assert {k: v for k, v in harsher.items() if k != "chain_braking"} == {
+        k: v for k, v in HARD_KNOBS.items() if k != "chain_braking"}
+    assert knobs_digest(harsher) != shipped
+    # the same values written as ints or floats are the same knobs
+    again = knobs_from_dict({"chain_braking": {"flow_vph": [1800.0, 2300.0], "population": {
+        "imperfect_share": [0.6, 0.9], "imperfect": {"tau_s": [0.3, 0.5]}}}})
+    assert knobs_digest(again) == knobs_digest(harsher)
+    with use_knobs(harsher):
+        assert knobs_digest() == knobs_digest(harsher) and active_knobs() == harsher
+    assert knobs_digest() == shipped and active_knobs() == HARD_KNOBS
+    for bad, match in (({"merge": {}}, "unknown family"), ({"cut_in": {"flow": [1, 2]}}, "no field 'flow'"),
+                       ({"cut_in": {"flow_vph": [2, 1]}}, "low <= high"), ({"cut_in": {"flow_vph": 3}}, "range"),
+                       ({"cut_in": {"warmup_s": "long"}}, "number"), ({"cut_in": {"population": {"types": 0}}},
+                                                                      "positive integer"),
+                       ({"cut_in": {"population": 3}}, "object"), ({"digest": "00000000"}, "digest")):
+        with pytest.raises(ValueError, match=match):
+            knobs_from_dict(bad)
+    with pytest.raises(ValueError, match="families"):
+        with use_knobs({"cut_in": HARD_KNOBS["cut_in"]}):
+            pass
+
+
+def test_experiment_knobs_option_tags_the_study(tmp_path: Path, workdir: Path) -> None:
+    pytest.importorskip("libsumo")
+    from planner_demo.experiment import main
+
+    knobs_file = tmp_path / "knobs.json"
+    knobs_file.write_text(json.dumps({"cut_in": {"flow_vph": [1000, 1200]}}))
+    expected = knobs_digest(knobs_from_dict({"cut_in": {"flow_vph": [1000, 1200]}}))
+    out = tmp_path / "study"
+    assert main(["--suite", "hard", "--scenarios", "cut_in", "--strategies", "cv", "--budgets", "0",
+                 "--episodes", "1", "--duration-s", "1", "--knobs", str(knobs_file), "--out", str(out),
+                 "--workdir", str(workdir)]) == 0
+    report = json.loads((out / "planner_experiment.json").read_text())
+    assert report["knobs"]["digest"] == expected and report["knobs"]["cut_in"]["flow_vph"] == [1000.0, 1200.0]
+    record = json.loads((out / "runs" / "cv-0.jsonl").read_text().splitlines()[0])
+    assert record["provider_version"].endswith(f"/hard={expected}")
+    assert any(workdir.rglob(f"cut_in-{expected}*"))  # the episode was built with the file's knobs
+    assert f"`{expected}` from" in (out / "planner_experiment.md").read_text()
+    assert knobs_digest() != expected  # restored after the study
+    knobs_file.write_text('{"cut_in": {"flow_vph": [1200, 1000]}}')
+    with pytest.raises(SystemExit, match="low <= high"):
+        main(["--suite", "hard", "--knobs", str(knobs_file), "--out", str(out)])
 
 
 @pytest.mark.parametrize("name", ["zipper_merge", "cut_in", "chain_braking", "roundabout_entry"])
@@ -158,6 +217,7 @@ def test_selector_option_expands_the_strategies() -> None:
     assert expand_selector(["cheap", "mi", "all"], "stateful") == ["cheap", "mi_stateful", "all"]
     assert expand_selector(["mi", "distance"], "both") == ["mi", "mi_stateful", "distance", "distance_stateful"]
     assert expand_selector(["mi"], "stateless") == ["mi"]
+    assert expand_selector(["fast"], "both") == ["fast", "fast_stateful"]  # the default strategy has one
     cells = grid(["cheap", "all", "mi_stateful"], [0, 4, None])
     assert [cell_label(s, b) for s, b in cells] == ["cheap-0", "all-all", "mi_stateful-4"]
 
