@@ -12,6 +12,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import tempfile
@@ -158,6 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the scenario must belong to this suite; with --demo, one episode per scenario of it")
     p.add_argument("--selector", choices=SELECTORS, default="stateless",
                    help="stateful: the selection strategy through cbp_prio.Selector (hysteresis)")
+    p.add_argument("--knobs", type=Path, default=None,
+                   help="JSON of hard-suite knob overrides (as planner_demo.experiment --knobs), e.g. to rerun one "
+                        "episode of a calibration round")
     return p
 
 
@@ -221,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         write_json_atomic(args.json, {
             "strategy": strategy, "budget": budget, "cheap_tier": args.cheap_tier, "duration_s": duration,
-            "suite": args.suite,
+            "suite": args.suite, "hard_knobs_digest": hard_suite.knobs_digest(),
             "wall_time_s": wall,
             "episodes": [r.metrics.to_json() for r in results], "summary": summary,
         })
@@ -240,4 +244,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns:
         Exit code.
     """
-    return run(build_parser().parse_args(argv))
+    args = build_parser().parse_args(argv)
+    knobs = None
+    if args.knobs is not None:
+        try:
+            knobs = hard_suite.knobs_from_dict(json.loads(args.knobs.read_text()))
+        except (OSError, ValueError) as exc:  # JSONDecodeError is a ValueError
+            print(f"error: --knobs {args.knobs}: {exc}", file=sys.stderr)
+            return 2
+    with hard_suite.use_knobs(knobs):
+        return run(args)

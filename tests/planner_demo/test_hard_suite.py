@@ -255,3 +255,12 @@ def test_cli_runs_a_hard_episode(workdir: Path, tmp_path: Path) -> None:
     assert {"near_miss", "min_ttc_s", "selection_changes_per_10s"} <= set(ep)
     assert {"near_miss_rate", "at_fault_or_near_miss_rate", "rows_per_cycle_mean"} <= set(data["summary"])
     assert main(["--suite", "hard", "--scenario", "merge", "--strategy", "cv"]) == 2  # not a hard scenario
+    assert data["hard_knobs_digest"] == knobs_digest()
+    knobs_file = tmp_path / "knobs.json"
+    knobs_file.write_text(json.dumps({"cut_in": {"flow_vph": [900, 1000]}}))
+    assert main(["--suite", "hard", "--scenario", "cut_in", "--seed", "0", "--strategy", "cv", "--duration-s", "1",
+                 "--json", str(out), "--workdir", str(workdir), "--knobs", str(knobs_file)]) == 0
+    assert json.loads(out.read_text())["hard_knobs_digest"] == knobs_digest(
+        knobs_from_dict({"cut_in": {"flow_vph": [900, 1000]}})) != knobs_digest()
+    knobs_file.write_text("{not json")
+    assert main(["--suite", "hard", "--scenario", "cut_in", "--knobs", str(knobs_file)]) == 2
