@@ -153,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
                    f"{DEMO_DURATION_S:.0f} with --demo)")
     p.add_argument("--json", type=Path, default=None, help="write per-episode and summary figures here")
     p.add_argument("--frames", type=Path, default=None, help="PNG strip of frames of the first episode")
+    p.add_argument("--frames-at-event", action="store_true",
+                   help="centre the strip on the episode's first near-miss or collision (3 s before to 1 s after)")
     p.add_argument("--workdir", type=Path, default=DEFAULT_WORKDIR, help="networks and demand (cached)")
     p.add_argument("--demo", action="store_true", help="one short episode per scenario, table and picture")
     p.add_argument("--suite", choices=sorted(SUITES), default=None,
@@ -212,7 +214,10 @@ def run(args: argparse.Namespace) -> int:
                           provider=provider)
         results.append(res)
         if want_frames and frames_path is not None:
-            save_frames(res.frames, frames_path, res.metrics)
+            m = res.metrics
+            collision_s = m.first_collision_s if math.isfinite(m.first_collision_s) else None
+            event_s = (m.near_miss_s if m.near_miss_s is not None else collision_s) if args.frames_at_event else None
+            save_frames(res.frames, frames_path, m, around_s=event_s)
             frame_done = True
     wall = time.perf_counter() - t0
     rows = [(f"{r.metrics.scenario}/{r.metrics.seed}", summarize([r])) for r in results]

@@ -37,16 +37,26 @@ UNSEEN_COLOURS: Final = ("0.85", "0.6")
 EGO_COLOURS: Final = ("royalblue", "navy")
 
 
-def pick_frames(frames: Sequence[FrameRecord], count: int) -> list[FrameRecord]:
+NEAR_MISS_BEFORE_S: Final = 3.0
+NEAR_MISS_AFTER_S: Final = 1.0
+"""A strip centred on an event shows the frames from this long before it to this long after it [s]."""
+
+
+def pick_frames(frames: Sequence[FrameRecord], count: int, around_s: float | None = None) -> list[FrameRecord]:
     """Evenly spaced frames (the first and the last included).
 
     Args:
         frames: all recorded frames.
         count: how many to keep.
+        around_s: only the frames from `NEAR_MISS_BEFORE_S` before this time to `NEAR_MISS_AFTER_S` after
+            it (time since the ego's insertion, e.g. the episode's ``near_miss_s``); None: the whole episode.
 
     Returns:
         The chosen frames.
     """
+    if around_s is not None:
+        window = [f for f in frames if around_s - NEAR_MISS_BEFORE_S <= f.time_s <= around_s + NEAR_MISS_AFTER_S]
+        frames = window or list(frames)
     if len(frames) <= count:
         return list(frames)
     idx = np.unique(np.linspace(0, len(frames) - 1, count).round().astype(int))
@@ -101,7 +111,7 @@ def panel_limits(
 
 def draw_frames(
     frames: Sequence[FrameRecord], metrics: EpisodeMetrics | None = None, count: int = 6,
-    frame_radius_m: float = FRAME_RADIUS_M,
+    frame_radius_m: float = FRAME_RADIUS_M, around_s: float | None = None,
 ) -> Figure:
     """Draw a strip of frames (the module's framing rule; selected agents labelled ``#rank id``).
 
@@ -110,6 +120,7 @@ def draw_frames(
         metrics: the episode's metrics (for the title).
         count: frames in the strip.
         frame_radius_m: agents within this distance of the ego are inside their panel [m].
+        around_s: centre the strip on this time (`pick_frames`); None: the whole episode.
 
     Returns:
         The figure (Agg); the caller closes it.
@@ -122,7 +133,7 @@ def draw_frames(
     from matplotlib.lines import Line2D
     from matplotlib.patches import Polygon
 
-    chosen = pick_frames(frames, count)
+    chosen = pick_frames(frames, count, around_s)
     cols = min(3, max(1, len(chosen)))
     rows = int(np.ceil(len(chosen) / cols)) if chosen else 1
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 5.6 * rows), squeeze=False,
@@ -195,15 +206,22 @@ def draw_frames(
             f"(at fault: {metrics.at_fault}), "
             f"min gap {metrics.min_distance_m:.1f} m, progress {metrics.progress_m:.0f} m, "
             f"fallbacks {metrics.fallbacks}/{metrics.cycles}; panels frame every agent within "
-            f"{frame_radius_m:.0f} m",
+            f"{frame_radius_m:.0f} m" + _near_miss_text(metrics),
             fontsize=11,
         )
     return fig
 
 
+def _near_miss_text(metrics: EpisodeMetrics) -> str:
+    """The title's near-miss part (nuPlan-style TTC, `planner_demo.ttc`)."""
+    ttc = "none in the ego's path" if metrics.min_ttc_s is None else f"{metrics.min_ttc_s:.1f} s"
+    when = "" if metrics.near_miss_s is None else f" at t = {metrics.near_miss_s:.1f} s"
+    return f"\nnear-miss {metrics.near_miss}{when}, min TTC {ttc}"
+
+
 def save_frames(
     frames: Sequence[FrameRecord], path: Path, metrics: EpisodeMetrics | None = None, count: int = 6,
-    frame_radius_m: float = FRAME_RADIUS_M,
+    frame_radius_m: float = FRAME_RADIUS_M, around_s: float | None = None,
 ) -> Path:
     """Draw a strip of frames (`draw_frames`) into a PNG (written atomically).
 
@@ -213,11 +231,12 @@ def save_frames(
         metrics: the episode's metrics (for the title).
         count: frames in the strip.
         frame_radius_m: agents within this distance of the ego are inside their panel [m].
+        around_s: centre the strip on this time (`pick_frames`); None: the whole episode.
 
     Returns:
         The path written.
     """
-    fig = draw_frames(frames, metrics, count, frame_radius_m)
+    fig = draw_frames(frames, metrics, count, frame_radius_m, around_s)
     import matplotlib.pyplot as plt  # after draw_frames chose the Agg backend
 
     out = Path(path)

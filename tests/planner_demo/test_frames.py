@@ -15,7 +15,16 @@ from matplotlib.patches import Polygon
 from matplotlib.text import Annotation
 
 from planner_demo.closed_loop import FrameRecord
-from planner_demo.frames import CHEAP_COLOURS, SELECTED_COLOURS, UNSEEN_COLOURS, draw_frames, framed_agents
+from planner_demo.frames import (
+    CHEAP_COLOURS,
+    NEAR_MISS_AFTER_S,
+    NEAR_MISS_BEFORE_S,
+    SELECTED_COLOURS,
+    UNSEEN_COLOURS,
+    draw_frames,
+    framed_agents,
+    pick_frames,
+)
 from planner_demo.geometry import box_corners
 from planner_demo.scene_builder import AgentSnapshot
 from planner_demo.state import EgoState
@@ -108,3 +117,16 @@ def test_each_kind_of_vehicle_has_its_own_colour(figure: Figure) -> None:
             assert faces[vid][:3] == pytest.approx(to_rgba(colour)[:3]), vid
     legend = {t.get_text() for t in figure.legends[0].get_texts()}
     assert {"cheap tier", "outside the scene", "conditionally predicted (#rank id)"} <= legend
+
+
+def test_strip_centred_on_an_event() -> None:
+    ego = EgoState(0.0, 0.0, 0.0, 5.0)
+    frames = [_frame(ego, 0.2 * i) for i in range(100)]  # 20 s at 5 Hz
+    whole = pick_frames(frames, 6)
+    assert whole[0].time_s == 0.0 and whole[-1].time_s == frames[-1].time_s
+    around = pick_frames(frames, 6, around_s=10.0)
+    times = [f.time_s for f in around]
+    assert len(around) == 6 and times == sorted(times)
+    assert times[0] >= 10.0 - NEAR_MISS_BEFORE_S - 1e-9 and times[-1] <= 10.0 + NEAR_MISS_AFTER_S + 1e-9
+    assert times[-1] - times[0] >= NEAR_MISS_BEFORE_S  # the whole window, not its start
+    assert pick_frames(frames, 6, around_s=99.0) == whole  # no frame near the time: the whole episode

@@ -98,9 +98,8 @@ def test_knobs_from_a_file_reproduce_the_digest_and_refuse_mistakes() -> None:
                        ({"cut_in": {"population": 3}}, "object"), ({"digest": "00000000"}, "digest")):
         with pytest.raises(ValueError, match=match):
             knobs_from_dict(bad)
-    with pytest.raises(ValueError, match="families"):
-        with use_knobs({"cut_in": HARD_KNOBS["cut_in"]}):
-            pass
+    with pytest.raises(ValueError, match="families"), use_knobs({"cut_in": HARD_KNOBS["cut_in"]}):
+        pass
 
 
 def test_experiment_knobs_option_tags_the_study(tmp_path: Path, workdir: Path) -> None:
