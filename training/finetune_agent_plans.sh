@@ -1,7 +1,8 @@
 #!/bin/bash
 # The one recipe of the agent-plan fine-tunes (training/cbp_v6 and its control training/cbp_v6_control), so
 # that the two arms differ only in their interventional folder: a warm start from the shipped model, 1,000 steps
-# x 32 scenes x 2 processes (~10 min at 0.6 s/step on both cores), AdamW fresh, cosine from 1e-4, seed 6, half
+# x 32 scenes x 2 processes (~10 min at 0.6 s/step on both cores), AdamW fresh, cosine from 1e-4 (a run.sh may pass
+# another --lr after the two folders: the last one counts), seed 6, half
 # of every batch ordinary scenes of data/train and half the branches of INTERVENTIONAL_DIR:
 #   training/finetune_agent_plans.sh RUN_DIR INTERVENTIONAL_DIR [--resume] [--no-progress]
 # Needs the data folders of training/prepare_agent_plan_data.sh.
