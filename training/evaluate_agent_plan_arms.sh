@@ -1,7 +1,7 @@
 #!/bin/bash
-# Score the two agent-plan fine-tunes (training/cbp_v6 and its control training/cbp_v6_control) with the
-# evaluation the shipped model's reports come from, so that each arm compares with the shipped model on the
-# same held-out data and the agent-plan arm with its control:
+# Score the agent-plan fine-tunes (training/cbp_v6, training/cbp_v7) and their controls (training/*_control) with
+# the evaluation the shipped model's reports come from, so that each arm compares with the shipped model on the
+# same held-out data and each agent-plan arm with its control (results: training/cbp_v6/README.md):
 #   - `cbp-prio evaluate` on the 600 stratified held-out scenes of data/test with the 50 counterfactual scenes of
 #     data/cf-head (marginal wADE6, the conditioning controls, the brake test): the shipped model's figures are
 #     reports/eval_shipped.json;
@@ -12,7 +12,7 @@
 # single signals (mi, reacts, affects, affects_plan, distance, ...) only. Their export skips the onnxruntime-vs-torch
 # verification (`python -m export --no-verify`): these folders only feed causal-bench; an arm that is shipped is
 # exported again with it (cbp_v6's first export missed its float32 tolerance by 4 %: 0.105 against 0.101 mm).
-#   training/evaluate_agent_plan_arms.sh [ARM ...]        default: cbp_v6 cbp_v6_control
+#   training/evaluate_agent_plan_arms.sh [ARM ...]        default: cbp_v6 cbp_v6_control cbp_v7 cbp_v7_control
 # Needs training/ARM/model.pt (the arm's run) and the data folders of training/prepare_agent_plan_data.sh plus
 # data/causal-bench and data/causal-bench-agents (docs/ranking.md). Writes training/ARM/eval.json and
 # training/ARM/causal_bench.json; the exported graphs go to runs/agent_plan_arms/ARM (not in git).
@@ -20,7 +20,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 CBP=.venv/bin/cbp-prio
 arms=("$@")
-[ ${#arms[@]} -gt 0 ] || arms=(cbp_v6 cbp_v6_control)
+[ ${#arms[@]} -gt 0 ] || arms=(cbp_v6 cbp_v6_control cbp_v7 cbp_v7_control)
 for arm in "${arms[@]}"; do
   run=training/$arm
   [ -f "$run/model.pt" ] || { echo "$run/model.pt is missing: run training/$arm/run.sh first" >&2; exit 1; }
