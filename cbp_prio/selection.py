@@ -270,7 +270,7 @@ class _Context:
     ) -> None:
         self.plans_xy_ego = plans_xy_ego  # the planner's own ego plans (ego frame), None: the maneuvers
         self._signals: PairSignals | None = None
-        self._signal_parts: dict[str, bool] = {}
+        self._signal_parts = dict.fromkeys(("removal", "ego_plans", "agent_plans"), False)  # computed so far
         self.predictor = predictor
         self.encoded = encoded
         self.config = config
@@ -306,8 +306,8 @@ class _Context:
     def signals(self, removal: bool = False, ego_plans: bool = False, agent_plans: bool = False) -> PairSignals:
         """Both directions of influence and the pair geometry of every candidate (`cbp_prio.pair_scores`).
 
-        Only the parts asked for are computed (the others are 0); a later call asking for more recomputes
-        with the union, so each model call runs at most twice per `select` and once for every strategy.
+        Only the parts asked for are computed (the others are 0); a later call asking for a part not yet
+        computed recomputes with the union of the parts (its rows are counted again). A strategy asks once.
 
         Args:
             removal: the removal effect (``pair.removal_limit`` encoder runs).
@@ -316,8 +316,8 @@ class _Context:
         """
         want = {"removal": removal, "ego_plans": ego_plans, "agent_plans": agent_plans}
         have = self._signal_parts
-        if self._signals is None or any(on and not have.get(k, False) for k, on in want.items()):
-            parts = {k: on or have.get(k, False) for k, on in want.items()}
+        if self._signals is None or any(on and not have[k] for k, on in want.items()):
+            parts = {k: on or have[k] for k, on in want.items()}
             t0 = time.perf_counter()
             sig = pair_signals(self.predictor, self.encoded, self.config.pair, self.plans_xy_ego,
                                with_removal=parts["removal"], with_ego_plans=parts["ego_plans"],

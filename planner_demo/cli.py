@@ -12,7 +12,6 @@ Examples::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import tempfile
@@ -253,9 +252,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     knobs = None
     if args.knobs is not None:
         try:
-            knobs = hard_suite.knobs_from_dict(json.loads(args.knobs.read_text()))
-        except (OSError, ValueError) as exc:  # JSONDecodeError is a ValueError
-            print(f"error: --knobs {args.knobs}: {exc}", file=sys.stderr)
+            knobs, _ = hard_suite.read_knobs_file(args.knobs)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
             return 2
     with hard_suite.use_knobs(knobs):
         return run(args)

@@ -62,7 +62,14 @@ from cbp_prio.io_utils import write_bytes_atomic, write_json_atomic, write_text_
 from planner_demo.cli import DEFAULT_WORKDIR, parse_budget, parse_count, parse_duration_s, parse_seed
 from planner_demo.closed_loop import METRICS_VERSION, EpisodeMetrics, EpisodeResult
 from planner_demo.config import LoopConfig
-from planner_demo.hard_suite import HARD_FAMILIES, active_knobs, knobs_digest, knobs_from_dict, use_knobs
+from planner_demo.hard_suite import (
+    HARD_FAMILIES,
+    active_knobs,
+    knobs_digest,
+    knobs_from_dict,
+    read_knobs_file,
+    use_knobs,
+)
 from planner_demo.outcomes import outcome_summary
 from planner_demo.predictions import CHEAP_TIERS, DEFAULT_CHEAP_TIER, PredictionProvider
 from planner_demo.scenarios import SUITES
@@ -763,10 +770,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     knobs_text, knobs = "", None
     if args.knobs is not None:
         try:
-            knobs_text = json.dumps(json.loads(args.knobs.read_text()), sort_keys=True)
-            knobs = knobs_from_dict(json.loads(knobs_text))
-        except (OSError, ValueError) as e:  # JSONDecodeError is a ValueError
-            raise SystemExit(f"--knobs {args.knobs}: {e}") from e
+            knobs, knobs_text = read_knobs_file(args.knobs)
+        except ValueError as e:
+            raise SystemExit(str(e)) from e
     with use_knobs(knobs):
         return _run_study(args, knobs_text)
 

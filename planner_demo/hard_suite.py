@@ -363,6 +363,27 @@ def knobs_from_dict(overrides: Mapping[str, Any]) -> dict[str, FamilyKnobs]:
     return knobs
 
 
+def read_knobs_file(path: Path) -> tuple[dict[str, FamilyKnobs], str]:
+    """The knobs of a ``--knobs`` file (`knobs_from_dict` of its JSON) and its overrides as canonical JSON.
+
+    Args:
+        path: the file.
+
+    Returns:
+        Family -> knobs for every family, and the file's overrides as sorted-key JSON text (what worker
+        processes receive and give to `knobs_from_dict` again).
+
+    Raises:
+        ValueError: the file cannot be read, is not JSON, or `knobs_from_dict` refuses it (the message names
+            the file).
+    """
+    try:
+        text = json.dumps(json.loads(Path(path).read_text()), sort_keys=True)
+        return knobs_from_dict(json.loads(text)), text
+    except (OSError, ValueError) as e:  # JSONDecodeError is a ValueError
+        raise ValueError(f"--knobs {path}: {e}") from e
+
+
 def knobs_digest(knobs: Mapping[str, FamilyKnobs] | None = None) -> str:
     """A short tag of the knobs (episode folders and study records carry it).
 
