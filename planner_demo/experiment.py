@@ -412,8 +412,9 @@ def calibration(records: dict[str, dict[int, dict[str, Any]]]) -> dict[str, Any]
     Returns:
         ``outcome``, ``cheap_vs_all_p`` (McNemar's exact test, `paired_outcome`; None without both
         cells), ``cheap_rate``, ``all_rate``, ``only_cheap``, ``only_all``, ``episodes``, ``holds``
-        (``cheap-0`` worse at p < `CALIBRATION_P`; None without both cells) and ``by_scenario``: the same
-        per scenario.
+        (``cheap-0`` worse at p < `CALIBRATION_P`; None without both cells), ``at_fault`` (at-fault
+        collisions alone: both rates, ``difference`` = cheap minus all, the discordant counts and their
+        ``p_value``) and ``by_scenario``: the same per scenario.
     """
     cheap, full = records.get("cheap-0") or {}, records.get("all-all") or {}
     outcome = "at_fault_or_near_miss"
@@ -423,11 +424,17 @@ def calibration(records: dict[str, dict[int, dict[str, Any]]]) -> dict[str, Any]
             return {"cheap_vs_all_p": None, "holds": None, "episodes": 0}
         r = paired_outcome(a, b, outcome)
         common = set(a) & set(b)
+        pa, pb = {i: a[i] for i in common}, {i: b[i] for i in common}
+        fault = paired_outcome(a, b, "at_fault")
+        cheap_fault, all_fault = _rate(pa, "at_fault"), _rate(pb, "at_fault")
         return {"cheap_vs_all_p": r["p_value"], "episodes": r["episodes"], "only_cheap": r["only_a"],
                 "only_all": r["only_b"], "both": r["both"],
-                "cheap_rate": _rate({i: a[i] for i in common}, outcome),
-                "all_rate": _rate({i: b[i] for i in common}, outcome),
-                "holds": bool(r["p_value"] < CALIBRATION_P and r["only_a"] > r["only_b"])}
+                "cheap_rate": _rate(pa, outcome), "all_rate": _rate(pb, outcome),
+                "holds": bool(r["p_value"] < CALIBRATION_P and r["only_a"] > r["only_b"]),
+                "at_fault": {"cheap_rate": cheap_fault, "all_rate": all_fault,
+                             "difference": (None if cheap_fault is None or all_fault is None
+                                            else cheap_fault - all_fault),
+                             "only_cheap": fault["only_a"], "only_all": fault["only_b"], "p_value": fault["p_value"]}}
 
     scenarios = sorted({str(r["scenario"]) for r in (*cheap.values(), *full.values())})
     by = {sc: test({i: r for i, r in cheap.items() if r["scenario"] == sc},
@@ -539,7 +546,74 @@ def comparisons(
                          for x, y in pairs[:3] if records.get(x) and records.get(y)}
         out["paired_near_miss"] = {f"{x}_vs_{y}": paired_outcome(records[x], records[y], "at_fault_or_near_miss")
                                    for x, y in pairs if records.get(x) and records.get(y)}
+        out["key_cells"] = key_cells(summaries, records)
     return out
+
+
+def key_cells(summaries: dict[str, dict[str, Any]], records: dict[str, dict[int, dict[str, Any]]]) -> dict[str, Any]:
+    """Every selection cell against ``distance`` at its budget and against ``all-all``, on at-fault-or-near-miss.
+
+    The targets' test: a strategy at budget N beats ``distance-N`` (the same budget, so about the same
+    conditional rows per cycle: a compute-matched comparison) in a paired exact test, and stays within
+    a factor of ``all-all``'s rate while spending a share of its rows.
+
+    Args:
+        summaries: `cell_summary` per cell label.
+        records: stored episode records per cell label.
+
+    Returns:
+        Cell label (``<strategy>-<N>``, strategies other than ``distance``, finite N > 0) -> ``vs_distance`` and
+        ``vs_all`` (`paired_outcome`; None where that cell is missing), ``rate``, ``rate_ratio_to_all``
+        (None when ``all-all``'s rate is 0 or missing) and ``rows_share_of_all`` (conditional rows per cycle
+        over ``all-all``'s).
+    """
+    outcome = "at_fault_or_near_miss"
+    all_sum, all_rec = summaries.get("all-all", {}), records.get("all-all")
+    out: dict[str, Any] = {}
+    for label, summ in summaries.items():
+        strategy, _, budget = label.rpartition("-")
+        if (not budget.isdigit() or int(budget) == 0 or not summ.get("episodes") or not records.get(label)
+                or base_strategy(strategy) not in SELECTION_STRATEGIES or strategy == "distance"):
+            continue
+        dist = records.get(f"distance-{budget}")
+        rate, rate_all = summ.get(f"{outcome}_rate"), all_sum.get(f"{outcome}_rate")
+        rows, rows_all = summ.get("rows_per_cycle_mean"), all_sum.get("rows_per_cycle_mean")
+        out[label] = {
+            "vs_distance": paired_outcome(records[label], dist, outcome) if dist else None,
+            "vs_all": paired_outcome(records[label], all_rec, outcome) if all_rec else None,
+            "rate": rate,
+            "rate_ratio_to_all": (rate / rate_all) if rate is not None and rate_all else None,
+            "rows_share_of_all": (rows / rows_all) if rows is not None and rows_all else None,
+        }
+    return out
+
+
+def key_cells_markdown(cells: dict[str, Any]) -> str:
+    """`key_cells` as Markdown (a table), or "" without any.
+
+    Args:
+        cells: the output of `key_cells`.
+
+    Returns:
+        The text.
+    """
+    if not cells:
+        return ""
+
+    def pair(r: dict[str, Any] | None) -> str:
+        return "-" if r is None else f"{r['only_a']} / {r['only_b']} of {r['episodes']} (p = {r['p_value']:.3g})"
+
+    def num(v: Any, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    lines = ["\n\nKey cells on at-fault collision or near-miss, paired by episode (only this cell / only the other, "
+             "McNemar exact); `distance` at the same budget spends about the same conditional rows:\n",
+             "| cell | rate | vs `distance` at its budget | vs `all-all` | rate / `all-all` | rows / `all-all` |",
+             "|---|---|---|---|---|---|"]
+    for label, r in cells.items():
+        lines.append(f"| {label} | {num(r['rate'], '.3f')} | {pair(r['vs_distance'])} | {pair(r['vs_all'])} "
+                     f"| {num(r['rate_ratio_to_all'], '.2f')} | {num(r['rows_share_of_all'], '.2f')} |")
+    return "\n".join(lines)
 
 
 def paired_markdown(compared: dict[str, Any]) -> str:
@@ -606,6 +680,11 @@ def outcome_markdown(summaries: dict[str, dict[str, Any]], calib: dict[str, Any]
                  f"{calib['cheap_rate']:.3f} vs {calib['all_rate']:.3f} on {calib['episodes']} paired episodes, "
                  f"only cheap {calib['only_cheap']}, only all {calib['only_all']}, p = {calib['cheap_vs_all_p']:.3g}: "
                  f"{'holds' if calib['holds'] else 'does not hold'} (needs p < {CALIBRATION_P}). Per scenario: {per}.")
+        fault = calib.get("at_fault")
+        if fault and fault.get("difference") is not None:
+            text += (f" At-fault collisions alone: {fault['cheap_rate']:.3f} vs {fault['all_rate']:.3f} (difference "
+                     f"{fault['difference']:+.3f}; only cheap {fault['only_cheap']}, only all {fault['only_all']}, "
+                     f"p = {fault['p_value']:.3g}).")
     for label, r in stab.items():
         pr = r["paired"]
         text += (f"\n\nStability, `{r['stateless']}` vs `{label}`: set changes / 10 s "
@@ -830,7 +909,8 @@ def _run_study(args: argparse.Namespace, knobs_text: str) -> int:
     compared["stability"] = stability(done, summaries)
     calib = calibration(done)
     table = (format_table([(label, summaries[label]) for label in summaries]) + paired_markdown(compared)
-             + "\n\n" + outcome_markdown(summaries, calib, compared["stability"]))
+             + "\n\n" + outcome_markdown(summaries, calib, compared["stability"])
+             + key_cells_markdown(compared.get("key_cells", {})))
     tag = scenario_tag(scenarios)
     source = f" from `{args.knobs}`" if args.knobs else ""
     hard_knobs = f"; hard-suite knobs `{tag.removeprefix('/hard=')}`{source}" if tag else ""

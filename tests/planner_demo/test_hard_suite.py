@@ -16,8 +16,11 @@ from planner_demo.closed_loop import EpisodeMetrics, EpisodeResult
 from planner_demo.experiment import (
     calibration,
     cell_label,
+    cell_summary,
+    comparisons,
     expand_selector,
     grid,
+    key_cells_markdown,
     paired_outcome,
     stability,
 )
@@ -193,6 +196,32 @@ def test_calibration_is_mcnemar_on_at_fault_or_near_miss() -> None:
     assert calibration({"cheap-0": cheap})["cheap_vs_all_p"] is None
     # the at-fault-only test sees one discordant episode
     assert paired_outcome(cheap, full, "at_fault")["only_a"] == 1
+    fault = c["at_fault"]
+    assert (fault["only_cheap"], fault["only_all"], fault["p_value"]) == (1, 0, 1.0)
+    assert fault["cheap_rate"] == pytest.approx(0.1) and fault["difference"] == pytest.approx(0.1)
+    assert c["by_scenario"]["b"]["at_fault"]["difference"] == 0.0
+
+
+def test_key_cells_pair_each_selection_cell_with_distance_at_its_budget_and_all() -> None:
+    # fast-4 has 1 event, distance-4 has 7 of 10 (6 only there), all-all 1 (shared with fast-4)
+    fast = {i: _rec("a", near=i == 0, rows=(8, 8)) for i in range(10)}
+    dist = {i: _rec("a", near=i < 7, rows=(8, 8)) for i in range(10)}
+    full = {i: _rec("a", near=i == 0, rows=(40, 40)) for i in range(10)}
+    mi2 = {i: _rec("a", rows=(4, 4)) for i in range(10)}
+    records = {"fast-4": fast, "distance-4": dist, "all-all": full, "mi-2": mi2, "cheap-0": mi2}
+    summaries = {k: cell_summary(v) for k, v in records.items()}
+    cells = comparisons(summaries, records)["key_cells"]
+    assert set(cells) == {"fast-4", "mi-2"}  # distance, cheap and all are the references
+    f4 = cells["fast-4"]
+    assert (f4["vs_distance"]["only_a"], f4["vs_distance"]["only_b"]) == (0, 6)
+    assert f4["vs_distance"]["p_value"] == pytest.approx(2 * 0.5**6)
+    assert (f4["vs_all"]["both"], f4["vs_all"]["only_a"], f4["vs_all"]["only_b"]) == (1, 0, 0)
+    assert f4["rate"] == pytest.approx(0.1) and f4["rate_ratio_to_all"] == pytest.approx(1.0)
+    assert f4["rows_share_of_all"] == pytest.approx(0.2)
+    assert cells["mi-2"]["vs_distance"] is None and cells["mi-2"]["rate_ratio_to_all"] == 0.0
+    text = key_cells_markdown(cells)
+    assert "| fast-4 | 0.100 | 0 / 6 of 10 (p = 0.0312) | 0 / 0 of 10 (p = 1) | 1.00 | 0.20 |" in text
+    assert key_cells_markdown({}) == ""
 
 
 def test_outcome_summary_and_stability() -> None:
