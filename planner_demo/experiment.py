@@ -128,6 +128,19 @@ def cell_label(strategy: str, budget: int | None) -> str:
     return f"{strategy}-{'all' if budget is None else budget}"
 
 
+def split_cell_label(label: str) -> tuple[str, str]:
+    """The inverse of `cell_label`, the budget kept as text.
+
+    Args:
+        label: ``"<strategy>-<budget>"`` (a strategy name may itself hold a ``-``).
+
+    Returns:
+        (strategy, budget: digits or ``"all"``).
+    """
+    strategy, _, budget = label.rpartition("-")
+    return strategy, budget
+
+
 @dataclass(frozen=True)
 class StudyJob:
     """One episode of one cell (picklable: it travels to worker processes and Ray tasks).
@@ -482,7 +495,7 @@ def stability(records: dict[str, dict[int, dict[str, Any]]], summaries: dict[str
     """
     out: dict[str, Any] = {}
     for label, recs in records.items():
-        strategy, _, budget = label.rpartition("-")
+        strategy, budget = split_cell_label(label)
         if not strategy.endswith(STATEFUL_SUFFIX) or not recs:
             continue
         plain = f"{base_strategy(strategy)}-{budget}"
@@ -571,7 +584,7 @@ def key_cells(summaries: dict[str, dict[str, Any]], records: dict[str, dict[int,
     all_sum, all_rec = summaries.get("all-all", {}), records.get("all-all")
     out: dict[str, Any] = {}
     for label, summ in summaries.items():
-        strategy, _, budget = label.rpartition("-")
+        strategy, budget = split_cell_label(label)
         if (not budget.isdigit() or int(budget) == 0 or not summ.get("episodes") or not records.get(label)
                 or base_strategy(strategy) not in SELECTION_STRATEGIES or strategy == "distance"):
             continue
@@ -717,7 +730,7 @@ def save_frontier_plot(summaries: dict[str, dict[str, Any]], path: Path, title: 
         x, y = c.get("rows_per_cycle_mean"), c.get("at_fault_or_near_miss_rate")
         if not c.get("episodes") or x is None or y is None:
             continue
-        strategy, _, budget = label.rpartition("-")
+        strategy, budget = split_cell_label(label)
         series.setdefault(strategy, []).append((float(x), float(y), list(c["at_fault_or_near_miss_ci95"]), budget))
     fig, ax = plt.subplots(figsize=(7, 4.4))
     for strategy, pts in sorted(series.items()):

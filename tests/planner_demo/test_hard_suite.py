@@ -22,6 +22,7 @@ from planner_demo.experiment import (
     grid,
     key_cells_markdown,
     paired_outcome,
+    split_cell_label,
     stability,
 )
 from planner_demo.hard_suite import (
@@ -248,6 +249,9 @@ def test_selector_option_expands_the_strategies() -> None:
     assert expand_selector(["fast"], "both") == ["fast", "fast_stateful"]  # the default strategy has one
     cells = grid(["cheap", "all", "mi_stateful"], [0, 4, None])
     assert [cell_label(s, b) for s, b in cells] == ["cheap-0", "all-all", "mi_stateful-4"]
+    assert [split_cell_label(cell_label(s, b)) for s, b in cells] == [("cheap", "0"), ("all", "all"),
+                                                                       ("mi_stateful", "4")]
+    assert split_cell_label("combined-plans-8") == ("combined-plans", "8")  # a strategy name with a hyphen
 
 
 def test_stateful_provider_holds_its_selection_and_resets() -> None:
